@@ -1,0 +1,259 @@
+"""One trial: initial scan, then decide -> plan -> step until termination (ALGORITHM.md §1.3-1.7).
+
+The episode does no I/O: it hands per-step and per-decision records to an observer. Records hold
+arrays owned by the episode that may be replaced but are never mutated after the record is made;
+an observer that keeps them past the call should still copy what it keeps.
+
+Seeds (DESIGN.md "Determinism and pairing"): one root seed; ``TrialSeeds`` derives, per map size,
+trial index and world attempt, independent streams for world, start, motion noise and sensor noise
+that do not depend on the policy, and a separate stream per policy name. The motion and sensor
+streams consume a fixed number of draws per step, so two policies on one trial see the same noise
+at the same step (common random numbers). A world whose initial scan maps nothing is redrawn with
+the next attempt index; the attempt is in the summary, and it is the same for every policy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from explore.config import Config
+from explore.frontiers import Candidates, candidates
+from explore.geometry import Grid
+from explore.metrics import (StepMetrics, landmark_error, landmark_uncertainty, map_entropy_binary,
+                             map_entropy_lab, max_pose_uncertainty)
+from explore.planner import plan
+from explore.policies import Decision, DecisionState, Policy, make_policy
+from explore.robot import Simulator
+from explore.slam import Marginals, Slam
+from explore.virtual_map import VirtualMap, build_virtual_map
+from explore.world import World, make_world
+
+
+class DegenerateWorld(RuntimeError):
+    """Every world attempt mapped nothing in its initial scan."""
+
+
+@dataclass(frozen=True)
+class TrialSeeds:
+    """Seed tree of one (root seed, map size, trial index)."""
+
+    root: int
+    map_size: float
+    trial: int
+
+    def _seq(self, *key: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence(self.root, spawn_key=(int(round(self.map_size * 1000)), self.trial, *key))
+
+    def streams(self, attempt: int = 0) -> tuple[np.random.Generator, ...]:
+        """(world, start, motion, sensor) generators of one world attempt."""
+        return tuple(np.random.default_rng(s) for s in self._seq(0, attempt).spawn(4))
+
+    def policy_rng(self, name: str) -> np.random.Generator:
+        return np.random.default_rng(self._seq(1, zlib.crc32(name.encode())))
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    cfg: Config
+    grid: Grid
+    world: World
+    seeds: TrialSeeds
+    policy: str
+    world_attempt: int
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """After one executed step. step: pose index (1.. ; the initial scan is steps 1-4);
+    phase: "scan" or "policy"; decision: index of the decision being executed (-1 in the scan).
+    poses (P, 3) estimated trajectory; true_pose (3,); landmark_ids (M,), landmarks (M, 2),
+    landmark_cov (M, 2, 2); pose_cov (P, 3, 3)."""
+
+    step: int
+    phase: str
+    decision: int
+    command: np.ndarray
+    true_pose: np.ndarray
+    poses: np.ndarray
+    pose_cov: np.ndarray
+    landmark_ids: np.ndarray
+    landmarks: np.ndarray
+    landmark_cov: np.ndarray
+    vmap: VirtualMap
+    metrics: StepMetrics
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.poses[-1]
+
+
+@dataclass(frozen=True)
+class DecisionRecord:
+    """One decision: candidates (K, 2) and cells (K,), one score each, the choice, the goal, the
+    wall time of ``policy.decide`` alone, the planned commands (T, 3) and any extra arrays."""
+
+    decision: int
+    step: int
+    candidates: np.ndarray
+    candidate_cells: np.ndarray
+    scores: np.ndarray
+    choice: int
+    goal: np.ndarray
+    time_s: float
+    commands: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    policy: str
+    reason: str
+    steps: int
+    decisions: int
+    distance: float
+    wall_time_s: float
+    world_attempt: int
+    final: StepMetrics
+
+
+class Observer(Protocol):
+    def on_start(self, start: EpisodeStart) -> None: ...
+
+    def on_step(self, record: StepRecord) -> None: ...
+
+    def on_decision(self, record: DecisionRecord) -> None: ...
+
+    def on_end(self, summary: EpisodeSummary) -> None: ...
+
+
+class NullObserver:
+    def on_start(self, start: EpisodeStart) -> None:
+        pass
+
+    def on_step(self, record: StepRecord) -> None:
+        pass
+
+    def on_decision(self, record: DecisionRecord) -> None:
+        pass
+
+    def on_end(self, summary: EpisodeSummary) -> None:
+        pass
+
+
+class TrialState:
+    """The live state of one trial: the true simulator, SLAM, the virtual map after the last step."""
+
+    def __init__(self, cfg: Config, grid: Grid, world: World, sim: Simulator) -> None:
+        self.cfg, self.grid, self.world, self.sim = cfg, grid, world, sim
+        self.slam = Slam(cfg, world.start, sim.sense())
+        self.distance = 0.0
+        self.marginals: Marginals | None = None
+        self.vmap: VirtualMap | None = None
+        self.last: StepRecord | None = None
+
+    @property
+    def steps(self) -> int:
+        return self.slam.n_poses - 1
+
+    def step(self, u: np.ndarray, phase: str, decision: int) -> StepRecord:
+        u = np.asarray(u, dtype=float)
+        self.sim.move(u)
+        self.slam.step(u, self.sim.sense())
+        self.distance += math.hypot(u[0], u[1])
+        slam, cfg, grid = self.slam, self.cfg, self.grid
+        marg = slam.marginals()
+        vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks)
+        self.marginals, self.vmap = marg, vmap
+        metrics = StepMetrics(
+            distance=self.distance,
+            explored=vmap.explored,
+            map_entropy=map_entropy_lab(grid, vmap.prob),
+            map_entropy_true=map_entropy_binary(grid, vmap.prob),
+            landmark_error=landmark_error(cfg, self.world.landmarks, slam.landmark_ids, slam.landmarks),
+            landmark_uncertainty=landmark_uncertainty(cfg, self.world.n_landmarks, marg.landmark_cov),
+            max_pose_uncertainty=max_pose_uncertainty(marg.pose_cov),
+            n_landmarks_mapped=slam.n_landmarks,
+        )
+        self.last = StepRecord(self.steps, phase, decision, u, self.sim.pose.copy(), slam.poses, marg.pose_cov,
+                               slam.landmark_ids, slam.landmarks, marg.landmark_cov, vmap, metrics)
+        return self.last
+
+    def done_reason(self) -> str | None:
+        t = self.cfg.termination
+        if self.vmap is not None and self.vmap.explored > t.explored_target:
+            return "explored"
+        if self.steps >= t.max_steps:
+            return "max_steps"
+        return None
+
+    def candidates(self) -> Candidates:
+        assert self.vmap is not None
+        return candidates(self.cfg, self.grid, self.vmap.prob, self.slam.pose[:2], self.slam.landmarks)
+
+
+def start_trial(cfg: Config, seeds: TrialSeeds) -> tuple[TrialState, int, list[StepRecord]]:
+    """Build the world and run the initial scan, redrawing degenerate worlds. Returns the state, the
+    world attempt used and the scan's step records. Independent of the policy."""
+    grid = Grid.from_config(cfg)
+    for attempt in range(cfg.termination.max_world_attempts):
+        world_rng, start_rng, motion_rng, sensor_rng = seeds.streams(attempt)
+        world = make_world(cfg, world_rng, start_rng)
+        state = TrialState(cfg, grid, world, Simulator(cfg, world, motion_rng, sensor_rng))
+        records = [state.step(u, "scan", -1) for u in cfg.motion.initial_scan]
+        if state.slam.n_landmarks > 0:
+            return state, attempt, records
+    raise DegenerateWorld(
+        f"trial {seeds.trial} (map {seeds.map_size} m, seed {seeds.root}): no landmark mapped in the initial "
+        f"scan of {cfg.termination.max_world_attempts} world attempts"
+    )
+
+
+def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observer | None = None) -> EpisodeSummary:
+    """Run one trial of ``policy`` to termination, reporting to ``observer``."""
+    obs = observer if observer is not None else NullObserver()
+    t_start = time.perf_counter()
+    state, attempt, scan = start_trial(cfg, seeds)
+    obs.on_start(EpisodeStart(cfg, state.grid, state.world, seeds, policy.name, attempt))
+    for rec in scan:
+        obs.on_step(rec)
+    n_decisions = 0
+    reason = state.done_reason()
+    while reason is None:
+        cands = state.candidates()
+        if len(cands) == 0:
+            reason = "no_frontier"
+            break
+        assert state.marginals is not None and state.vmap is not None
+        ds = DecisionState(cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands, state.sim)
+        t0 = time.perf_counter()
+        decision: Decision = policy.decide(ds)
+        dt = time.perf_counter() - t0
+        commands = plan(cfg, state.slam.pose, decision.goal)
+        obs.on_decision(DecisionRecord(n_decisions, state.steps, cands.positions, cands.cells,
+                                       np.asarray(decision.scores, dtype=float), decision.choice,
+                                       np.asarray(decision.goal, dtype=float), dt, commands, decision.extras))
+        for u in commands:
+            obs.on_step(state.step(u, "policy", n_decisions))
+            reason = state.done_reason()
+            if reason is not None:
+                break
+        n_decisions += 1
+    assert state.last is not None
+    summary = EpisodeSummary(policy.name, reason, state.steps, n_decisions, state.distance,
+                             time.perf_counter() - t_start, attempt, state.last.metrics)
+    obs.on_end(summary)
+    return summary
+
+
+def run_trial(cfg: Config, root_seed: int, trial: int, policy_name: str,
+              observer: Observer | None = None, **policy_kwargs) -> EpisodeSummary:
+    """Convenience: the seeds of (root_seed, map size, trial) and the named policy."""
+    seeds = TrialSeeds(root_seed, cfg.world.map_size, trial)
+    policy = make_policy(policy_name, cfg, seeds.policy_rng(policy_name), **policy_kwargs)
+    return run_episode(cfg, seeds, policy, observer)

@@ -1,0 +1,244 @@
+"""GTSAM iSAM2 SLAM with every pose's and landmark's marginal after every step (ALGORITHM.md §2).
+
+Fast path for the marginals (``fast_marginals``). The factor graph is a chain of poses (prior on
+x0, odometry between consecutive poses) plus pose-landmark bearing-range factors, so the
+information matrix, ordered landmarks first, is
+
+    Lambda = [[C, B^T], [B, A]]
+
+with C block-diagonal (2x2 per landmark), A block-tridiagonal over the poses (half bandwidth 5)
+and B sparse. With W = A^-1 B and the landmark Schur complement S = C - B^T W (2M x 2M, M <= 50):
+
+    Sigma_LL = S^-1,       Sigma_PP = A^-1 + W S^-1 W^T.
+
+The diagonal blocks of A^-1 come from a banded Cholesky factor by the Takahashi recursion
+(selected inversion, O(P)); W from a banded solve. Everything is exact: the test suite checks every
+block against ``gtsam.Marginals`` on the same graph at the same linearisation point. The Jacobians
+are gtsam's own (``linearize`` + ``sparseJacobian_``), so there is no second model to keep in step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numba
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from gtsam.symbol_shorthand import L, X
+
+from explore.config import Config
+from explore.geometry import compose
+from explore.robot import Measurements
+
+
+class SlamError(RuntimeError):
+    """A gtsam failure inside a trial, with the state it happened in."""
+
+
+@dataclass(frozen=True)
+class Marginals:
+    """pose_cov (P, 3, 3) body-frame pose marginals; landmark_cov (M, 2, 2) in landmark-id order."""
+
+    pose_cov: np.ndarray
+    landmark_cov: np.ndarray
+
+
+@numba.njit(cache=True)
+def _banded_selected_inverse(ub: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """Band of Z = A^-1 from the upper banded Cholesky factor (LAPACK storage, ub[u + i - j, j] =
+    U[i, j]); returns zb in the same storage: zb[u + i - j, j] = Z[i, j] for 0 <= j - i <= u."""
+    u = ub.shape[0] - 1
+    n = ub.shape[1]
+    zb = np.zeros_like(ub)
+    for i in range(n - 1, -1, -1):
+        uii = ub[u, i]
+        kmax = min(i + u, n - 1)
+        for j in range(kmax, i - 1, -1):
+            acc = 0.0
+            for k in range(i + 1, kmax + 1):
+                # Z[k, j] by symmetry, both indices within the band of row i
+                if k <= j:
+                    zkj = zb[u + k - j, j]
+                else:
+                    zkj = zb[u + j - k, k]
+                acc += ub[u + i - k, k] * zkj
+            val = -acc / uii
+            if j == i:
+                val += 1.0 / (uii * uii)
+            zb[u + i - j, j] = val
+    return zb
+
+
+def _pose_blocks_from_band(zb: np.ndarray, n_poses: int) -> np.ndarray:
+    """3x3 diagonal blocks (P, 3, 3) from the band storage of a symmetric matrix."""
+    u = zb.shape[0] - 1
+    out = np.empty((n_poses, 3, 3))
+    cols = 3 * np.arange(n_poses)
+    for a in range(3):
+        for b in range(a, 3):
+            v = zb[u + a - b, cols + b]
+            out[:, a, b] = v
+            out[:, b, a] = v
+    return out
+
+
+def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_landmarks: int,
+                   n_poses: int) -> Marginals:
+    """All pose and landmark marginals of ``graph`` linearised at ``values`` (see module doc).
+
+    The graph's keys must be landmarks L(j) (any ids) and poses X(0..P-1) forming a chain."""
+    sj = graph.linearize(values).sparseJacobian_()
+    rows = sj[0].astype(np.int64) - 1
+    cols = sj[1].astype(np.int64) - 1
+    nl, npd = 2 * n_landmarks, 3 * n_poses
+    keep = cols < nl + npd  # drop the right-hand side column
+    J = sp.csr_matrix((sj[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npd))
+    info = (J.T @ J).tocsr()
+    A = info[nl:, nl:].tocsr()
+    u = 5
+    ab = np.zeros((u + 1, npd))
+    for k in range(u + 1):
+        ab[u - k, k:] = A.diagonal(k)
+    ub = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
+    zb = _banded_selected_inverse(ub)
+    pose_cov = _pose_blocks_from_band(zb, n_poses)
+    if n_landmarks == 0:
+        return Marginals(pose_cov, np.empty((0, 2, 2)))
+    B = info[nl:, :nl]
+    C = info[:nl, :nl].toarray()
+    W = scipy.linalg.cho_solve_banded((ub, False), B.toarray(), check_finite=False)
+    S = C - B.T @ W
+    S = 0.5 * (S + S.T)
+    cho = scipy.linalg.cho_factor(S, check_finite=False)
+    sll = scipy.linalg.cho_solve(cho, np.eye(nl), check_finite=False)
+    T = W @ sll
+    pose_cov += T.reshape(n_poses, 3, nl) @ W.reshape(n_poses, 3, nl).transpose(0, 2, 1)
+    idx = np.arange(n_landmarks)
+    lm_cov = np.empty((n_landmarks, 2, 2))
+    for a in range(2):
+        for b in range(2):
+            lm_cov[:, a, b] = sll[2 * idx + a, 2 * idx + b]
+    return Marginals(pose_cov, lm_cov)
+
+
+def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
+                    n_poses: int) -> Marginals:
+    """The slow reference: one ``gtsam.Marginals`` and a ``marginalCovariance`` per key."""
+    m = gtsam.Marginals(graph, values)
+    pose = np.stack([m.marginalCovariance(X(i)) for i in range(n_poses)])
+    lm = (np.stack([m.marginalCovariance(L(int(j))) for j in landmark_ids])
+          if len(landmark_ids) else np.empty((0, 2, 2)))
+    return Marginals(pose, lm)
+
+
+class Slam:
+    """iSAM2 over poses x_0..x_{P-1} and the landmarks seen so far (known data association).
+
+    Keeps plain arrays of what it was given (odometry, measurement factors) beside gtsam, for the
+    exploration graph and for forward simulation.
+    """
+
+    def __init__(self, cfg: Config, prior_pose: np.ndarray, first: Measurements) -> None:
+        self.cfg = cfg
+        m, s = cfg.motion, cfg.sensor
+        self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta]))
+        self._meas_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s.sigma_bearing, s.sigma_range]))
+        prior_info = np.diag(1.0 / np.square(np.asarray(m.prior_sigmas)))
+        self._prior_noise = gtsam.noiseModel.Gaussian.Information(prior_info)
+        self.isam = gtsam.ISAM2()
+        self.odometry: list[np.ndarray] = []
+        self.meas_pose: list[int] = []
+        self.meas_landmark: list[int] = []
+        self.meas_bearing: list[float] = []
+        self.meas_range: list[float] = []
+        self.landmark_ids = np.empty(0, dtype=np.int64)
+        self.poses = np.empty((0, 3))
+        self.landmarks = np.empty((0, 2))
+        self._marginals: Marginals | None = None
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        pose0 = np.asarray(prior_pose, dtype=float)
+        graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose0), self._prior_noise))
+        values.insert(X(0), gtsam.Pose2(*pose0))
+        self._add_measurements(graph, values, 0, pose0, first)
+        self._update(graph, values, 1)
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def n_landmarks(self) -> int:
+        return int(self.landmark_ids.shape[0])
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Current estimated pose (3,)."""
+        return self.poses[-1]
+
+    def _add_measurements(self, graph, values, i: int, guess: np.ndarray, meas: Measurements) -> None:
+        known = set(self.landmark_ids.tolist())
+        for j, b, r in zip(meas.ids.tolist(), meas.bearing.tolist(), meas.range.tolist()):
+            graph.add(gtsam.BearingRangeFactor2D(X(i), L(j), gtsam.Rot2(b), r, self._meas_noise))
+            if j not in known:
+                c, s_ = np.cos(guess[2] + b), np.sin(guess[2] + b)
+                values.insert(L(j), np.array([guess[0] + r * c, guess[1] + r * s_]))
+                known.add(j)
+            self.meas_pose.append(i)
+            self.meas_landmark.append(j)
+            self.meas_bearing.append(b)
+            self.meas_range.append(r)
+
+    def _update(self, graph, values, n_poses: int) -> None:
+        try:
+            self.isam.update(graph, values)
+            est = self.isam.calculateEstimate()
+        except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
+            raise SlamError(
+                f"gtsam iSAM2 update failed at pose {n_poses - 1} "
+                f"({n_poses} poses, {self.n_landmarks} landmarks): {exc}"
+            ) from exc
+        self._estimate = est
+        self.poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
+        self.landmarks = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
+        self.landmark_ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
+        self._marginals = None
+
+    def step(self, u: np.ndarray, meas: Measurements) -> None:
+        """Add the odometry factor for command u (3,), the measurement factors, one iSAM2 update."""
+        i = self.n_poses
+        u = np.asarray(u, dtype=float)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(*u), self._odom_noise))
+        guess = compose(self.poses[-1], u)
+        values.insert(X(i), gtsam.Pose2(*guess))
+        self.odometry.append(u)
+        self._add_measurements(graph, values, i, guess, meas)
+        self._update(graph, values, i + 1)
+
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        return self.isam.getFactorsUnsafe()
+
+    def estimate(self) -> gtsam.Values:
+        return self._estimate
+
+    def marginals(self) -> Marginals:
+        """Every pose's and mapped landmark's marginal at the current estimate (cached per step)."""
+        if self._marginals is None:
+            try:
+                self._marginals = fast_marginals(self.graph(), self._estimate, self.n_landmarks, self.n_poses)
+            except (np.linalg.LinAlgError, ValueError) as exc:
+                raise SlamError(
+                    f"marginal recovery failed at pose {self.n_poses - 1} "
+                    f"({self.n_poses} poses, {self.n_landmarks} landmarks): {exc}"
+                ) from exc
+        return self._marginals
+
+    def exact_marginals(self) -> Marginals:
+        return exact_marginals(self.graph(), self._estimate, self.landmark_ids, self.n_poses)
+
+    def measurement_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(pose index, landmark id, bearing, range) of every measurement factor, in order added."""
+        return (np.asarray(self.meas_pose, dtype=np.int64), np.asarray(self.meas_landmark, dtype=np.int64),
+                np.asarray(self.meas_bearing), np.asarray(self.meas_range))

@@ -1,0 +1,206 @@
+"""The virtual map: occupancy probabilities and virtual-landmark covariances (ALGORITHM.md §3).
+
+Both are rebuilt from scratch from the current SLAM estimate at every step.
+
+Occupancy (§3.2). The lab code applies, per pose in trajectory order and per cell in the sensor
+footprint, an occupied hit when the cell's log-odds is positive and a free hit otherwise, clamping
+after each hit. A cell starts positive only if an estimated landmark lies in it, and hits never
+change the sign, so the result has a closed form that we use: with n landmark estimates in the cell
+and k views of it,
+
+    l = min((n + k) * hit, l_max)   if n > 0,        l = max(-k * hit, l_min)   otherwise.
+
+E-step (§3.3). Each view of a cell from pose x_i predicts the information
+Lambda = H_l^T (R + H_x Sigma_xi H_x^T)^-1 H_l; the views are fused in trajectory order by
+determinant-maximising covariance intersection. The loop is compiled with numba.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from explore.config import Config
+from explore.geometry import Grid
+
+
+@dataclass(frozen=True)
+class VirtualMap:
+    """prob (C,) occupancy probability per cell (row-major, C = n*n); info (C, 2, 2) virtual
+    landmark information; cov_trace (C,) tr(Sigma_v); explored fraction of inner cells."""
+
+    grid: Grid
+    prob: np.ndarray
+    info: np.ndarray
+    cov_trace: np.ndarray
+    views: np.ndarray
+    explored: float
+
+    def cov(self) -> np.ndarray:
+        """Virtual-landmark covariances (C, 2, 2)."""
+        return np.linalg.inv(self.info)
+
+
+@numba.njit(cache=True, inline="always")
+def _ci_weight(a11, a12, a22, b11, b12, b22):  # pragma: no cover - compiled
+    """w in [0, 1] maximising det(w A + (1 - w) B) for 2x2 SPD information matrices A, B."""
+    det_a = a11 * a22 - a12 * a12
+    det_b = b11 * b22 - b12 * b12
+    # c = det(A) tr(A^-1 B) = a22 b11 - 2 a12 b12 + a11 b22
+    c = a22 * b11 - 2.0 * a12 * b12 + a11 * b22
+    d = det_a + det_b - c
+    # f(w) = d w^2 + (c - 2 det_b) w + det_b; f(0) = det_b, f(1) = det_a
+    best_w = 1.0 if det_a >= det_b else 0.0
+    best_f = max(det_a, det_b)
+    if d < -1e-300:
+        ws = (2.0 * det_b - c) / (2.0 * d)
+        if 0.0 < ws < 1.0:
+            fs = d * ws * ws + (c - 2.0 * det_b) * ws + det_b
+            if fs > best_f:
+                best_w = ws
+    return best_w
+
+
+def ci_weight(a: np.ndarray, b: np.ndarray) -> float:
+    """The covariance-intersection weight of information A (2, 2) against B (2, 2)."""
+    return float(_ci_weight(a[0, 0], a[0, 1], a[1, 1], b[0, 0], b[0, 1], b[1, 1]))
+
+
+@numba.njit(cache=True)
+def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bearing_limit,
+             var_b, var_r, info0, skip_cells, replace_prior):  # pragma: no cover - compiled
+    """Views per cell (occupancy footprint) and the fused information per cell (E-step).
+
+    poses (P, 3), pose_cov (P, 3, 3), stencil (S, 2) of (di, dj); skip_cells (C,) bool cells the
+    E-step leaves alone. Returns views (C,) int64 and info (C, 2, 2)."""
+    C = n * n
+    views = np.zeros(C, dtype=np.int64)
+    info = np.empty((C, 2, 2))
+    for c in range(C):
+        info[c, 0, 0] = info0
+        info[c, 0, 1] = 0.0
+        info[c, 1, 0] = 0.0
+        info[c, 1, 1] = info0
+    updated = np.zeros(C, dtype=np.bool_)
+    for p in range(poses.shape[0]):
+        px, py, th = poses[p, 0], poses[p, 1], poses[p, 2]
+        ct, st = math.cos(th), math.sin(th)
+        S = pose_cov[p]
+        # skip degenerate pose marginals: det(Sigma^-1) < 1e-10  <=>  det(Sigma) > 1e10
+        det_s = (S[0, 0] * (S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1])
+                 - S[0, 1] * (S[1, 0] * S[2, 2] - S[1, 2] * S[2, 0])
+                 + S[0, 2] * (S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]))
+        use_pose = det_s < 1e10
+        ci = int(math.floor((py - min_xy) / res))
+        cj = int(math.floor((px - min_xy) / res))
+        for s in range(stencil.shape[0]):
+            i = ci + stencil[s, 0]
+            j = cj + stencil[s, 1]
+            if i < 0 or j < 0 or i >= n or j >= n:
+                continue
+            vx = min_xy + (j + 0.5) * res
+            vy = min_xy + (i + 0.5) * res
+            dx, dy = vx - px, vy - py
+            r = math.sqrt(dx * dx + dy * dy)
+            if r >= max_range:
+                continue
+            qx = ct * dx + st * dy
+            qy = -st * dx + ct * dy
+            b = math.atan2(qy, qx)
+            if not (-bearing_limit < b < bearing_limit):
+                continue
+            c = i * n + j
+            views[c] += 1
+            if r <= min_range or not use_pose or skip_cells[c]:
+                continue
+            r2 = r * r
+            # H_x (2x3) and H_l (2x2), gtsam right-perturbation on the pose
+            hx00, hx01, hx02 = qy / r2, -qx / r2, -1.0
+            hx10, hx11 = -qx / r, -qy / r
+            g0, g1 = -qy / r2, qx / r2
+            hl00 = g0 * ct - g1 * st
+            hl01 = g0 * st + g1 * ct
+            hl10, hl11 = dx / r, dy / r
+            # M = R + H_x S H_x^T
+            t00 = hx00 * S[0, 0] + hx01 * S[1, 0] + hx02 * S[2, 0]
+            t01 = hx00 * S[0, 1] + hx01 * S[1, 1] + hx02 * S[2, 1]
+            t02 = hx00 * S[0, 2] + hx01 * S[1, 2] + hx02 * S[2, 2]
+            t10 = hx10 * S[0, 0] + hx11 * S[1, 0]
+            t11 = hx10 * S[0, 1] + hx11 * S[1, 1]
+            t12 = hx10 * S[0, 2] + hx11 * S[1, 2]
+            m00 = var_b + t00 * hx00 + t01 * hx01 + t02 * hx02
+            m01 = t00 * hx10 + t01 * hx11
+            m11 = var_r + t10 * hx10 + t11 * hx11
+            detm = m00 * m11 - m01 * m01
+            i00, i01, i11 = m11 / detm, -m01 / detm, m00 / detm
+            # Lambda_pred = H_l^T M^-1 H_l
+            u00 = i00 * hl00 + i01 * hl10
+            u01 = i00 * hl01 + i01 * hl11
+            u10 = i01 * hl00 + i11 * hl10
+            u11 = i01 * hl01 + i11 * hl11
+            l00 = hl00 * u00 + hl10 * u10
+            l01 = hl00 * u01 + hl10 * u11
+            l11 = hl01 * u01 + hl11 * u11
+            if not updated[c] and replace_prior:
+                info[c, 0, 0] = l00
+                info[c, 0, 1] = l01
+                info[c, 1, 0] = l01
+                info[c, 1, 1] = l11
+                updated[c] = True
+                continue
+            updated[c] = True
+            a00, a01, a11 = info[c, 0, 0], info[c, 0, 1], info[c, 1, 1]
+            w = _ci_weight(a00, a01, a11, l00, l01, l11)
+            info[c, 0, 0] = w * a00 + (1.0 - w) * l00
+            v01 = w * a01 + (1.0 - w) * l01
+            info[c, 0, 1] = v01
+            info[c, 1, 0] = v01
+            info[c, 1, 1] = w * a11 + (1.0 - w) * l11
+    return views, info
+
+
+def occupancy_logodds(cfg: Config, grid: Grid, landmarks: np.ndarray, views: np.ndarray) -> np.ndarray:
+    """Closed-form log-odds (C,) from the landmark estimates (M, 2) and the views per cell (C,)."""
+    m = cfg.map
+    n_lm = np.zeros(grid.size, dtype=np.int64)
+    if landmarks.shape[0]:
+        inside = grid.inside(landmarks)
+        np.add.at(n_lm, grid.cell_of(landmarks[inside]), 1)
+    occ = np.minimum((n_lm + views) * m.logodds_hit, m.logodds_max)
+    free = np.maximum(-views * m.logodds_hit, m.logodds_min)
+    return np.where(n_lm > 0, occ, free)
+
+
+def explored_fraction(cfg: Config, grid: Grid, prob: np.ndarray) -> float:
+    m = cfg.map
+    done = (prob < m.explored_low) | (prob > m.explored_high)
+    return float(np.count_nonzero(done & grid.inner_mask) / grid.n_inner)
+
+
+def build_virtual_map(cfg: Config, grid: Grid, poses: np.ndarray, pose_cov: np.ndarray,
+                      landmarks: np.ndarray) -> VirtualMap:
+    """Rebuild occupancy and virtual landmarks from poses (P, 3), their marginals (P, 3, 3) and the
+    landmark estimates (M, 2)."""
+    s, m = cfg.sensor, cfg.map
+    stencil = _stencil(grid, s.max_range)
+    no_skip = np.zeros(grid.size, dtype=np.bool_)
+    args = (np.ascontiguousarray(poses, dtype=float), np.ascontiguousarray(pose_cov, dtype=float), grid.n,
+            grid.min_xy, grid.resolution, stencil, s.max_range, s.min_range, s.bearing_limit,
+            s.sigma_bearing ** 2, s.sigma_range ** 2, 1.0 / m.sigma0 ** 2)
+    views, info = _rebuild(*args, no_skip, m.first_view_replaces_prior)
+    logodds = occupancy_logodds(cfg, grid, landmarks, views)
+    prob = 1.0 / (1.0 + np.exp(-logodds))
+    if m.estep_skip_free:
+        views, info = _rebuild(*args, prob < m.explored_low, m.first_view_replaces_prior)
+    det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] ** 2
+    cov_trace = (info[:, 0, 0] + info[:, 1, 1]) / det
+    return VirtualMap(grid, prob, info, cov_trace, views, explored_fraction(cfg, grid, prob))
+
+
+@functools.lru_cache(maxsize=16)
+def _stencil(grid: Grid, radius: float) -> np.ndarray:
+    return np.ascontiguousarray(grid.stencil(radius), dtype=np.int64)
