@@ -161,8 +161,9 @@ class TerminationConfig:
     """Stop when the explored fraction of inner cells exceeds this."""
     max_steps: int = 5000
     """Step cap, counted over the whole trial including the initial scan."""
-    max_world_attempts: int = 10
-    """Degenerate worlds (nothing mapped after the initial scan) are redrawn this many times."""
+    max_world_attempts: int = 100
+    """Degenerate worlds (nothing mapped after the initial scan) are redrawn up to this many times;
+    with 8 landmarks on 40 m about 70 % of paper-profile draws see nothing, so 10 would not do."""
 
 
 @dataclass(frozen=True)

@@ -202,6 +202,11 @@ class Slam:
         self._estimate = est
         self.poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
         self.landmarks = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
+        if not (np.isfinite(self.poses).all() and np.isfinite(self.landmarks).all()):
+            raise SlamError(
+                f"gtsam iSAM2 estimate is not finite at pose {n_poses - 1} "
+                f"({n_poses} poses, {len(set(self.meas_landmark))} landmarks)"
+            )
         self.landmark_ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
         self._marginals = None
 
@@ -228,7 +233,7 @@ class Slam:
         if self._marginals is None:
             try:
                 self._marginals = fast_marginals(self.graph(), self._estimate, self.n_landmarks, self.n_poses)
-            except (np.linalg.LinAlgError, ValueError) as exc:
+            except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:
                 raise SlamError(
                     f"marginal recovery failed at pose {self.n_poses - 1} "
                     f"({self.n_poses} poses, {self.n_landmarks} landmarks): {exc}"

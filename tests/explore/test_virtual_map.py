@@ -1,0 +1,173 @@
+"""Virtual map: hand-computed cases and a naive transcription of ALGORITHM.md §3.2-3.3."""
+
+import math
+
+import numpy as np
+import pytest
+
+from explore.config import make_config
+from explore.geometry import Grid
+from explore.virtual_map import build_virtual_map, ci_weight
+
+SB, SR = math.radians(0.5), 0.02
+
+
+def predicted_info(pose, cov, v):
+    """Lambda_pred of a point v seen from an uncertain pose, written out from the spec."""
+    x, y, th = pose
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    q = R.T @ (np.asarray(v) - [x, y])
+    r = np.hypot(*q)
+    Hx = np.array([[q[1] / r**2, -q[0] / r**2, -1.0], [-q[0] / r, -q[1] / r, 0.0]])
+    Hl = np.vstack([np.array([-q[1] / r**2, q[0] / r**2]) @ R.T, (np.asarray(v) - [x, y]) / r])
+    S = np.linalg.inv(Hl) @ (np.diag([SB**2, SR**2]) + Hx @ cov @ Hx.T) @ np.linalg.inv(Hl).T
+    return np.linalg.inv(S)
+
+
+def numeric_jacobians(pose, v, eps=1e-6):
+    """Central differences of (bearing, range) under a right (body-frame) pose perturbation."""
+
+    def z(p, pt):
+        d = np.asarray(pt) - p[:2]
+        return np.array([math.atan2(d[1], d[0]) - p[2], np.hypot(*d)])
+
+    def retract(p, xi):
+        c, s = math.cos(p[2]), math.sin(p[2])
+        return np.array([p[0] + c * xi[0] - s * xi[1], p[1] + s * xi[0] + c * xi[1], p[2] + xi[2]])
+
+    Hx = np.column_stack([(z(retract(pose, e), v) - z(retract(pose, -e), v)) / (2 * eps) for e in np.eye(3) * eps])
+    Hl = np.column_stack([(z(pose, v + e) - z(pose, v - e)) / (2 * eps) for e in np.eye(2) * eps])
+    return Hx, Hl
+
+
+def test_closed_form_jacobians_match_finite_differences():
+    pose, v = np.array([1.0, -2.0, 0.7]), np.array([3.0, 0.5])
+    Hx, Hl = numeric_jacobians(pose, v)
+    x, y, th = pose
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    q = R.T @ (v - [x, y])
+    r = np.hypot(*q)
+    np.testing.assert_allclose(Hx, [[q[1] / r**2, -q[0] / r**2, -1], [-q[0] / r, -q[1] / r, 0]], atol=1e-6)
+    np.testing.assert_allclose(Hl[0], np.array([-q[1] / r**2, q[0] / r**2]) @ R.T, atol=1e-6)
+
+
+def det_max_w(a, b):
+    ws = np.linspace(0, 1, 20001)[:, None, None]
+    return float(ws[int(np.argmax(np.linalg.det(ws * a + (1 - ws) * b))), 0, 0])
+
+
+@pytest.mark.parametrize(
+    "a,b,expected",
+    [
+        (np.diag([4.0, 4.0]), np.diag([1.0, 1.0]), 1.0),  # A dominates: keep A
+        (np.diag([1.0, 1.0]), np.diag([4.0, 4.0]), 0.0),  # B dominates: take B
+        (np.diag([10.0, 1.0]), np.diag([1.0, 10.0]), 0.5),  # symmetric crossing: interior optimum
+        (np.diag([2.0, 2.0]), np.diag([2.0, 2.0]), None),  # identical: any w, det constant
+    ],
+)
+def test_ci_weight_edge_cases(a, b, expected):
+    w = ci_weight(a, b)
+    assert 0.0 <= w <= 1.0
+    if expected is not None:
+        assert w == pytest.approx(expected, abs=1e-9)
+    fused = w * a + (1 - w) * b
+    assert np.linalg.det(fused) >= max(np.linalg.det(a), np.linalg.det(b)) - 1e-12
+
+
+def test_ci_weight_matches_brute_force(rng):
+    for _ in range(200):
+        m1, m2 = rng.normal(size=(2, 2)), rng.normal(size=(2, 2))
+        a, b = m1 @ m1.T + 0.1 * np.eye(2), m2 @ m2.T + 0.1 * np.eye(2)
+        w = ci_weight(a, b)
+        best = det_max_w(a, b)
+        da = np.linalg.det(w * a + (1 - w) * b)
+        db = np.linalg.det(best * a + (1 - best) * b)
+        assert da >= db - 1e-9 * abs(db)
+
+
+def one_pose_map(cfg, pose, cov):
+    grid = Grid.from_config(cfg)
+    return grid, build_virtual_map(cfg, grid, pose[None], cov[None], np.empty((0, 2)))
+
+
+def test_one_pose_one_cell_by_hand():
+    cfg = make_config("paper", 40)
+    pose = np.array([0.3, -0.4, 0.5])
+    cov = np.diag([0.01, 0.02, 0.001])
+    grid, vm = one_pose_map(cfg, pose, cov)
+    c = int(grid.cell_of(np.array([3.0, 1.0])))
+    v = grid.centres[c]
+    np.testing.assert_allclose(vm.info[c], predicted_info(pose, cov, v), rtol=1e-9)
+    assert vm.views[c] == 1
+    # p after one free hit is 0.3; an unseen cell keeps the prior information and p = 0.5
+    assert vm.prob[c] == pytest.approx(0.3)
+    far = int(grid.cell_of(np.array([15.0, 15.0])))
+    np.testing.assert_allclose(vm.info[far], np.eye(2))
+    assert vm.prob[far] == 0.5 and vm.cov_trace[far] == pytest.approx(2.0)
+
+
+def test_two_views_fused_by_ci():
+    cfg = make_config("paper", 40)
+    grid = Grid.from_config(cfg)
+    poses = np.array([[0.0, 0.0, 0.0], [2.5, 3.5, 1.0]])
+    covs = np.stack([np.diag([0.01, 0.01, 1e-4]), np.diag([0.2, 0.05, 0.004])])
+    vm = build_virtual_map(cfg, grid, poses, covs, np.empty((0, 2)))
+    c = int(grid.cell_of(np.array([1.0, 3.0])))
+    v = grid.centres[c]
+    l1, l2 = predicted_info(poses[0], covs[0], v), predicted_info(poses[1], covs[1], v)
+    w = det_max_w(l1, l2)
+    np.testing.assert_allclose(vm.info[c], w * l1 + (1 - w) * l2, rtol=1e-3)
+    assert vm.views[c] == 2
+    assert vm.prob[c] == pytest.approx(1 / (1 + math.exp(-2 * math.log(0.3 / 0.7))))
+
+
+def naive_virtual_map(cfg, grid, poses, pose_cov, landmarks):
+    """Sequential transcription of §3.2 (occupancy with per-hit clamps) and §3.3 (E-step)."""
+    m, s = cfg.map, cfg.sensor
+    lo = np.zeros(grid.size)
+    for lm in landmarks:
+        if grid.inside(lm):
+            c = int(grid.cell_of(lm))
+            lo[c] = min(lo[c] + m.logodds_hit, m.logodds_max)
+    info = np.tile(np.eye(2) / m.sigma0**2, (grid.size, 1, 1))
+    updated = np.zeros(grid.size, bool)
+    for pose, cov in zip(poses, pose_cov):
+        d = grid.centres - pose[:2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        b = (np.arctan2(d[:, 1], d[:, 0]) - pose[2] + np.pi) % (2 * np.pi) - np.pi
+        for c in np.flatnonzero((r < s.max_range) & (np.abs(b) < s.bearing_limit)):
+            lo[c] = lo[c] + m.logodds_hit if lo[c] > 1e-8 else lo[c] - m.logodds_hit
+            lo[c] = min(max(lo[c], m.logodds_min), m.logodds_max)
+            if r[c] <= s.min_range:
+                continue
+            lp = predicted_info(pose, cov, grid.centres[c])
+            if not updated[c]:
+                info[c], updated[c] = lp, True
+            else:
+                w = ci_weight(info[c], lp)
+                info[c] = w * info[c] + (1 - w) * lp
+    return 1 / (1 + np.exp(-lo)), info
+
+
+@pytest.mark.parametrize("profile", ["paper", "lab"])
+def test_fast_rebuild_equals_naive_transcription(profile, mid_trial_state):
+    slam = mid_trial_state.slam
+    cfg = make_config(profile, 40)
+    grid = Grid.from_config(cfg)
+    cov = slam.marginals().pose_cov
+    vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks)
+    prob, info = naive_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks)
+    np.testing.assert_allclose(vm.prob, prob, rtol=1e-12)
+    np.testing.assert_allclose(vm.info, info, rtol=1e-9, atol=1e-12)
+    # landmark cells are capped: 0.95 (paper) or 0.6728 (lab, quirk Q5)
+    cap = 1 / (1 + math.exp(-cfg.map.logodds_max))
+    lm_cells = grid.cell_of(slam.landmarks)
+    assert np.all(vm.prob[lm_cells] <= cap + 1e-12)
+
+
+def test_explored_fraction_counts_inner_cells(mid_trial_state):
+    vm = mid_trial_state.vmap
+    grid = vm.grid
+    done = ((vm.prob < 0.49) | (vm.prob > 0.6)) & grid.inner_mask
+    assert vm.explored == pytest.approx(done.sum() / 400)
+    assert grid.n_inner == 400
