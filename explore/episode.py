@@ -69,6 +69,21 @@ class EpisodeStart:
 
 
 @dataclass(frozen=True)
+class StepTiming:
+    """Wall time of the parts of one step, seconds: SLAM update (motion, sensing, iSAM2 update and
+    estimate), marginal recovery, virtual-map rebuild (occupancy + E-step), metrics."""
+
+    slam_s: float
+    marginals_s: float
+    vmap_s: float
+    metrics_s: float
+
+    @property
+    def total_s(self) -> float:
+        return self.slam_s + self.marginals_s + self.vmap_s + self.metrics_s
+
+
+@dataclass(frozen=True)
 class StepRecord:
     """After one executed step. step: pose index (1.. ; the initial scan is steps 1-4);
     phase: "scan" or "policy"; decision: index of the decision being executed (-1 in the scan).
@@ -87,6 +102,7 @@ class StepRecord:
     landmark_cov: np.ndarray
     vmap: VirtualMap
     metrics: StepMetrics
+    timing: StepTiming
 
     @property
     def pose(self) -> np.ndarray:
@@ -163,12 +179,16 @@ class TrialState:
 
     def step(self, u: np.ndarray, phase: str, decision: int) -> StepRecord:
         u = np.asarray(u, dtype=float)
+        t0 = time.perf_counter()
         self.sim.move(u)
         self.slam.step(u, self.sim.sense())
         self.distance += math.hypot(u[0], u[1])
         slam, cfg, grid = self.slam, self.cfg, self.grid
+        t1 = time.perf_counter()
         marg = slam.marginals()
+        t2 = time.perf_counter()
         vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks)
+        t3 = time.perf_counter()
         self.marginals, self.vmap = marg, vmap
         metrics = StepMetrics(
             distance=self.distance,
@@ -180,8 +200,9 @@ class TrialState:
             max_pose_uncertainty=max_pose_uncertainty(marg.pose_cov),
             n_landmarks_mapped=slam.n_landmarks,
         )
+        timing = StepTiming(t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3)
         self.last = StepRecord(self.steps, phase, decision, u, self.sim.pose.copy(), slam.poses, marg.pose_cov,
-                               slam.landmark_ids, slam.landmarks, marg.landmark_cov, vmap, metrics)
+                               slam.landmark_ids, slam.landmarks, marg.landmark_cov, vmap, metrics, timing)
         return self.last
 
     def done_reason(self) -> str | None:
