@@ -91,8 +91,16 @@ class RandomFrontier:
         return Decision(choice, scores, cand.positions[choice].copy())
 
 
-PolicyFactory = Callable[[Config, np.random.Generator], Policy]
-_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier}
+PolicyFactory = Callable[..., Policy]
+
+
+def _em(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
+    from explore.em import EMPolicy  # em imports this module
+
+    return EMPolicy(cfg, rng, **kwargs)
+
+
+_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em}
 
 
 def register(name: str, factory: PolicyFactory) -> None:

@@ -38,11 +38,46 @@ class SlamError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class _Factorisation:
+    """What the fast path leaves behind: the banded Cholesky factor of A, W = A^-1 B and
+    T = W Sigma_LL (both (3P, 2M)), Sigma_LL (2M, 2M)."""
+
+    ub: np.ndarray
+    W: np.ndarray
+    T: np.ndarray
+    sll: np.ndarray
+
+
+@dataclass(frozen=True)
 class Marginals:
     """pose_cov (P, 3, 3) body-frame pose marginals; landmark_cov (M, 2, 2) in landmark-id order."""
 
     pose_cov: np.ndarray
     landmark_cov: np.ndarray
+    factorisation: _Factorisation | None = None
+
+    def last_pose_and_landmark_columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """Columns of the joint covariance for S = (x_last, l_1 .. l_M).
+
+        Returns G (3P, 3 + 2M), the covariance of every pose with S, and Sigma_SS (3 + 2M, 3 + 2M).
+        Needs the fast path's factorisation."""
+        f = self.factorisation
+        if f is None:
+            raise ValueError("these marginals were not computed by fast_marginals")
+        npd = f.ub.shape[1]
+        e_last = np.zeros((npd, 3))
+        e_last[npd - 3:, :] = np.eye(3)
+        col_last = scipy.linalg.cho_solve_banded((f.ub, False), e_last, check_finite=False)
+        if f.W.shape[1]:
+            col_last = col_last + f.T @ f.W[npd - 3:].T
+        G = np.concatenate([col_last, -f.T], axis=1)
+        nl = f.W.shape[1]
+        sss = np.empty((3 + nl, 3 + nl))
+        sss[:3, :3] = self.pose_cov[-1]
+        sss[:3, 3:] = -f.T[npd - 3:]
+        sss[3:, :3] = -f.T[npd - 3:].T
+        sss[3:, 3:] = f.sll
+        return G, sss
 
 
 @numba.njit(cache=True)
@@ -105,7 +140,8 @@ def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_la
     zb = _banded_selected_inverse(ub)
     pose_cov = _pose_blocks_from_band(zb, n_poses)
     if n_landmarks == 0:
-        return Marginals(pose_cov, np.empty((0, 2, 2)))
+        empty = np.empty((npd, 0))
+        return Marginals(pose_cov, np.empty((0, 2, 2)), _Factorisation(ub, empty, empty, np.empty((0, 0))))
     B = info[nl:, :nl]
     C = info[:nl, :nl].toarray()
     W = scipy.linalg.cho_solve_banded((ub, False), B.toarray(), check_finite=False)
@@ -120,7 +156,7 @@ def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_la
     for a in range(2):
         for b in range(2):
             lm_cov[:, a, b] = sll[2 * idx + a, 2 * idx + b]
-    return Marginals(pose_cov, lm_cov)
+    return Marginals(pose_cov, lm_cov, _Factorisation(ub, W, T, sll))
 
 
 def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
@@ -221,6 +257,18 @@ class Slam:
         self.odometry.append(u)
         self._add_measurements(graph, values, i, guess, meas)
         self._update(graph, values, i + 1)
+
+    def copy(self) -> "Slam":
+        """An independent copy (``gtsam.ISAM2(isam)`` is the copy constructor; ISAM2 cannot be
+        pickled or deep-copied). Arrays are shared: they are replaced on update, never mutated."""
+        new = Slam.__new__(Slam)
+        new.__dict__.update(self.__dict__)
+        new.isam = gtsam.ISAM2(self.isam)
+        new._estimate = gtsam.Values(self._estimate)
+        new.odometry = list(self.odometry)
+        new.meas_pose, new.meas_landmark = list(self.meas_pose), list(self.meas_landmark)
+        new.meas_bearing, new.meas_range = list(self.meas_bearing), list(self.meas_range)
+        return new
 
     def graph(self) -> gtsam.NonlinearFactorGraph:
         return self.isam.getFactorsUnsafe()

@@ -1,0 +1,243 @@
+"""The EM planner (ALGORITHM.md §4, §9): reward of every candidate by forward simulation.
+
+r_a = U_0 - U_a - alpha_a D_a, with U the sum of tr(Sigma_v) over the cells that count (inner cells
+in ``paper``, all cells in ``lab``), alpha_a = alpha_start - (alpha_start - alpha_end) f_known of the
+predicted map, and D_a the path cost of the straight-line plan.
+
+Modes (``cfg.em.mode``):
+
+* ``belief`` (paper): the planned poses are noise-free compositions from the current estimate;
+  predicted noise-free measurements of the mapped landmarks within range; no new landmarks. Only
+  covariances change.
+* ``oracle`` (lab code, quirk Q4): a copy of the true simulator (its landmarks, seen or not, and
+  copies of its noise streams, so every candidate sees the same random numbers) drives a copy of
+  iSAM2 along the plan.
+
+Belief mode has two implementations that must agree (tests, and ``bench.em_check`` on many states):
+
+* ``exact``: copy iSAM2 (``gtsam.ISAM2(isam)``), add the predicted factors step by step, update,
+  recover every marginal with ``gtsam.Marginals`` at the new estimate, rebuild the whole virtual map.
+* ``fast`` (default): the predicted factors touch only S = {x_last} + the landmarks they observe,
+  and the new poses. Marginalising the new poses out is a low-rank update through S. With the
+  current joint covariance columns G = Cov(all poses, S) and Sigma_SS (one banded solve per
+  decision, from the step's own factorisation), each candidate solves a small dense system over
+  S + the new poses, and every old pose's marginal moves by
+  K_p (Sigma'_SS - Sigma_SS) K_p^T, K_p = G_p Sigma_SS^-1 (exact for the linearised system).
+  The new factors are linearised at the current estimate and the noise-free predicted poses, where
+  their residuals are zero; the exact path relinearises through iSAM2, hence small differences.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from explore.config import Config
+from explore.geometry import Grid, bearing_range, compose
+from explore.planner import path_cost, plan
+from explore.policies import Decision, DecisionState
+from explore.robot import Measurements, Simulator
+from explore.slam import Slam
+from explore.virtual_map import VirtualMap, build_virtual_map
+
+
+@dataclass(frozen=True)
+class Rewards:
+    """Per candidate (K,): raw reward r_a, normalised reward (ALGORITHM.md §4.6), U_a, alpha_a,
+    path cost D_a; u0 the utility of the current map."""
+
+    raw: np.ndarray
+    normalised: np.ndarray
+    utility: np.ndarray
+    alpha: np.ndarray
+    cost: np.ndarray
+    u0: float
+
+
+def counted_cells(cfg: Config, grid: Grid) -> np.ndarray:
+    """Cells that enter U and f_known: inner cells (paper, [P] §3.2) or every cell (lab, Q3)."""
+    return grid.inner_mask if cfg.em.reward_cells == "inner" else np.ones(grid.size, dtype=bool)
+
+
+def utility(cfg: Config, vmap: VirtualMap) -> tuple[float, float]:
+    """(U, alpha) of a virtual map: U = sum tr(Sigma_v) over counted cells; alpha from f_known, the
+    fraction of counted cells with p < known_below."""
+    mask = counted_cells(cfg, vmap.grid)
+    u = float(vmap.cov_trace[mask].sum())
+    f_known = float(np.count_nonzero(vmap.prob[mask] < cfg.em.known_below) / np.count_nonzero(mask))
+    e = cfg.em
+    return u, e.alpha_start - (e.alpha_start - e.alpha_end) * f_known
+
+
+def normalise(raw: np.ndarray) -> np.ndarray:
+    """Min-max normalisation to [0, 1]; one candidate or all equal gives 1 (quirk Q25)."""
+    raw = np.asarray(raw, dtype=float)
+    lo, hi = raw.min(), raw.max()
+    if not hi - lo > 1e-12 * max(1.0, abs(hi)):
+        return np.ones_like(raw)
+    return (raw - lo) / (hi - lo)
+
+
+def labels(cfg: Config, raw: np.ndarray) -> np.ndarray:
+    """Eq. (7): 1 where the normalised reward exceeds the threshold."""
+    return (normalise(raw) > cfg.em.label_threshold).astype(np.int8)
+
+
+def predict_poses(pose: np.ndarray, commands: np.ndarray) -> np.ndarray:
+    """Noise-free poses (K, 3) after each command (K, 3) from pose (3,)."""
+    out = np.empty((commands.shape[0], 3))
+    p = np.asarray(pose, dtype=float)
+    for k, u in enumerate(commands):
+        p = compose(p, u)
+        out[k] = p
+    return out
+
+
+def predicted_measurements(cfg: Config, poses: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Noise-free measurements from poses (K, 3) of the landmark estimates (M, 2) that the sensor
+    would keep. Returns (pose index, landmark index, bearing, range), each (n,)."""
+    s = cfg.sensor
+    if landmarks.shape[0] == 0 or poses.shape[0] == 0:
+        e = np.empty(0, dtype=np.int64)
+        return e, e, np.empty(0), np.empty(0)
+    d = landmarks[None, :, :] - poses[:, None, :2]
+    r = np.hypot(d[..., 0], d[..., 1])
+    b = (np.arctan2(d[..., 1], d[..., 0]) - poses[:, None, 2] + np.pi) % (2 * np.pi) - np.pi
+    ok = (r > s.min_range) & (r < s.max_range) & (np.abs(b) < s.bearing_limit)
+    k, j = np.nonzero(ok)
+    return k, j, b[k, j], r[k, j]
+
+
+def between_jacobian_prev(u: np.ndarray) -> np.ndarray:
+    """d error / d x_prev of a Pose2 BetweenFactor at zero residual: -Ad(u^-1) (gtsam convention;
+    the Jacobian on x_next is the identity)."""
+    dx, dy, dt = u
+    c, s = np.cos(dt), np.sin(dt)
+    return -np.array([[c, s, s * dx - c * dy], [-s, c, c * dx + s * dy], [0.0, 0.0, 1.0]])
+
+
+def bearing_range_jacobians(pose: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """H_x (2, 3) (right perturbation of the pose) and H_l (2, 2) of (bearing, range)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = point[0] - pose[0], point[1] - pose[1]
+    qx, qy = c * dx + s * dy, -s * dx + c * dy
+    r2 = qx * qx + qy * qy
+    r = np.sqrt(r2)
+    hx = np.array([[qy / r2, -qx / r2, -1.0], [-qx / r, -qy / r, 0.0]])
+    g0, g1 = -qy / r2, qx / r2
+    hl = np.array([[g0 * c - g1 * s, g0 * s + g1 * c], [dx / r, dy / r]])
+    return hx, hl
+
+
+class _BeliefContext:
+    """Per-decision quantities shared by every candidate of the fast belief path."""
+
+    def __init__(self, state: DecisionState) -> None:
+        self.cfg, self.grid, self.slam = state.cfg, state.grid, state.slam
+        self.pose_cov = state.marginals.pose_cov
+        self.G, self.sss = state.marginals.last_pose_and_landmark_columns()
+        m, s = self.cfg.motion, self.cfg.sensor
+        self.w_odom = 1.0 / np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta])
+        self.w_meas = 1.0 / np.array([s.sigma_bearing, s.sigma_range])
+
+    def predicted_map(self, commands: np.ndarray) -> VirtualMap:
+        cfg, slam = self.cfg, self.slam
+        new = predict_poses(slam.pose, commands)
+        kk, jj, _, _ = predicted_measurements(cfg, new, slam.landmarks)
+        touched = np.unique(jj)
+        s_cols = np.concatenate([[0, 1, 2], np.stack([3 + 2 * touched, 4 + 2 * touched], 1).ravel()]).astype(int)
+        n_s, n_k = s_cols.size, new.shape[0]
+        rank = {int(j): 3 + 2 * i for i, j in enumerate(touched)}
+        J = np.zeros((3 * n_k + 2 * kk.size, n_s + 3 * n_k))
+        for k in range(n_k):
+            prev = 0 if k == 0 else n_s + 3 * (k - 1)
+            J[3 * k:3 * k + 3, prev:prev + 3] = between_jacobian_prev(commands[k]) * self.w_odom[:, None]
+            J[3 * k:3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] = np.diag(self.w_odom)
+        row = 3 * n_k
+        for k, j in zip(kk.tolist(), jj.tolist()):
+            hx, hl = bearing_range_jacobians(new[k], slam.landmarks[j])
+            J[row:row + 2, n_s + 3 * k:n_s + 3 * k + 3] = hx * self.w_meas[:, None]
+            J[row:row + 2, rank[j]:rank[j] + 2] = hl * self.w_meas[:, None]
+            row += 2
+        sigma_ss = self.sss[np.ix_(s_cols, s_cols)]
+        prior = np.linalg.inv(sigma_ss)
+        info = J.T @ J
+        info[:n_s, :n_s] += prior
+        joint = np.linalg.inv(info)
+        new_cov = np.stack([joint[n_s + 3 * k:n_s + 3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] for k in range(n_k)])
+        gain = self.G[:, s_cols] @ prior
+        delta = joint[:n_s, :n_s] - sigma_ss
+        gd = (gain @ delta).reshape(-1, 3, n_s)
+        upd = gd @ gain.reshape(-1, 3, n_s).transpose(0, 2, 1)
+        poses = np.concatenate([slam.poses, new])
+        covs = np.concatenate([self.pose_cov + upd, new_cov])
+        return build_virtual_map(cfg, self.grid, poses, covs, slam.landmarks)
+
+
+def _belief_map_exact(state: DecisionState, commands: np.ndarray) -> VirtualMap:
+    cfg, slam = state.cfg, state.slam.copy()
+    new = predict_poses(state.slam.pose, commands)
+    kk, jj, b, r = predicted_measurements(cfg, new, state.slam.landmarks)
+    ids = state.slam.landmark_ids
+    for k, u in enumerate(commands):
+        sel = kk == k
+        slam.step(u, Measurements(ids[jj[sel]], b[sel], r[sel]))
+    marg = slam.exact_marginals()
+    return build_virtual_map(cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+
+
+def copy_simulator(sim: Simulator) -> Simulator:
+    """The true simulator with copies of its noise streams (common random numbers)."""
+    new = Simulator(sim.cfg, sim.world, copy.deepcopy(sim.motion_rng), copy.deepcopy(sim.sensor_rng))
+    new.pose = sim.pose.copy()
+    return new
+
+
+def _oracle_map(state: DecisionState, commands: np.ndarray, exact: bool) -> VirtualMap:
+    sim, slam = copy_simulator(state.simulator), state.slam.copy()
+    for u in commands:
+        sim.move(u)
+        slam.step(u, sim.sense())
+    marg = slam.exact_marginals() if exact else slam.marginals()
+    return build_virtual_map(state.cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+
+
+def em_rewards(state: DecisionState, exact: bool = False, mode: str | None = None) -> Rewards:
+    """The reward of every candidate of the decision state (see the module doc)."""
+    cfg = state.cfg
+    mode = mode or cfg.em.mode
+    u0, _ = utility(cfg, state.vmap)
+    ctx = _BeliefContext(state) if (mode == "belief" and not exact) else None
+    n = len(state.candidates)
+    util, alpha, cost = np.empty(n), np.empty(n), np.empty(n)
+    for i, goal in enumerate(state.candidates.positions):
+        commands = plan(cfg, state.slam.pose, goal)
+        if mode == "belief":
+            vmap = ctx.predicted_map(commands) if ctx is not None else _belief_map_exact(state, commands)
+        elif mode == "oracle":
+            vmap = _oracle_map(state, commands, exact)
+        else:
+            raise ValueError(f"em.mode must be belief or oracle, got {mode!r}")
+        util[i], alpha[i] = utility(cfg, vmap)
+        cost[i] = path_cost(cfg, commands)
+    raw = u0 - util - alpha * cost
+    return Rewards(raw, normalise(raw), util, alpha, cost, u0)
+
+
+class EMPolicy:
+    """Arg-max of r_a over the candidates; exact ties broken by the policy's own Generator."""
+
+    name = "em"
+
+    def __init__(self, cfg: Config, rng: np.random.Generator, exact: bool = False) -> None:
+        self.cfg, self.rng, self.exact = cfg, rng, exact
+
+    def decide(self, state: DecisionState) -> Decision:
+        rw = em_rewards(state, exact=self.exact)
+        best = np.flatnonzero(rw.raw == rw.raw.max())
+        choice = int(best[0]) if best.size == 1 else int(self.rng.choice(best))
+        extras = {"reward": rw.raw, "reward_normalised": rw.normalised, "utility_after": rw.utility,
+                  "alpha": rw.alpha, "path_cost": rw.cost}
+        return Decision(choice, rw.normalised, state.candidates.positions[choice].copy(), extras)
