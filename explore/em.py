@@ -16,7 +16,9 @@ Modes (``cfg.em.mode``):
 Belief mode has two implementations that must agree (tests, and ``bench.em_check`` on many states):
 
 * ``exact``: copy iSAM2 (``gtsam.ISAM2(isam)``), add the predicted factors step by step, update,
-  recover every marginal with ``gtsam.Marginals`` at the new estimate, rebuild the whole virtual map.
+  recover every marginal with ``gtsam.Marginals``, rebuild the whole virtual map. The marginals are
+  taken at the belief-mode estimate (current estimate + planned poses); optionally at iSAM2's
+  relinearised estimate, to measure that effect.
 * ``fast`` (default): the predicted factors touch only S = {x_last} + the landmarks they observe,
   and the new poses. Marginalising the new poses out is a low-rank update through S. With the
   current joint covariance columns G = Cov(all poses, S) and Sigma_SS (one banded solve per
@@ -24,7 +26,7 @@ Belief mode has two implementations that must agree (tests, and ``bench.em_check
   S + the new poses, and every old pose's marginal moves by
   K_p (Sigma'_SS - Sigma_SS) K_p^T, K_p = G_p Sigma_SS^-1 (exact for the linearised system).
   The new factors are linearised at the current estimate and the noise-free predicted poses, where
-  their residuals are zero; the exact path relinearises through iSAM2, hence small differences.
+  their residuals are zero.
 """
 
 from __future__ import annotations
@@ -32,14 +34,16 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import X
 
 from explore.config import Config
 from explore.geometry import Grid, bearing_range, compose
 from explore.planner import path_cost, plan
 from explore.policies import Decision, DecisionState
 from explore.robot import Measurements, Simulator
-from explore.slam import Slam
+from explore.slam import exact_marginals
 from explore.virtual_map import VirtualMap, build_virtual_map
 
 
@@ -176,16 +180,32 @@ class _BeliefContext:
         return build_virtual_map(cfg, self.grid, poses, covs, slam.landmarks)
 
 
-def _belief_map_exact(state: DecisionState, commands: np.ndarray) -> VirtualMap:
-    cfg, slam = state.cfg, state.slam.copy()
-    new = predict_poses(state.slam.pose, commands)
-    kk, jj, b, r = predicted_measurements(cfg, new, state.slam.landmarks)
-    ids = state.slam.landmark_ids
+def _belief_map_exact(state: DecisionState, commands: np.ndarray, relinearise: bool = False) -> VirtualMap:
+    """The reference: copy iSAM2, add the predicted factors one step at a time, update, recover every
+    marginal with ``gtsam.Marginals``, rebuild the whole virtual map.
+
+    Belief mode asserts that the estimate does not move (the new residuals are zero), so by default
+    the marginals are taken at the current estimate plus the planned poses. ``relinearise=True``
+    takes them at iSAM2's updated estimate instead, which also moves the poses a little (iSAM2's
+    current estimate is not exactly its linearisation point); that variant measures how much the
+    linearisation point matters, it is not what the fast path computes."""
+    cfg, base = state.cfg, state.slam
+    slam = base.copy()
+    new = predict_poses(base.pose, commands)
+    kk, jj, b, r = predicted_measurements(cfg, new, base.landmarks)
+    ids = base.landmark_ids
     for k, u in enumerate(commands):
         sel = kk == k
         slam.step(u, Measurements(ids[jj[sel]], b[sel], r[sel]))
-    marg = slam.exact_marginals()
-    return build_virtual_map(cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+    if relinearise:
+        marg = slam.exact_marginals()
+        return build_virtual_map(cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+    values = gtsam.Values(base.estimate())
+    for k, p in enumerate(new):
+        values.insert(X(base.n_poses + k), gtsam.Pose2(*p))
+    marg = exact_marginals(slam.graph(), values, ids, base.n_poses + len(new))
+    poses = np.concatenate([base.poses, new])
+    return build_virtual_map(cfg, state.grid, poses, marg.pose_cov, base.landmarks)
 
 
 def copy_simulator(sim: Simulator) -> Simulator:
@@ -204,8 +224,11 @@ def _oracle_map(state: DecisionState, commands: np.ndarray, exact: bool) -> Virt
     return build_virtual_map(state.cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
 
 
-def em_rewards(state: DecisionState, exact: bool = False, mode: str | None = None) -> Rewards:
-    """The reward of every candidate of the decision state (see the module doc)."""
+def em_rewards(state: DecisionState, exact: bool = False, mode: str | None = None,
+               relinearise: bool = False) -> Rewards:
+    """The reward of every candidate of the decision state (see the module doc). ``exact`` uses the
+    slow reference; ``relinearise`` (belief mode, exact only) takes its marginals at iSAM2's
+    updated estimate."""
     cfg = state.cfg
     mode = mode or cfg.em.mode
     u0, _ = utility(cfg, state.vmap)
@@ -215,7 +238,8 @@ def em_rewards(state: DecisionState, exact: bool = False, mode: str | None = Non
     for i, goal in enumerate(state.candidates.positions):
         commands = plan(cfg, state.slam.pose, goal)
         if mode == "belief":
-            vmap = ctx.predicted_map(commands) if ctx is not None else _belief_map_exact(state, commands)
+            vmap = (ctx.predicted_map(commands) if ctx is not None
+                        else _belief_map_exact(state, commands, relinearise))
         elif mode == "oracle":
             vmap = _oracle_map(state, commands, exact)
         else:

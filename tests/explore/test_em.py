@@ -75,9 +75,10 @@ def test_predicted_measurements_respect_sensor_limits():
     np.testing.assert_allclose(np.abs(b), [0.0, 0.0], atol=1e-12)
 
 
-# Tolerance: the fast path linearises the new factors at the current estimate; the exact path lets
-# iSAM2 relinearise, which moves the estimate slightly. Measured on seeded 40-60 m states the
-# rewards agree to ~1e-6 of their range; we require the same choice and 1 % of the range.
+# Tolerance: both paths compute the marginals of the same linearised system (the exact one through
+# an iSAM2 copy and gtsam.Marginals), so they differ by round-off only: measured on 247 seeded
+# 40-60 m decision states (python -m bench.em_check agree) at most 7.6e-11 of the reward range.
+# We require the same choice and 1e-8 of the range.
 STATES = [("paper", 40, 3, 5), ("paper", 40, 5, 12), ("paper", 60, 2, 15), ("paper", 60, 8, 30)]
 
 
@@ -90,8 +91,11 @@ def test_fast_belief_rewards_match_exact_reference(profile, size, trial, decisio
     assert len(fast.raw) == len(ds.candidates) >= 1
     assert int(np.argmax(fast.raw)) == int(np.argmax(exact.raw))
     scale = max(np.ptp(exact.raw), 1.0)
-    np.testing.assert_allclose(fast.raw, exact.raw, atol=0.01 * scale)
+    np.testing.assert_allclose(fast.raw, exact.raw, rtol=0, atol=1e-8 * scale)
     assert fast.u0 == exact.u0
+    # the relinearised variant moves the estimate a little: close, not identical
+    relin = em_rewards(ds, exact=True, relinearise=True)
+    np.testing.assert_allclose(fast.raw, relin.raw, rtol=0, atol=0.1 * scale)
 
 
 def test_oracle_rewards_share_noise_and_leave_state_untouched():
