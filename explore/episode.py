@@ -39,16 +39,22 @@ class DegenerateWorld(RuntimeError):
     """Every world attempt mapped nothing in its initial scan."""
 
 
+#: Seed domains: evaluation trials and the GCN's training maps never share a seed tree.
+EVAL, TRAIN = 0, 1
+
+
 @dataclass(frozen=True)
 class TrialSeeds:
-    """Seed tree of one (root seed, map size, trial index)."""
+    """Seed tree of one (root seed, map size, trial index) in a domain (EVAL or TRAIN)."""
 
     root: int
     map_size: float
     trial: int
+    domain: int = EVAL
 
     def _seq(self, *key: int) -> np.random.SeedSequence:
-        return np.random.SeedSequence(self.root, spawn_key=(int(round(self.map_size * 1000)), self.trial, *key))
+        spawn_key = (self.domain, int(round(self.map_size * 1000)), self.trial, *key)
+        return np.random.SeedSequence(self.root, spawn_key=spawn_key)
 
     def streams(self, attempt: int = 0) -> tuple[np.random.Generator, ...]:
         """(world, start, motion, sensor) generators of one world attempt."""
@@ -112,7 +118,8 @@ class StepRecord:
 @dataclass(frozen=True)
 class DecisionRecord:
     """One decision: candidates (K, 2) and cells (K,), one score each, the choice, the goal, the
-    wall time of ``policy.decide`` alone, the planned commands (T, 3) and any extra arrays."""
+    wall time of ``policy.decide`` alone, the planned commands (T, 3), any extra per-candidate
+    arrays and any named parts of the decision time."""
 
     decision: int
     step: int
@@ -124,6 +131,7 @@ class DecisionRecord:
     time_s: float
     commands: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -258,7 +266,8 @@ def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observ
         commands = plan(cfg, state.slam.pose, decision.goal)
         obs.on_decision(DecisionRecord(n_decisions, state.steps, cands.positions, cands.cells,
                                        np.asarray(decision.scores, dtype=float), decision.choice,
-                                       np.asarray(decision.goal, dtype=float), dt, commands, decision.extras))
+                                       np.asarray(decision.goal, dtype=float), dt, commands, decision.extras,
+                                       decision.timings))
         for u in commands:
             obs.on_step(state.step(u, "policy", n_decisions))
             reason = state.done_reason()

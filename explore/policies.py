@@ -39,12 +39,14 @@ class DecisionState:
 class Decision:
     """choice: index into the candidates; scores (K,) one per candidate (higher is better);
     goal (2,) where to go (the chosen candidate's cell centre unless the policy picked a frontier
-    cell outside the reduced set); extras: further per-candidate arrays for the record."""
+    cell outside the reduced set); extras: further per-candidate arrays for the record; timings:
+    named parts of the decision's wall time, seconds (e.g. the GCN's graph build and forward pass)."""
 
     choice: int
     scores: np.ndarray
     goal: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 class Policy(Protocol):
@@ -100,7 +102,13 @@ def _em(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
     return EMPolicy(cfg, rng, **kwargs)
 
 
-_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em}
+def _gcn(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
+    from explore.gcn import GCNPolicy  # torch is imported only when the GCN is used
+
+    return GCNPolicy(cfg, rng, **kwargs)
+
+
+_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em, "gcn": _gcn}
 
 
 def register(name: str, factory: PolicyFactory) -> None:

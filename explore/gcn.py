@@ -1,0 +1,291 @@
+"""The paper's GCN (ALGORITHM.md §8): model, batching, training loop, weight files, the policy.
+
+H1 = ReLU(Â S W1 + b1), H2 = Dropout_0.5(H1), y = sigmoid(Â H2 W3 + b3), Â = D^-1/2 (A + s I) D^-1/2
+with A the distance-weighted adjacency and s the self-loop weight (1 paper, 2 code). Pure torch,
+sparse adjacency; graphs of different sizes are batched as a disjoint union. Loss: weighted binary
+cross-entropy, w1 = 21, w0 = 1 (``BCEWithLogits`` with pos_weight). Weight files are plain
+``torch.save`` dictionaries with a format tag and the metadata needed to check they fit.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from explore.config import Config
+from explore.em import EMPolicy, em_rewards, labels
+from explore.graph import ExplorationGraph, build_graph
+from explore.policies import Decision, DecisionState
+
+FORMAT = "explore-bench-gcn/1"
+N_FEATURES = 5
+
+
+class WeightsError(ValueError):
+    """A weight file that is missing, corrupt, or made for another model or profile."""
+
+
+def normalised_adjacency(edges: np.ndarray, weights: np.ndarray, n: int, self_loop: float) -> torch.Tensor:
+    """Â as a sparse (n, n) COO tensor from undirected pairs (E, 2) with weights (E,)."""
+    e = torch.as_tensor(np.asarray(edges, dtype=np.int64)).reshape(-1, 2)
+    w = torch.as_tensor(np.asarray(weights, dtype=np.float32)).reshape(-1)
+    loops = torch.arange(n)
+    rows = torch.cat([e[:, 0], e[:, 1], loops])
+    cols = torch.cat([e[:, 1], e[:, 0], loops])
+    vals = torch.cat([w, w, torch.full((n,), float(self_loop))])
+    deg = torch.zeros(n).index_add_(0, rows, vals)
+    dinv = deg.clamp_min(1e-12).rsqrt()
+    vals = dinv[rows] * vals * dinv[cols]
+    return torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n, n), check_invariants=False).coalesce()
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A disjoint union of graphs. x (N, 5); adj sparse (N, N); y (N,) labels (zeros when unknown);
+    frontier (N,) bool; graph (N,) graph index of each node; offsets (G + 1,)."""
+
+    x: torch.Tensor
+    adj: torch.Tensor
+    y: torch.Tensor
+    frontier: torch.Tensor
+    graph: torch.Tensor
+    offsets: np.ndarray
+
+
+def make_batch(graphs: Sequence[ExplorationGraph], self_loop: float,
+               node_labels: Sequence[np.ndarray] | None = None) -> Batch:
+    sizes = np.array([g.n_nodes for g in graphs])
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    n = int(offsets[-1])
+    x = torch.as_tensor(np.concatenate([g.features for g in graphs]), dtype=torch.float32)
+    edges = np.concatenate([g.edges + o for g, o in zip(graphs, offsets[:-1])])
+    weights = np.concatenate([g.weights for g in graphs])
+    frontier = torch.zeros(n, dtype=torch.bool)
+    for g, o in zip(graphs, offsets[:-1]):
+        frontier[torch.as_tensor(g.frontier_nodes + o)] = True
+    y = torch.zeros(n)
+    if node_labels is not None:
+        y = torch.as_tensor(np.concatenate(node_labels), dtype=torch.float32)
+    graph = torch.as_tensor(np.repeat(np.arange(len(graphs)), sizes))
+    return Batch(x, normalised_adjacency(edges, weights, n, self_loop), y, frontier, graph, offsets)
+
+
+class Dropout(nn.Module):
+    """Inverted dropout drawing from its own ``torch.Generator`` (never the global one); off in eval."""
+
+    def __init__(self, p: float, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.p = p
+        self.generator = generator
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0:
+            return x
+        keep = torch.rand(x.shape, generator=self.generator) >= self.p
+        return x * keep / (1.0 - self.p)
+
+
+class GCN(nn.Module):
+    """Two graph convolutions 5 -> hidden -> 1 with ReLU, dropout and a sigmoid (on ``predict``).
+    Parameters are initialised like ``nn.Linear`` but from the given generator."""
+
+    def __init__(self, hidden: int = 1000, dropout: float = 0.5, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.lin1 = nn.Linear(N_FEATURES, hidden)
+        self.drop = Dropout(dropout, gen)
+        self.lin2 = nn.Linear(hidden, 1)
+        with torch.no_grad():
+            for lin in (self.lin1, self.lin2):
+                bound = 1.0 / lin.in_features ** 0.5
+                lin.weight.uniform_(-bound, bound, generator=gen)
+                lin.bias.uniform_(-bound, bound, generator=gen)
+
+    def forward(self, x: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """Logits (N,)."""
+        h = torch.relu(self.lin1(adj @ x))  # (Â S) W1 = Â (S W1): the cheaper order
+        h = self.drop(h)
+        return (adj @ (h @ self.lin2.weight.T)).squeeze(-1) + self.lin2.bias
+
+    def predict(self, x: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.forward(x, adj))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's schedule by default: 20 rounds of 32 graphs, 500 epochs on each."""
+
+    rounds: int = 20
+    batch_graphs: int = 32
+    epochs_per_round: int = 500
+    lr: float = 1e-3
+    positive_weight: float = 21.0
+    hidden: int = 1000
+    dropout: float = 0.5
+    loss_nodes: str = "all"
+    """"all" nodes (labels of poses and landmarks are 0) or "frontiers" only."""
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One teacher decision: the graph, the raw EM reward per candidate and the Eq. (7) labels."""
+
+    graph: ExplorationGraph
+    rewards: np.ndarray
+    labels: np.ndarray
+
+    def node_labels(self) -> np.ndarray:
+        y = np.zeros(self.graph.n_nodes, dtype=np.float32)
+        y[self.graph.frontier_nodes] = self.labels
+        return y
+
+
+def train(samples: Sequence[Sample], tc: TrainConfig, self_loop: float,
+          progress: Callable[[int, int, float], None] | None = None) -> tuple[GCN, list[float]]:
+    """Train on the samples with the round schedule; returns the model (in eval mode) and the loss
+    after every optimisation step. Deterministic for a given seed (torch Generator, CPU)."""
+    gen = torch.Generator().manual_seed(tc.seed)
+    model = GCN(tc.hidden, tc.dropout, gen)
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
+    lossf = nn.BCEWithLogitsLoss(pos_weight=torch.tensor(tc.positive_weight), reduction="mean")
+    rng = np.random.default_rng(tc.seed)
+    losses: list[float] = []
+    model.train()
+    total = tc.rounds * tc.epochs_per_round
+    for r in range(tc.rounds):
+        pick = rng.choice(len(samples), size=min(tc.batch_graphs, len(samples)), replace=False)
+        b = make_batch([samples[i].graph for i in pick], self_loop, [samples[i].node_labels() for i in pick])
+        mask = b.frontier if tc.loss_nodes == "frontiers" else torch.ones_like(b.frontier)
+        for e in range(tc.epochs_per_round):
+            opt.zero_grad()
+            logits = model(b.x, b.adj)
+            loss = lossf(logits[mask], b.y[mask])
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if progress is not None:
+                progress(r * tc.epochs_per_round + e + 1, total, losses[-1])
+    model.eval()
+    return model, losses
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """How often the top-ranked frontier has label 1, over held-out decisions."""
+
+    decisions: int
+    gcn: float
+    random: float
+    nearest: float
+
+
+def evaluate(model: GCN, samples: Sequence[Sample], self_loop: float) -> HeldOut:
+    """GCN's arg-max frontier vs the expected hit rate of a uniform pick vs candidate 0 (nearest)."""
+    hits_gcn, hits_rand, hits_near = [], [], []
+    with torch.no_grad():
+        for s in samples:
+            b = make_batch([s.graph], self_loop)
+            p = model.predict(b.x, b.adj).numpy()[s.graph.frontier_nodes]
+            hits_gcn.append(s.labels[int(np.argmax(p))])
+            hits_rand.append(s.labels.mean())
+            hits_near.append(s.labels[0])
+    return HeldOut(len(samples), float(np.mean(hits_gcn)), float(np.mean(hits_rand)), float(np.mean(hits_near)))
+
+
+def save_weights(model: GCN, meta: dict, path: Path | None = None) -> bytes:
+    """Serialise (and write, when a path is given) the model with its metadata."""
+    meta = {**meta, "hidden": model.lin1.out_features}
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "meta": meta, "state_dict": model.state_dict()}, buf)
+    data = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data
+
+
+def load_weights(path: Path, cfg: Config | None = None) -> tuple[GCN, dict]:
+    """Load a weight file; raise ``WeightsError`` with one clear line when it does not fit."""
+    p = Path(path)
+    if not p.is_file():
+        raise WeightsError(f"GCN weights not found: {p}")
+    try:
+        blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        raise WeightsError(f"GCN weights file {p} is corrupt or not a torch file ({type(exc).__name__})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise WeightsError(f"GCN weights file {p} is not an explore-bench GCN file (format {FORMAT})")
+    meta = dict(blob.get("meta", {}))
+    if cfg is not None:
+        for key, want in (("self_loop_weight", cfg.graph.self_loop_weight), ("angle_feature", cfg.graph.angle_feature)):
+            if key in meta and meta[key] != want:
+                raise WeightsError(
+                    f"GCN weights {p} were trained with {key}={meta[key]!r} but the {cfg.profile} profile uses {want!r}"
+                )
+    model = GCN(int(meta.get("hidden", 1000)))
+    try:
+        model.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        raise WeightsError(f"GCN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
+    model.eval()
+    return model, meta
+
+
+def shipped_weights(profile: str) -> Path:
+    """The weights that ship inside the package for a profile."""
+    return Path(__file__).parent / "models" / f"gcn_{profile}.pt"
+
+
+class TeacherPolicy(EMPolicy):
+    """The EM teacher of §8.2: at every decision build the graph, score every candidate, label them
+    (Eq. 7), keep the sample, and go to a uniformly random label-1 frontier."""
+
+    name = "em_teacher"
+
+    def __init__(self, cfg: Config, rng: np.random.Generator) -> None:
+        super().__init__(cfg, rng)
+        self.samples: list[Sample] = []
+
+    def decide(self, state: DecisionState) -> Decision:
+        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+        rw = em_rewards(state)
+        lab = labels(state.cfg, rw.raw)
+        self.samples.append(Sample(g, rw.raw, lab))
+        choice = int(self.rng.choice(np.flatnonzero(lab)))
+        return Decision(choice, rw.normalised, state.candidates.positions[choice].copy(),
+                        {"reward": rw.raw, "label": lab.astype(float)})
+
+
+class GCNPolicy:
+    """Arg-max of the predicted probability over frontier nodes."""
+
+    name = "gcn"
+
+    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.model, self.meta = load_weights(Path(weights) if weights else shipped_weights(cfg.profile), cfg)
+
+    def decide(self, state: DecisionState) -> Decision:
+        t0 = time.perf_counter()
+        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            b = make_batch([g], self.cfg.graph.self_loop_weight)
+            t2 = time.perf_counter()
+            p = self.model.predict(b.x, b.adj).numpy()[g.frontier_nodes].astype(float)
+        t3 = time.perf_counter()
+        choice = int(np.argmax(p))
+        return Decision(choice, p, state.candidates.positions[choice].copy(), {"probability": p},
+                        timings={"graph_s": t1 - t0, "adjacency_s": t2 - t1, "forward_s": t3 - t2})
+
+
+def weights_meta(cfg: Config, tc: TrainConfig, extra: dict) -> dict:
+    return {"profile": cfg.profile, "self_loop_weight": cfg.graph.self_loop_weight,
+            "angle_feature": cfg.graph.angle_feature, "train": asdict(tc), **extra}
