@@ -1,0 +1,141 @@
+"""The ``explore-bench`` command line: a thin shell over bench.runner and bench.store.
+
+Exit codes: 0 everything done; 1 some trial failed (the others ran; see the manifest); 2 bad input
+(one line on stderr, nothing written in an existing run folder); 130 interrupted (resume with the
+same command and ``--name``).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from bench.runner import UsageError, execute, plan_run, policy_summary
+from bench.trials import TrialResult, TrialSpec
+
+app = typer.Typer(name="explore-bench", add_completion=False, no_args_is_help=True,
+                  pretty_exceptions_enable=False,
+                  help="Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019).")
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"explore-bench: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+@app.callback()
+def main() -> None:
+    """Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019)."""
+
+
+@app.command()
+def run(
+    trials: str = typer.Option("2", "--trials", metavar="N", help="Trials (seeded worlds) per map size, N >= 1."),
+    policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
+                                           help="Comma-separated policies [default: every registered policy]."),
+    map_sizes: str = typer.Option("40", "--map-sizes", metavar="L1,L2", help="Comma-separated map sides, metres."),
+    profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
+    seed: str = typer.Option("0", "--seed", metavar="S", help="Root seed (>= 0) of the whole run."),
+    out: Path = typer.Option(Path("recordings"), "--out", help="Folder that holds run folders."),
+    name: Optional[str] = typer.Option(None, "--name", help="Run folder name [default: run-<timestamp>]. "
+                                       "An existing folder of the same request is resumed."),
+    workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
+                                          help="Worker processes [default: number of cores]."),
+    executor: str = typer.Option("local", "--executor", help="local (process pool) or serial (this process)."),
+    record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
+) -> None:
+    """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
+    try:
+        plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
+                        out=out, name=name, workers=workers, executor=executor, record=record)
+    except UsageError as exc:
+        _fail(str(exc))
+    err = Console(stderr=True)
+    columns = (TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("done · running {task.fields[running]} · failed {task.fields[failed]}"),
+               TimeElapsedColumn())
+    state = {"running": 0, "failed": 0}
+    with Progress(*columns, console=err, transient=False) as progress:
+        task = progress.add_task("trials", total=None, running=0, failed=0)
+
+        def on_plan(total: int, already: int) -> None:
+            progress.update(task, total=total, completed=already)
+            if already:
+                err.print(f"resuming {plan.path}: {already} of {total} trials already done")
+
+        def on_event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
+            if kind == "start":
+                state["running"] += 1
+            else:
+                state["running"] -= 1
+                if result is not None and result.status != "done":
+                    state["failed"] += 1
+                progress.advance(task)
+            progress.update(task, **state)
+
+        try:
+            outcome = execute(plan, on_event=on_event, on_plan=on_plan)
+        except UsageError as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            err.print(f"interrupted; resume with: {plan.command()}")
+            raise typer.Exit(130)
+    _print_summary(plan.path)
+    for r in outcome.failed:
+        typer.echo(f"failed: {r.spec.label}: {r.error}", err=True)
+    typer.echo(f"run folder: {plan.path}")
+    if outcome.failed:
+        raise typer.Exit(1)
+
+
+def _fmt(v: float, digits: int = 3) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}g}"
+
+
+def _print_summary(run_dir: Path) -> None:
+    table = Table(title="Per policy (means over finished trials; final values at the end of each trial)")
+    for col in ("policy", "trials", "steps", "distance m", "explored", "lm error m", "lm unc", "max pose unc",
+                "decision ms"):
+        table.add_column(col, justify="left" if col == "policy" else "right")
+    for r in policy_summary(run_dir):
+        table.add_row(r["policy"], f"{r['done']}/{r['total']}", _fmt(r["steps"], 4), _fmt(r["distance"], 4),
+                      _fmt(r["explored"]), _fmt(r["landmark_error"]), _fmt(r["landmark_uncertainty"]),
+                      _fmt(r["max_pose_uncertainty"]), _fmt(r["decision_ms"]))
+    Console(width=max(110, Console().width)).print(table)
+
+
+@app.command()
+def compare(run_a: Path = typer.Argument(..., help="A run folder."),
+            run_b: Path = typer.Argument(..., help="Another run folder.")) -> None:
+    """Check that two runs have identical tables (every column except wall-clock times)."""
+    from bench.store import WALL_CLOCK_COLUMNS, compare_runs
+
+    for p in (run_a, run_b):
+        if not all((p / f"{t}.parquet").exists() for t in ("steps", "decisions", "trials")):
+            _fail(f"{p} holds no finished run tables")
+    diffs = compare_runs(run_a, run_b)
+    if diffs:
+        for d in diffs:
+            typer.echo(d)
+        raise typer.Exit(1)
+    typer.echo(f"identical tables (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
+
+
+@app.command("policies")
+def list_policies() -> None:
+    """List the registered policies."""
+    from explore.policies import policy_names
+
+    for p in policy_names():
+        typer.echo(p)
+
+
+if __name__ == "__main__":  # python -m bench.cli
+    sys.exit(app())

@@ -1,0 +1,227 @@
+"""A benchmark run as library functions: ``plan_run`` validates a request and resolves where it
+goes (raising ``UsageError`` with one clear line, before anything is written), ``execute`` runs it
+into its run folder, ``policy_summary`` turns the tables into the per-policy table the CLI prints.
+The CLI (bench.cli) is a thin shell over these.
+"""
+
+from __future__ import annotations
+
+import math
+import shlex
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable
+
+import pyarrow.parquet as pq
+
+from explore.config import PROFILES, Config
+from explore.policies import policy_names
+
+from bench.executors import EXECUTORS, available_cores, make_executor
+from bench.store import RunConflict, RunFolder, versions
+from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec
+
+
+class UsageError(Exception):
+    """Bad input: the message is one line for the user; the CLI exits with code 2."""
+
+
+@dataclass
+class RunPlan:
+    request: RunRequest
+    configs: dict[float, Config]
+    out: Path
+    name: str
+    executor: str
+    workers: int
+    record: bool = True
+
+    @property
+    def path(self) -> Path:
+        return self.out / self.name
+
+    def command(self) -> str:
+        """The canonical command line that reproduces this run."""
+        r = self.request.to_dict()
+        args = ["explore-bench", "run", "--trials", str(r["trials"]), "--policies", ",".join(r["policies"]),
+                "--map-sizes", ",".join(f"{s:g}" for s in r["map_sizes"]), "--profile", r["profile"],
+                "--seed", str(r["seed"]), "--out", str(self.out), "--name", self.name,
+                "--workers", str(self.workers), "--executor", self.executor]
+        if not self.record:
+            args.append("--no-record")
+        return shlex.join(args)
+
+    def config_dicts(self) -> dict[str, Any]:
+        return {f"{size:g}": cfg.to_dict() for size, cfg in self.configs.items()}
+
+
+def _int(text: str | int, option: str, minimum: int) -> int:
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise UsageError(f"{option} must be an integer, got {text!r}") from None
+    if value < minimum:
+        raise UsageError(f"{option} must be at least {minimum}, got {value}")
+    return value
+
+
+def _list(text: str, option: str) -> list[str]:
+    items = [p.strip() for p in str(text).split(",")]
+    if not any(items) or not all(items):
+        raise UsageError(f"{option} must be a comma-separated list without empty items, got {text!r}")
+    return items
+
+
+def default_name(out: Path) -> str:
+    base = datetime.now().strftime("run-%Y%m%d-%H%M%S")
+    name, k = base, 2
+    while (out / name).exists():
+        name, k = f"{base}-{k}", k + 1
+    return name
+
+
+def check_writable(out: Path) -> None:
+    """Create ``out`` if needed and prove a file can be written in it (UsageError otherwise)."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise UsageError(f"--out {out} cannot be written: {exc.strerror or exc}") from None
+
+
+def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
+             seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
+             workers: str | int | None = None, executor: str = "local", record: bool = True) -> RunPlan:
+    """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
+    UsageError before writing anything, except creating ``out`` when it is missing."""
+    if profile not in PROFILES:
+        raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    n_trials = _int(trials, "--trials", 1)
+    known = policy_names()
+    chosen = _list(policies, "--policies") if policies is not None else list(known)
+    for p in chosen:
+        if p not in known:
+            raise UsageError(f"unknown policy {p!r}; known: {', '.join(known)}")
+    sizes: list[float] = []
+    for item in _list(map_sizes, "--map-sizes"):
+        try:
+            size = float(item)
+        except ValueError:
+            raise UsageError(f"--map-sizes must be numbers, got {item!r}") from None
+        if not (math.isfinite(size) and size > 0):
+            raise UsageError(f"--map-sizes must be positive, got {item}")
+        sizes.append(size)
+    root = _int(seed, "--seed", 0)
+    n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
+    if executor not in EXECUTORS:
+        raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(set(chosen))), root)
+    try:
+        configs = request.configs()
+    except ValueError as exc:
+        raise UsageError(f"invalid configuration: {exc}") from None
+    if name is not None and (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name):
+        raise UsageError(f"--name must be a plain folder name, got {name!r}")
+    out = Path(out)
+    check_writable(out)
+    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record)
+    try:
+        RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
+    except RunConflict as exc:
+        raise UsageError(str(exc)) from None
+    return plan
+
+
+@dataclass
+class RunOutcome:
+    path: Path
+    specs: list[TrialSpec]
+    skipped: list[TrialSpec]
+    results: dict[TrialSpec, TrialResult] = field(default_factory=dict)
+    status: str = "done"
+
+    @property
+    def failed(self) -> list[TrialResult]:
+        return [self.results[s] for s in sorted(self.results, key=lambda s: s.key) if self.results[s].status != "done"]
+
+
+Event = Callable[[str, TrialSpec, TrialResult | None], None]
+
+
+def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int, int], None] | None = None,
+            argv: list[str] | None = None) -> RunOutcome:
+    """Run the plan into its folder: finished trials of an earlier session are kept, the others
+    run on the chosen executor; each result is stored as it arrives; the tables are written at the
+    end (also after Ctrl-C, with the run marked "interrupted", so a later session resumes it).
+    ``on_plan(total, already_done)`` is called once before the first trial starts."""
+    vers = versions()
+    session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
+               "executor": plan.executor, "workers": plan.workers}
+    specs = plan.request.specs()
+    try:
+        folder = RunFolder.open(plan.path, name=plan.name, request=plan.request.to_dict(),
+                                configs=plan.config_dicts(), specs=specs, session=session)
+    except RunConflict as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        todo = [s for s in specs if not folder.is_done(s)]
+        outcome = RunOutcome(plan.path, specs, [s for s in specs if folder.is_done(s)])
+        if on_plan is not None:
+            on_plan(len(specs), len(outcome.skipped))
+        jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
+                         properties={"config": plan.configs[s.map_size].to_dict(), "versions": vers,
+                                     "run": {"name": plan.name, "command": plan.command()}})
+                for s in todo]
+
+        def event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
+            if kind == "start":
+                folder.mark_running(spec)
+            if kind == "done" and result is not None:
+                folder.record(result)
+                outcome.results[spec] = result
+            if on_event is not None:
+                on_event(kind, spec, result)
+
+        try:
+            make_executor(plan.executor, plan.workers).run(jobs, event)
+        except KeyboardInterrupt:
+            outcome.status = "interrupted"
+            folder.finalize("interrupted")
+            raise
+        outcome.status = "failed" if outcome.failed else "done"
+        folder.finalize(outcome.status)
+    finally:
+        folder.close()
+    return outcome
+
+
+def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
+    """One row per policy: trials done / total, means over done trials of steps, distance, the
+    final metrics, and the mean decision time."""
+    run_dir = Path(run_dir)
+    trials = pq.read_table(run_dir / "trials.parquet").to_pylist()
+    decisions = pq.read_table(run_dir / "decisions.parquet", columns=["policy", "decision_time_s"]).to_pylist()
+    rows = []
+    for policy in sorted({t["policy"] for t in trials}):
+        mine = [t for t in trials if t["policy"] == policy]
+        done = [t for t in mine if t["status"] == "done"]
+        times = [d["decision_time_s"] for d in decisions if d["policy"] == policy]
+
+        def mean(key: str) -> float:
+            vals = [t[key] for t in done if t[key] is not None]
+            return sum(vals) / len(vals) if vals else float("nan")
+
+        rows.append({
+            "policy": policy, "done": len(done), "total": len(mine), "steps": mean("steps"),
+            "distance": mean("distance"), "explored": mean("final_explored"),
+            "landmark_error": mean("final_landmark_error"), "landmark_uncertainty": mean("final_landmark_uncertainty"),
+            "max_pose_uncertainty": mean("final_max_pose_uncertainty"),
+            "decision_ms": 1e3 * sum(times) / len(times) if times else float("nan"),
+        })
+    return rows

@@ -1,0 +1,221 @@
+"""Trial specs, the expansion of a run request into specs, and running one spec in a worker.
+
+A ``TrialSpec`` names one trial of one policy: (profile, map size, trial index, policy, root seed).
+Pairing (DESIGN.md "Determinism and pairing"): the seeds of a spec come from
+``explore.episode.TrialSeeds(root seed, map size, trial)``, which does not depend on the policy, so
+every policy of one trial index runs on the same world, start pose and noise streams. Specs sort by
+their key (map size, trial, policy); tables and results follow that order, never completion order.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from explore.config import Config, make_config
+from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord, TrialSeeds, run_trial
+
+#: Namespace of the deterministic recording ids (uuid5).
+RECORDING_NAMESPACE = uuid.UUID("6f1d2b0e-8a4c-5e7b-9c3d-2a1b0c9d8e7f")
+
+
+def size_label(map_size: float) -> str:
+    """Folder label of a map size: 40.0 -> "40m", 62.5 -> "62.5m"."""
+    return f"{map_size:g}m"
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial of one policy."""
+
+    profile: str
+    map_size: float
+    trial: int
+    policy: str
+    seed: int
+
+    @property
+    def key(self) -> tuple[float, int, str]:
+        """Sort and lookup key inside one run: (map size, trial, policy)."""
+        return (self.map_size, self.trial, self.policy)
+
+    @property
+    def label(self) -> str:
+        """Human key, also the relative folder of the trial: "40m/trial0/nearest"."""
+        return f"{size_label(self.map_size)}/trial{self.trial}/{self.policy}"
+
+    @property
+    def rrd_relpath(self) -> str:
+        return f"rrd/{size_label(self.map_size)}/trial{self.trial}/{self.policy}.rrd"
+
+    def seeds(self) -> TrialSeeds:
+        return TrialSeeds(self.seed, self.map_size, self.trial)
+
+    def config(self) -> Config:
+        return make_config(self.profile, self.map_size)
+
+    def recording_id(self, run_name: str) -> str:
+        """Deterministic Rerun recording id: the same run name and spec give the same id; two runs
+        with different names never share one (the viewer would merge them)."""
+        text = f"explore_bench|{run_name}|{self.profile}|{self.map_size!r}|{self.trial}|{self.policy}|{self.seed}"
+        return str(uuid.uuid5(RECORDING_NAMESPACE, text))
+
+    def recording_name(self) -> str:
+        return f"{size_label(self.map_size)} trial {self.trial} {self.policy} (seed {self.seed}, {self.profile})"
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """What the user asked for: it identifies a run (two requests that compare equal are the same
+    run; a run folder can only be resumed by the same request)."""
+
+    profile: str
+    map_sizes: tuple[float, ...]
+    trials: int
+    policies: tuple[str, ...]
+    seed: int
+
+    def __post_init__(self) -> None:
+        if self.trials < 1:
+            raise ValueError(f"--trials must be at least 1, got {self.trials}")
+        if not self.map_sizes:
+            raise ValueError("--map-sizes is empty")
+        for s in self.map_sizes:
+            if not (math.isfinite(s) and s > 0):
+                raise ValueError(f"map sizes must be positive numbers, got {s:g}")
+        if not self.policies:
+            raise ValueError("--policies is empty")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+
+    def specs(self) -> list[TrialSpec]:
+        """Every (map size, trial, policy), sorted by key. Map sizes and policies are deduplicated."""
+        specs = {TrialSpec(self.profile, float(size), k, policy, self.seed)
+                 for size in self.map_sizes for k in range(self.trials) for policy in self.policies}
+        return sorted(specs, key=lambda s: s.key)
+
+    def configs(self) -> dict[float, Config]:
+        """The resolved config of every map size (raises ValueError naming a bad field)."""
+        return {float(s): make_config(self.profile, float(s)) for s in sorted(set(self.map_sizes))}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "profile": self.profile,
+            "map_sizes": sorted({float(s) for s in self.map_sizes}),
+            "trials": self.trials,
+            "policies": sorted(set(self.policies)),
+            "seed": self.seed,
+        }
+
+
+class Tee:
+    """An observer that forwards every call to several observers, in order."""
+
+    def __init__(self, *observers: Any) -> None:
+        self.observers = observers
+
+    def on_start(self, start: EpisodeStart) -> None:
+        for o in self.observers:
+            o.on_start(start)
+
+    def on_step(self, record: StepRecord) -> None:
+        for o in self.observers:
+            o.on_step(record)
+
+    def on_decision(self, record: DecisionRecord) -> None:
+        for o in self.observers:
+            o.on_decision(record)
+
+    def on_end(self, summary: EpisodeSummary) -> None:
+        for o in self.observers:
+            o.on_end(summary)
+
+
+@dataclass(frozen=True)
+class TrialJob:
+    """What a worker needs to run one spec: the spec, its resolved config, where the run folder is
+    and the run's name (for the recording id), and whether to write the ``.rrd``."""
+
+    spec: TrialSpec
+    cfg: Config
+    run_dir: str
+    run_name: str
+    record: bool = True
+    properties: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+@dataclass
+class TrialResult:
+    """What a worker sends back: the status ("done" or "failed"), the error line and traceback of a
+    failure, the summary (a flat dict of plain values), the step and decision rows (column name ->
+    list), and the time spent in the recorder."""
+
+    spec: TrialSpec
+    status: str
+    summary: dict[str, Any] = field(default_factory=dict)
+    steps: dict[str, list] = field(default_factory=dict)
+    decisions: dict[str, list] = field(default_factory=dict)
+    error: str | None = None
+    traceback: str | None = None
+    record_time_s: float = 0.0
+    rrd: str | None = None
+
+
+def summary_dict(summary: EpisodeSummary) -> dict[str, Any]:
+    f = summary.final
+    return {
+        "reason": summary.reason,
+        "steps": int(summary.steps),
+        "decisions": int(summary.decisions),
+        "distance": float(summary.distance),
+        "wall_time_s": float(summary.wall_time_s),
+        "world_attempt": int(summary.world_attempt),
+        "final_explored": float(f.explored),
+        "final_map_entropy": float(f.map_entropy),
+        "final_map_entropy_true": float(f.map_entropy_true),
+        "final_landmark_error": float(f.landmark_error),
+        "final_landmark_uncertainty": float(f.landmark_uncertainty),
+        "final_max_pose_uncertainty": float(f.max_pose_uncertainty),
+        "final_n_landmarks_mapped": int(f.n_landmarks_mapped),
+    }
+
+
+def run_job(job: TrialJob) -> TrialResult:
+    """Run one spec to its end (in a worker or in this process). Never raises for a failing trial:
+    the failure comes back as a result with status "failed" (and the partial recording, if any, is
+    still written, ending with an ERROR log line)."""
+    from bench.recorder import Recorder
+    from bench.store import RowCollector
+
+    spec = job.spec
+    rows = RowCollector(spec)
+    recorder = None
+    observers: list[Any] = [rows]
+    rrd_path = Path(job.run_dir) / spec.rrd_relpath
+    if job.record:
+        recorder = Recorder(rrd_path, recording_id=spec.recording_id(job.run_name),
+                            recording_name=spec.recording_name(), properties=job.properties)
+        observers.append(recorder)
+    t0 = time.perf_counter()
+    try:
+        summary = run_trial(job.cfg, spec.seed, spec.trial, spec.policy, Tee(*observers))
+    except Exception as exc:  # a failing trial is a result, not a crash of the run
+        error = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        tb = traceback.format_exc()
+        wrote = None
+        if recorder is not None:
+            try:
+                recorder.close(error=error)
+                wrote = spec.rrd_relpath
+            except Exception:  # the recording is best effort once the trial failed
+                pass
+        return TrialResult(spec, "failed", {"wall_time_s": time.perf_counter() - t0}, error=error,
+                           traceback=tb, record_time_s=recorder.time_s if recorder else 0.0, rrd=wrote)
+    return TrialResult(spec, "done", summary_dict(summary), rows.steps_columns(), rows.decision_columns(),
+                       record_time_s=recorder.time_s if recorder else 0.0,
+                       rrd=spec.rrd_relpath if recorder else None)
