@@ -10,6 +10,7 @@ cross-entropy, w1 = 21, w0 = 1 (``BCEWithLogits`` with pos_weight). Weight files
 from __future__ import annotations
 
 import io
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -202,7 +203,8 @@ def evaluate(model: GCN, samples: Sequence[Sample], self_loop: float) -> HeldOut
 
 def save_weights(model: GCN, meta: dict, path: Path | None = None) -> bytes:
     """Serialise (and write, when a path is given) the model with its metadata."""
-    meta = {**meta, "hidden": model.lin1.out_features}
+    # plain JSON types only, so that loading can stay weights_only (no arbitrary unpickling)
+    meta = json.loads(json.dumps({**meta, "hidden": model.lin1.out_features}, default=str))
     buf = io.BytesIO()
     torch.save({"format": FORMAT, "meta": meta, "state_dict": model.state_dict()}, buf)
     data = buf.getvalue()

@@ -1,0 +1,97 @@
+"""Teacher dataset files and training from a folder, on a real tiny dataset."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.dataset import DatasetSpec, generate, load_dataset, map_path, read_samples
+from bench.training import split_maps, train_from_dataset
+from explore.config import make_config
+from explore.episode import TRAIN, TrialSeeds, run_episode, run_trial
+from explore.gcn import TeacherPolicy, TrainConfig, load_weights
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ds")
+    summary = generate(folder, 3, DatasetSpec(seed=5), workers=1)
+    assert summary == {"maps": 3, "generated": 3, "decisions_generated": summary["decisions_generated"]}
+    return folder
+
+
+def test_files_round_trip_the_teacher_samples(tiny_dataset):
+    cfg = make_config("paper", 40)
+    seeds = TrialSeeds(5, 40, 1, TRAIN)
+    teacher = TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
+    run_episode(cfg, seeds, teacher)
+    back = read_samples(map_path(tiny_dataset, 1))
+    assert len(back) == len(teacher.samples) > 3
+    for a, b in zip(teacher.samples, back):
+        np.testing.assert_array_equal(a.graph.features, b.graph.features)
+        np.testing.assert_array_equal(a.graph.edges, b.graph.edges)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.labels.max() == 1  # the best frontier is always labelled 1
+        norm = (a.rewards - a.rewards.min()) / max(np.ptp(a.rewards), 1e-300)
+        assert np.array_equal(a.labels.astype(bool), (norm > 0.95) | (np.ptp(a.rewards) == 0))
+
+
+def test_generation_resumes_and_refuses_another_spec(tiny_dataset):
+    before = {p.name: p.stat().st_mtime_ns for p in tiny_dataset.glob("map_*.npz")}
+    summary = generate(tiny_dataset, 3, DatasetSpec(seed=5), workers=1)
+    assert summary["generated"] == 0
+    assert before == {p.name: p.stat().st_mtime_ns for p in tiny_dataset.glob("map_*.npz")}
+    with pytest.raises(ValueError, match="another spec"):
+        generate(tiny_dataset, 3, DatasetSpec(seed=6), workers=1)
+    assert json.loads((tiny_dataset / "dataset.json").read_text())["seed"] == 5
+
+
+def test_training_seeds_never_meet_evaluation_seeds():
+    a = TrialSeeds(0, 40, 3, TRAIN).streams(0)[0].random(4)
+    b = TrialSeeds(0, 40, 3).streams(0)[0].random(4)
+    assert not np.array_equal(a, b)
+
+
+def test_split_holds_out_the_last_maps():
+    assert split_maps(10, 0.1) == (list(range(9)), [9])
+    assert split_maps(1, 0.1) == ([0], [])
+
+
+def test_train_writes_weights_curve_and_card_and_gcn_runs(tiny_dataset, tmp_path):
+    out = tmp_path / "w.pt"
+    tc = TrainConfig(rounds=2, batch_graphs=8, epochs_per_round=20, hidden=32, seed=1)
+    card = train_from_dataset(tiny_dataset, out, tc)
+    assert out.is_file() and out.with_suffix(".loss.png").stat().st_size > 1000
+    assert card["dataset"]["heldout_maps"] == 1 and card["heldout_top1_label_rate"]["decisions"] > 0
+    assert "Held-out decisions" in out.with_suffix(".card.md").read_text()
+    model, meta = load_weights(out, make_config("paper", 40))
+    assert meta["hidden"] == 32 and meta["profile"] == "paper"
+
+    class Keep:
+        def __init__(self):
+            self.d = []
+
+        def on_start(self, s):
+            pass
+
+        def on_step(self, r):
+            pass
+
+        def on_decision(self, d):
+            self.d.append(d)
+
+        def on_end(self, s):
+            pass
+
+    keep = Keep()
+    summary = run_trial(make_config("paper", 40), 0, 0, "gcn", keep, weights=str(out))
+    assert summary.reason == "explored" and keep.d
+    for d in keep.d:
+        assert d.choice == int(np.argmax(d.extras["probability"]))
+        assert set(d.timings) == {"graph_s", "adjacency_s", "forward_s"}
+
+
+def test_load_dataset_rejects_a_foreign_folder(tmp_path):
+    with pytest.raises(ValueError, match="not a dataset folder"):
+        load_dataset(tmp_path)
