@@ -58,6 +58,8 @@ def run(
     except UsageError as exc:
         _fail(str(exc))
     err = Console(stderr=True)
+    for note in plan.notes:
+        err.print(note, markup=False, highlight=False)
     columns = (TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(),
                TextColumn("done · running {task.fields[running]} · failed {task.fields[failed]}"),
                TimeElapsedColumn())

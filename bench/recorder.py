@@ -13,7 +13,8 @@ Entity tree (timeline ``step``; per-decision entities also carry the timeline ``
 * ``world/frontiers`` (candidates coloured by the policy's scores, yellow = best),
   ``world/goal``, ``world/plan`` (robot to goal), one row per decision.
 * ``metrics/<name>`` (Scalars, one per StepMetrics field), ``decisions/time_s``,
-  ``decisions/n_candidates`` (Scalars), ``log`` (TextLog of decisions and the end of the trial).
+  ``decisions/n_candidates``, ``decisions/timing/<part>`` (the policy's named parts of the decision
+  time, if any) (Scalars), ``log`` (TextLog of decisions and the end of the trial).
 
 Cost. Every callback only copies what it needs into Python lists; the stream is created and all
 data is sent with ``send_columns`` when the trial ends (``close``). The whole-trajectory strips
@@ -166,7 +167,8 @@ def blueprint(lo: float, hi: float) -> rrb.Blueprint:
                                     contents=["+ $origin/**", "- $origin/virtual_map/occupancy"],
                                     visual_bounds=bounds)
     series = [rrb.TimeSeriesView(name=m, origin=f"metrics/{m}") for m in METRICS]
-    series.append(rrb.TimeSeriesView(name="decision time (s)", origin="decisions/time_s"))
+    series.append(rrb.TimeSeriesView(name="decision time (s)", origin="decisions",
+                                     contents=["+ $origin/time_s", "+ $origin/timing/**"]))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Tabs(occupancy, uncertainty), rrb.TextLogView(name="decisions", origin="log"),
@@ -260,6 +262,7 @@ class Recorder:
             "decision": int(r.decision), "step": int(r.step), "candidates": np.array(r.candidates, np.float32),
             "scores": scores, "goal": np.array(r.goal, np.float32), "from": np.array(robot, np.float32),
             "time_s": float(r.time_s), "k": k,
+            "timings": {str(n): float(v) for n, v in getattr(r, "timings", {}).items()},
         })
         if 0 <= r.choice < k:
             what = f"chose #{r.choice} score {scores[r.choice]:.4g}"
@@ -437,6 +440,12 @@ class Recorder:
                          columns=rr.Scalars.columns(scalars=np.array([x["time_s"] for x in d])))
         rec.send_columns("decisions/n_candidates", indexes=idx,
                          columns=rr.Scalars.columns(scalars=np.array([x["k"] for x in d], dtype=float)))
+        for part in sorted({n for x in d for n in x["timings"]}):
+            have = [x for x in d if part in x["timings"]]
+            rec.send_columns(f"decisions/timing/{part}",
+                             indexes=[rr.TimeColumn("step", sequence=[x["step"] for x in have]),
+                                      rr.TimeColumn("decision", sequence=[x["decision"] for x in have])],
+                             columns=rr.Scalars.columns(scalars=np.array([x["timings"][part] for x in have])))
         ks = [x["k"] for x in d]
         cands = np.concatenate([x["candidates"].reshape(-1, 2) for x in d])
         scores = np.concatenate([x["scores"] for x in d])

@@ -17,8 +17,10 @@ from typing import Any, Callable
 
 import pyarrow.parquet as pq
 
-from explore.config import PROFILES, Config
-from explore.policies import policy_names
+import numpy as np
+
+from explore.config import PROFILES, Config, make_config
+from explore.policies import make_policy, policy_names
 
 from bench.executors import EXECUTORS, available_cores, make_executor
 from bench.store import RunConflict, RunFolder, versions
@@ -38,6 +40,7 @@ class RunPlan:
     executor: str
     workers: int
     record: bool = True
+    notes: list[str] = field(default_factory=list)
 
     @property
     def path(self) -> Path:
@@ -95,6 +98,18 @@ def check_writable(out: Path) -> None:
         raise UsageError(f"--out {out} cannot be written: {exc.strerror or exc}") from None
 
 
+def policy_problem(name: str, configs: dict[float, Config]) -> str | None:
+    """Why the policy cannot be built for these configs (missing or unusable weights, ...), or None.
+    Building a policy is cheap; doing it here turns a bad weight file into bad input (exit 2)
+    instead of a run in which every trial of that policy fails."""
+    for size, cfg in configs.items():
+        try:
+            make_policy(name, cfg, np.random.default_rng(0))
+        except Exception as exc:  # any construction failure is reported the same way
+            return f"{type(exc).__name__}: {exc}".splitlines()[0]
+    return None
+
+
 def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
              seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
              workers: str | int | None = None, executor: str = "local", record: bool = True) -> RunPlan:
@@ -121,16 +136,27 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(set(chosen))), root)
     try:
-        configs = request.configs()
+        configs = {float(s): make_config(profile, float(s)) for s in sorted(set(sizes))}
     except ValueError as exc:
         raise UsageError(f"invalid configuration: {exc}") from None
+    usable, notes = [], []
+    for p in dict.fromkeys(chosen):
+        problem = policy_problem(p, configs)
+        if problem is None:
+            usable.append(p)
+        elif policies is None:  # the default "every policy": skip what cannot run here, and say so
+            notes.append(f"skipping policy {p!r}: {problem}")
+        else:
+            raise UsageError(f"policy {p!r} cannot run: {problem}")
+    if not usable:
+        raise UsageError("no registered policy can run: " + "; ".join(notes))
+    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(usable)), root)
     if name is not None and (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name):
         raise UsageError(f"--name must be a plain folder name, got {name!r}")
     out = Path(out)
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record)
+    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes)
     try:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
     except RunConflict as exc:

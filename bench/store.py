@@ -55,6 +55,7 @@ DECISIONS_SCHEMA = pa.schema(KEY + [
     ("goal_x", pa.float64()), ("goal_y", pa.float64()), ("n_commands", pa.int64()),
     ("candidate_x", pa.list_(pa.float64())), ("candidate_y", pa.list_(pa.float64())),
     ("scores", pa.list_(pa.float64())),
+    ("timings", pa.map_(pa.string(), pa.float64())),
 ])
 TRIALS_SCHEMA = pa.schema(KEY + [
     ("profile", pa.string()), ("seed", pa.int64()), ("status", pa.string()), ("reason", pa.string()),
@@ -67,7 +68,7 @@ TRIALS_SCHEMA = pa.schema(KEY + [
 ])
 TABLES = {"steps": STEPS_SCHEMA, "decisions": DECISIONS_SCHEMA, "trials": TRIALS_SCHEMA}
 #: Columns that are wall-clock measurements: they differ between two runs of the same request.
-WALL_CLOCK_COLUMNS = frozenset({"decision_time_s", "wall_time_s", "record_time_s"})
+WALL_CLOCK_COLUMNS = frozenset({"decision_time_s", "timings", "wall_time_s", "record_time_s"})
 VERSION_PACKAGES = ("explore-bench", "gtsam", "rerun-sdk", "numpy", "scipy", "numba", "torch", "pyarrow",
                     "typer", "rich")
 
@@ -130,7 +131,8 @@ class RowCollector:
         self.decisions.append((int(r.decision), int(r.step), float(r.time_s), k, int(r.choice), chosen_score,
                                float(r.goal[0]), float(r.goal[1]), int(len(r.commands)),
                                [float(v) for v in r.candidates[:, 0]], [float(v) for v in r.candidates[:, 1]],
-                               [float(v) for v in scores]))
+                               [float(v) for v in scores],
+                               sorted((str(k), float(v)) for k, v in getattr(r, "timings", {}).items())))
 
     def on_end(self, summary: EpisodeSummary) -> None:
         pass
