@@ -1,0 +1,117 @@
+"""Bad input: one clear line on stderr, exit code 2, and nothing written (an existing run folder
+is left byte for byte as it was)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+
+from harness_helpers import BASE_ARGS, invoke
+
+
+def _snapshot(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _assert_usage_error(run, *needles: str) -> None:
+    assert run.exit_code == 2, (run.stdout, run.stderr)
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1, run.stderr
+    assert lines[0].startswith("explore-bench: error: ")
+    for n in needles:
+        assert n in lines[0], lines[0]
+    assert run.stdout == ""
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--policies", "nearest,telepathy"], ["unknown policy 'telepathy'", "nearest", "random"]),
+    (["--policies", "nearest,,random"], ["--policies"]),
+    (["--profile", "fancy"], ["unknown profile 'fancy'", "paper", "lab"]),
+    (["--trials", "0"], ["--trials must be at least 1, got 0"]),
+    (["--trials", "-3"], ["--trials must be at least 1, got -3"]),
+    (["--trials", "two"], ["--trials must be an integer"]),
+    (["--map-sizes", "40,0"], ["--map-sizes must be positive, got 0"]),
+    (["--map-sizes", "-40"], ["--map-sizes must be positive, got -40"]),
+    (["--map-sizes", "forty"], ["--map-sizes must be numbers"]),
+    (["--map-sizes", "nan"], ["--map-sizes must be positive"]),
+    (["--seed", "-1"], ["--seed must be at least 0"]),
+    (["--workers", "0"], ["--workers must be at least 1"]),
+    (["--executor", "cluster"], ["--executor must be one of serial, local"]),
+    (["--name", "../escape"], ["--name must be a plain folder name"]),
+])
+def test_bad_option(tmp_path, args, needles):
+    out = tmp_path / "out"
+    run = invoke("run", "--trials", "1", "--out", str(out), *args)
+    _assert_usage_error(run, *needles)
+    assert not out.exists() or not any(out.iterdir()), "a bad request wrote something"
+
+
+def test_unwritable_out(tmp_path):
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("a file, not a folder")
+    run = invoke("run", "--trials", "1", "--out", str(blocker / "sub"))
+    _assert_usage_error(run, "--out", "cannot be written")
+    run = invoke("run", "--trials", "1", "--out", str(blocker))
+    _assert_usage_error(run, "is not a folder")
+    assert blocker.read_text() == "a file, not a folder"
+
+
+def test_name_holding_a_different_run_is_refused(base_copy):
+    before = _snapshot(base_copy)
+    out = str(base_copy.parent)
+    for change in (["--trials", "3"], ["--seed", "1"], ["--policies", "nearest"], ["--profile", "lab"],
+                   ["--map-sizes", "60"]):
+        args = [*BASE_ARGS, "--out", out, "--name", "base"]
+        for i in range(0, len(change), 2):
+            if change[i] in args:
+                args[args.index(change[i]) + 1] = change[i + 1]
+            else:
+                args += change[i:i + 2]
+        run = invoke(*args)
+        _assert_usage_error(run, "holds a different run", "choose another --name")
+    assert _snapshot(base_copy) == before
+
+
+def test_name_holding_other_files_is_refused(tmp_path):
+    folder = tmp_path / "out" / "mine"
+    folder.mkdir(parents=True)
+    (folder / "notes.txt").write_text("not a run")
+    before = _snapshot(folder)
+    run = invoke("run", "--trials", "1", "--out", str(tmp_path / "out"), "--name", "mine")
+    _assert_usage_error(run, "holds no explore-bench run")
+    assert _snapshot(folder) == before
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+
+
+class _NeedsWeights:
+    """A policy whose construction fails the way a missing weight file does."""
+
+    name = "needs_weights"
+
+    def __init__(self, cfg, rng):
+        raise ValueError("weights not found: /nowhere/model.pt")
+
+
+def test_policy_that_cannot_be_built_is_bad_input(tmp_path, monkeypatch):
+    import explore.policies
+
+    monkeypatch.setitem(explore.policies._REGISTRY, "needs_weights", _NeedsWeights)
+    run = invoke("run", "--trials", "1", "--policies", "nearest,needs_weights", "--out", str(tmp_path / "out"))
+    _assert_usage_error(run, "policy 'needs_weights' cannot run: ValueError: weights not found: /nowhere/model.pt")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_default_policies_skip_what_cannot_be_built(tmp_path, monkeypatch):
+    import explore.policies
+
+    monkeypatch.setattr(explore.policies, "_REGISTRY", {"nearest": explore.policies.NearestFrontier,
+                                                        "needs_weights": _NeedsWeights})
+    run = invoke("run", "--trials", "1", "--out", str(tmp_path), "--name", "d", "--executor", "serial")
+    assert run.exit_code == 0, run.stderr
+    assert "skipping policy 'needs_weights': ValueError: weights not found" in run.stderr
+    import json
+
+    assert json.loads((tmp_path / "d" / "manifest.json").read_text())["request"]["policies"] == ["nearest"]

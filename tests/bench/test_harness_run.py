@@ -1,0 +1,212 @@
+"""`explore-bench run` end to end: the run folder, the tables, determinism, pairing, resume and a
+failing trial. Every run here is real (real trials of the real policies)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from explore.policies import _REGISTRY, NearestFrontier
+
+from bench.store import WALL_CLOCK_COLUMNS, compare_runs, read_tables
+from harness_helpers import BASE_ARGS, invoke, verify_rrd
+
+STEP_COLUMNS = ["map_size", "trial", "policy", "step", "distance", "explored", "map_entropy", "map_entropy_true",
+                "landmark_error", "landmark_uncertainty", "max_pose_uncertainty"]
+DECISION_COLUMNS = ["map_size", "trial", "policy", "decision", "step", "decision_time_s", "n_candidates", "chosen"]
+TRIAL_COLUMNS = ["map_size", "trial", "policy", "reason", "steps", "distance", "wall_time_s"]
+SPECS = [(40.0, t, p) for t in (0, 1) for p in ("nearest", "random")]
+
+
+def test_run_folder_layout(base_run):
+    root = base_run.path
+    assert f"run folder: {root}" in base_run.stdout
+    for policy in ("nearest", "random"):  # the per-policy table
+        assert any(line.split("│")[1:2] and line.split("│")[1].strip() == policy and "2/2" in line
+                   for line in base_run.stdout.splitlines()), base_run.stdout
+    for name in ("manifest.json", "steps.parquet", "decisions.parquet", "trials.parquet"):
+        assert (root / name).is_file()
+    rrds = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.rrd"))
+    assert rrds == [f"rrd/40m/trial{t}/{p}.rrd" for _, t, p in SPECS]
+    assert not [p for p in root.rglob("*.tmp")], "temporary files left behind"
+
+
+def test_manifest(base_run):
+    m = json.loads((base_run.path / "manifest.json").read_text())
+    assert m["status"] == "done" and m["root_seed"] == 0
+    assert m["request"] == {"profile": "paper", "map_sizes": [40.0], "trials": 2, "policies": ["nearest", "random"],
+                            "seed": 0}
+    assert m["config"]["40"]["world"]["map_size"] == 40.0 and m["config"]["40"]["profile"] == "paper"
+    assert m["command"].startswith("explore-bench run --trials 2 --policies nearest,random --map-sizes 40 ")
+    for pkg in ("gtsam", "rerun-sdk", "numpy", "python"):
+        assert m["versions"][pkg]
+    assert [(e["map_size"], e["trial"], e["policy"]) for e in m["trials"]] == SPECS
+    assert all(e["status"] == "done" and e["reason"] in ("explored", "max_steps", "no_frontier") for e in m["trials"])
+    assert m["counts"] == {"done": 4}
+
+
+def test_tables_columns_and_order(base_run):
+    t = read_tables(base_run.path)
+    steps, decisions, trials = (t[k].to_pylist() for k in ("steps", "decisions", "trials"))
+    assert set(STEP_COLUMNS) <= set(t["steps"].column_names)
+    assert set(DECISION_COLUMNS) <= set(t["decisions"].column_names)
+    assert set(TRIAL_COLUMNS) <= set(t["trials"].column_names)
+    keys = [(r["map_size"], r["trial"], r["policy"], r["step"]) for r in steps]
+    assert keys == sorted(keys) and len(set(keys)) == len(keys)
+    dkeys = [(r["map_size"], r["trial"], r["policy"], r["decision"]) for r in decisions]
+    assert dkeys == sorted(dkeys)
+    assert [(r["map_size"], r["trial"], r["policy"]) for r in trials] == SPECS
+    for tr in trials:  # every trial's rows agree with its summary row
+        mine = [r for r in steps if (r["trial"], r["policy"]) == (tr["trial"], tr["policy"])]
+        assert [r["step"] for r in mine] == list(range(1, tr["steps"] + 1))
+        assert mine[-1]["distance"] == pytest.approx(tr["distance"], rel=0, abs=1e-9)
+        assert mine[-1]["explored"] == tr["final_explored"]
+        dec = [r for r in decisions if (r["trial"], r["policy"]) == (tr["trial"], tr["policy"])]
+        assert [r["decision"] for r in dec] == list(range(tr["decisions"]))
+        assert all(r["n_candidates"] == len(r["scores"]) and 0 <= r["chosen"] < r["n_candidates"] for r in dec)
+        assert all(r["decision_time_s"] > 0 for r in dec)
+
+
+def test_first_steps_identical_across_policies(base_run):
+    """Pairing: every policy of one trial index runs on the same world with the same noise, so the
+    policy-independent initial scan (steps 1-4) gives the same rows, column for column."""
+    steps = pq.read_table(base_run.path / "steps.parquet").to_pylist()
+    for trial in (0, 1):
+        by_policy = {p: [{k: v for k, v in r.items() if k != "policy"} for r in steps
+                         if r["trial"] == trial and r["policy"] == p and r["step"] <= 4] for p in ("nearest", "random")}
+        assert len(by_policy["nearest"]) == 4
+        assert by_policy["nearest"][0] == by_policy["random"][0]  # the first step
+        assert by_policy["nearest"] == by_policy["random"]  # the whole scan
+        assert all(r["phase"] == "scan" for r in by_policy["nearest"])
+    first = [r for r in steps if r["step"] == 1]
+    assert first[0]["x"] != first[2]["x"], "trials 0 and 1 should be different worlds"
+
+
+def test_same_command_serial_gives_identical_tables(base_run, tmp_path):
+    """The same request on another executor and worker count: identical tables (wall-clock
+    columns aside); the steps table, which has none, is byte for byte the same file."""
+    run = invoke(*BASE_ARGS, "--out", str(tmp_path), "--name", "again", "--executor", "serial", "--workers", "1")
+    assert run.exit_code == 0, run.stderr
+    assert compare_runs(base_run.path, run.path) == []
+    assert (base_run.path / "steps.parquet").read_bytes() == (run.path / "steps.parquet").read_bytes()
+    # the comparison is not vacuous: the wall-clock columns were measured again, and a changed
+    # value in any other column is reported
+    a = pq.read_table(base_run.path / "decisions.parquet").column("decision_time_s").to_pylist()
+    b = pq.read_table(run.path / "decisions.parquet").column("decision_time_s").to_pylist()
+    assert a != b
+    assert compare_runs(base_run.path, run.path, ignore=()) != []
+
+
+def test_compare_runs_reports_a_changed_value(base_run, base_copy):
+    table = pq.read_table(base_copy / "steps.parquet")
+    col = table.column("landmark_error").to_numpy().copy()
+    col[17] = np.nextafter(col[17], np.inf)
+    pq.write_table(table.set_column(table.column_names.index("landmark_error"), "landmark_error", pa.array(col)),
+                   base_copy / "steps.parquet")
+    diffs = compare_runs(base_run.path, base_copy)
+    assert len(diffs) == 1 and diffs[0].startswith("steps.landmark_error: 1 rows differ (first row 17")
+    assert WALL_CLOCK_COLUMNS == {"decision_time_s", "timings", "wall_time_s", "record_time_s"}
+
+
+def test_console_script_subprocess(base_run, tmp_path):
+    """The installed `explore-bench` command in a fresh process (spawned workers from a console
+    script): same tables as the in-process run."""
+    exe = Path(sys.executable).parent / "explore-bench"
+    assert exe.exists()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    proc = subprocess.run([str(exe), *BASE_ARGS, "--out", str(tmp_path), "--name", "sub"], capture_output=True,
+                          text=True, timeout=300, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert f"run folder: {tmp_path / 'sub'}" in proc.stdout
+    assert compare_runs(base_run.path, tmp_path / "sub") == []
+    m = json.loads((tmp_path / "sub" / "manifest.json").read_text())
+    assert m["argv"][1:] == [*BASE_ARGS, "--out", str(tmp_path), "--name", "sub"]
+
+
+def _mtimes(root: Path) -> dict[str, int]:
+    return {p.relative_to(root).as_posix(): p.stat().st_mtime_ns for p in root.rglob("*.rrd")}
+
+
+def test_resume_finished_run_recomputes_nothing(base_run, base_copy):
+    before = _mtimes(base_copy)
+    trials_before = json.loads((base_copy / "manifest.json").read_text())["trials"]
+    run = invoke(*BASE_ARGS, "--out", str(base_copy.parent), "--name", "base", "--executor", "serial")
+    assert run.exit_code == 0, run.stderr
+    assert "4 of 4 trials already done" in run.stderr
+    assert _mtimes(base_copy) == before
+    m = json.loads((base_copy / "manifest.json").read_text())
+    assert m["trials"] == trials_before  # wall times included: nothing ran again
+    assert len(m["sessions"]) == 2
+    assert compare_runs(base_run.path, base_copy, ignore=()) == []
+
+
+def test_resume_redoes_only_unfinished_trials(base_run, base_copy):
+    """An interrupted run (one trial left "running", its files gone) is completed by the same
+    command; the finished trials are not touched and the tables come out the same."""
+    mpath = base_copy / "manifest.json"
+    m = json.loads(mpath.read_text())
+    victim = m["trials"][3]  # 40m/trial1/random
+    victim.update(status="running")
+    mpath.write_text(json.dumps(m))
+    (base_copy / victim["rrd"]).unlink()
+    (base_copy / "parts/40m/trial1/random.steps.parquet").unlink()
+    before = _mtimes(base_copy)
+    run = invoke(*BASE_ARGS, "--out", str(base_copy.parent), "--name", "base", "--executor", "serial")
+    assert run.exit_code == 0, run.stderr
+    assert "3 of 4 trials already done" in run.stderr
+    after = _mtimes(base_copy)
+    assert {k: v for k, v in after.items() if k != victim["rrd"]} == before
+    assert victim["rrd"] in after
+    assert compare_runs(base_run.path, base_copy) == []
+    assert verify_rrd(base_copy / victim["rrd"]).returncode == 0
+
+
+class Boom(NearestFrontier):
+    """A real policy that raises at its third decision (a trial that fails half-way)."""
+
+    name = "boom"
+
+    def __init__(self, cfg, rng):
+        super().__init__(cfg, rng)
+        self.calls = 0
+
+    def decide(self, state):
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("boom at decision 2")
+        return super().decide(state)
+
+
+def test_failing_trial_is_recorded_and_others_go_on(tmp_path, monkeypatch):
+    monkeypatch.setitem(_REGISTRY, "boom", Boom)  # serial executor: the policy lives in this process
+    run = invoke("run", "--trials", "1", "--policies", "boom,nearest", "--out", str(tmp_path), "--name", "f",
+                 "--executor", "serial")
+    assert run.exit_code == 1
+    assert "failed: 40m/trial0/boom: RuntimeError: boom at decision 2" in run.stderr
+    assert f"run folder: {tmp_path / 'f'}" in run.stdout
+    m = json.loads((tmp_path / "f" / "manifest.json").read_text())
+    status = {e["policy"]: e for e in m["trials"]}
+    assert m["status"] == "failed"
+    assert status["nearest"]["status"] == "done"
+    assert status["boom"]["status"] == "failed"
+    assert status["boom"]["error"] == "RuntimeError: boom at decision 2"
+    assert "Traceback" in status["boom"]["traceback"]
+    trials = {r["policy"]: r for r in pq.read_table(tmp_path / "f" / "trials.parquet").to_pylist()}
+    assert trials["boom"]["status"] == "failed" and trials["boom"]["error"].startswith("RuntimeError")
+    assert trials["nearest"]["status"] == "done" and trials["nearest"]["steps"] > 0
+    assert set(pq.read_table(tmp_path / "f" / "steps.parquet").column("policy").to_pylist()) == {"nearest"}
+    # the partial recording of the failed trial is a valid file that ends with the error
+    partial = tmp_path / "f" / "rrd/40m/trial0/boom.rrd"
+    assert verify_rrd(partial).returncode == 0
+    from rerun.chunk import RrdReader
+    texts = [t for c in RrdReader(partial).stream().filter(content="/log").to_chunks()
+             for t in (c.to_record_batch().to_pydict().get("TextLog:text") or [])]
+    assert any("trial failed: RuntimeError: boom at decision 2" in s for row in texts for s in row)
