@@ -119,6 +119,54 @@ class GCN(nn.Module):
         return torch.sigmoid(self.forward(x, adj))
 
 
+class FrontierScorer:
+    """Exact inference of a trained GCN for the frontier nodes only.
+
+    The output of node f depends on H at f's neighbours, and H at a node on S at its neighbours, so
+    only the 2-hop neighbourhood of the frontiers is touched (the current pose and the landmarks
+    attached to frontiers, and their neighbours). Same numbers as ``GCN.predict`` on the whole graph
+    (checked in a test), at a fraction of the cost on long trajectories."""
+
+    def __init__(self, model: GCN, self_loop: float) -> None:
+        self.w1 = model.lin1.weight.detach().numpy().T.astype(np.float32)  # (5, hidden)
+        self.b1 = model.lin1.bias.detach().numpy().astype(np.float32)
+        self.w2 = model.lin2.weight.detach().numpy().reshape(-1).astype(np.float32)
+        self.b2 = float(model.lin2.bias.detach().numpy()[0])
+        self.self_loop = float(self_loop)
+
+    def __call__(self, g: ExplorationGraph) -> np.ndarray:
+        n = g.n_nodes
+        src = np.concatenate([g.edges[:, 0], g.edges[:, 1]])
+        dst = np.concatenate([g.edges[:, 1], g.edges[:, 0]])
+        w = np.concatenate([g.weights, g.weights]).astype(np.float64)
+        deg = np.bincount(src, weights=w, minlength=n) + self.self_loop
+        dinv = 1.0 / np.sqrt(np.maximum(deg, 1e-12))
+        f = g.frontier_nodes
+        hop1 = np.zeros(n, dtype=bool)
+        hop1[f] = True
+        hop1[dst[hop1[src]]] = True
+        nodes1 = np.flatnonzero(hop1)
+        # (Â S) at the 1-hop nodes
+        pos = np.full(n, -1, dtype=np.int64)
+        pos[nodes1] = np.arange(nodes1.size)
+        sel = hop1[src]
+        x = g.features.astype(np.float64)
+        ax = np.zeros((nodes1.size, x.shape[1]))
+        np.add.at(ax, pos[src[sel]], (dinv[src[sel]] * w[sel] * dinv[dst[sel]])[:, None] * x[dst[sel]])
+        ax += (self.self_loop * dinv[nodes1] ** 2)[:, None] * x[nodes1]
+        h = np.maximum(ax.astype(np.float32) @ self.w1 + self.b1, 0.0) @ self.w2  # (|hop1|,)
+        # Â (H w2) at the frontier nodes
+        hw = np.zeros(n)
+        hw[nodes1] = h
+        fpos = np.full(n, -1, dtype=np.int64)
+        fpos[f] = np.arange(f.size)
+        selb = fpos[src] >= 0
+        out = np.zeros(f.size)
+        np.add.at(out, fpos[src[selb]], dinv[src[selb]] * w[selb] * dinv[dst[selb]] * hw[dst[selb]])
+        out += self.self_loop * dinv[f] ** 2 * hw[f] + self.b2
+        return 1.0 / (1.0 + np.exp(-out))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """The paper's schedule by default: 20 rounds of 32 graphs, 500 epochs on each."""
@@ -273,19 +321,18 @@ class GCNPolicy:
     def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
         self.cfg = cfg
         self.model, self.meta = load_weights(Path(weights) if weights else shipped_weights(cfg.profile), cfg)
+        self.scorer = FrontierScorer(self.model, cfg.graph.self_loop_weight)
 
     def decide(self, state: DecisionState) -> Decision:
+        """The decision time splits into the graph build and the forward pass (frontier outputs)."""
         t0 = time.perf_counter()
         g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
         t1 = time.perf_counter()
-        with torch.no_grad():
-            b = make_batch([g], self.cfg.graph.self_loop_weight)
-            t2 = time.perf_counter()
-            p = self.model.predict(b.x, b.adj).numpy()[g.frontier_nodes].astype(float)
-        t3 = time.perf_counter()
+        p = self.scorer(g)
+        t2 = time.perf_counter()
         choice = int(np.argmax(p))
         return Decision(choice, p, state.candidates.positions[choice].copy(), {"probability": p},
-                        timings={"graph_s": t1 - t0, "adjacency_s": t2 - t1, "forward_s": t3 - t2})
+                        timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
 
 
 def weights_meta(cfg: Config, tc: TrainConfig, extra: dict) -> dict:

@@ -89,7 +89,7 @@ def test_train_writes_weights_curve_and_card_and_gcn_runs(tiny_dataset, tmp_path
     assert summary.reason == "explored" and keep.d
     for d in keep.d:
         assert d.choice == int(np.argmax(d.extras["probability"]))
-        assert set(d.timings) == {"graph_s", "adjacency_s", "forward_s"}
+        assert set(d.timings) == {"graph_s", "forward_s"}
 
 
 def test_load_dataset_rejects_a_foreign_folder(tmp_path):

@@ -101,6 +101,21 @@ def test_batch_is_a_disjoint_union_and_dropout_respects_eval():
     assert len(outs) == 1
 
 
+def test_frontier_scorer_equals_full_forward(mid_trial_state):
+    from explore.gcn import FrontierScorer
+
+    st = mid_trial_state
+    for profile in ("paper", "lab"):
+        cfg = make_config(profile, 40)
+        g = build_graph(cfg, st.grid, st.slam, st.marginals, st.vmap, st.candidates())
+        model = GCN(hidden=64, generator=torch.Generator().manual_seed(2)).eval()
+        s = cfg.graph.self_loop_weight
+        b = make_batch([g], s)
+        with torch.no_grad():
+            full = model.predict(b.x, b.adj).numpy()[g.frontier_nodes]
+        np.testing.assert_allclose(FrontierScorer(model, s)(g), full, rtol=1e-4, atol=1e-6)
+
+
 def tiny_samples(n=12, seed=0):
     """Random small graphs whose label-1 frontier is the one with the highest uncertainty (s1)."""
     rng = np.random.default_rng(seed)
