@@ -1,6 +1,8 @@
 """The Rerun observer: one ``.rrd`` per trial and policy, with an embedded blueprint.
 
-Entity tree (timeline ``step``; per-decision entities also carry the timeline ``decision``):
+Entity tree (timeline ``step``; per-decision entities also carry the timeline ``decision``).
+Coordinates are the map's (metres, y up); a static transform on ``world`` flips y for the 2D views,
+which draw y downwards.
 
 * ``world/bounds`` (static): the square environment E.
 * ``world/landmarks/true`` (static), ``world/landmarks/estimate`` and ``world/landmarks/covariance``
@@ -159,12 +161,14 @@ def blueprint(lo: float, hi: float) -> rrb.Blueprint:
     """The layout the recording opens with: two map views (occupancy and virtual-landmark
     uncertainty under the same overlays) and the decision log on the left; one time series per
     metric and the decision time on the right."""
-    bounds = rrb.VisualBounds2D(x_range=[lo, hi], y_range=[lo, hi])
-    occupancy = rrb.Spatial2DView(name="Map: occupancy", origin="world",
-                                  contents=["+ $origin/**", "- $origin/virtual_map/uncertainty"],
+    # The views sit at the root so that the static y-flip on "world" applies: 2D views draw y
+    # downwards, the map has y up.
+    bounds = rrb.VisualBounds2D(x_range=[lo, hi], y_range=[-hi, -lo])
+    occupancy = rrb.Spatial2DView(name="Map: occupancy", origin="/",
+                                  contents=["+ /world/**", "- /world/virtual_map/uncertainty"],
                                   visual_bounds=bounds)
-    uncertainty = rrb.Spatial2DView(name="Map: virtual-landmark uncertainty", origin="world",
-                                    contents=["+ $origin/**", "- $origin/virtual_map/occupancy"],
+    uncertainty = rrb.Spatial2DView(name="Map: virtual-landmark uncertainty", origin="/",
+                                    contents=["+ /world/**", "- /world/virtual_map/occupancy"],
                                     visual_bounds=bounds)
     series = [rrb.TimeSeriesView(name=m, origin=f"metrics/{m}") for m in METRICS]
     series.append(rrb.TimeSeriesView(name="decision time (s)", origin="decisions",
@@ -342,6 +346,7 @@ class Recorder:
         st = self.start
         half = st.cfg.world.map_size / 2
         square = np.array([[-half, -half], [half, -half], [half, half], [-half, half], [-half, -half]], np.float32)
+        rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)  # y up on screen
         rec.log("world/bounds", rr.LineStrips2D([square], colors=[GREY], radii=0.08), static=True)
         lm = np.array(st.world.landmarks, dtype=np.float32)
         rec.log("world/landmarks/true", rr.Points2D(lm, colors=[GREEN], radii=0.35,
