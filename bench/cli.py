@@ -59,7 +59,7 @@ def run(
         _fail(str(exc))
     err = Console(stderr=True)
     for note in plan.notes:
-        err.print(note, markup=False, highlight=False)
+        err.print(note, soft_wrap=True, markup=False, highlight=False)
     columns = (TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(),
                TextColumn("done · running {task.fields[running]} · failed {task.fields[failed]}"),
                TimeElapsedColumn())
@@ -70,7 +70,8 @@ def run(
         def on_plan(total: int, already: int) -> None:
             progress.update(task, total=total, completed=already)
             if already:
-                err.print(f"resuming {plan.path}: {already} of {total} trials already done")
+                err.print(f"resuming {plan.path}: {already} of {total} trials already done", soft_wrap=True,
+                          markup=False, highlight=False)
 
         def on_event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
             if kind == "start":
@@ -87,7 +88,7 @@ def run(
         except UsageError as exc:
             _fail(str(exc))
         except KeyboardInterrupt:
-            err.print(f"interrupted; resume with: {plan.command()}")
+            err.print(f"interrupted; resume with: {plan.command()}", soft_wrap=True, markup=False, highlight=False)
             raise typer.Exit(130)
     _print_summary(plan.path)
     for r in outcome.failed:

@@ -210,3 +210,19 @@ def test_failing_trial_is_recorded_and_others_go_on(tmp_path, monkeypatch):
     texts = [t for c in RrdReader(partial).stream().filter(content="/log").to_chunks()
              for t in (c.to_record_batch().to_pydict().get("TextLog:text") or [])]
     assert any("trial failed: RuntimeError: boom at decision 2" in s for row in texts for s in row)
+
+
+def test_compare_and_policies_commands(base_run, base_copy, tmp_path):
+    same = invoke("compare", str(base_run.path), str(base_copy))
+    assert same.exit_code == 0 and same.stdout.startswith("identical tables"), same.stdout
+    table = pq.read_table(base_copy / "trials.parquet")
+    steps = table.column("steps").to_numpy().copy()
+    steps[0] += 1
+    pq.write_table(table.set_column(table.column_names.index("steps"), "steps", pa.array(steps)),
+                   base_copy / "trials.parquet")
+    differ = invoke("compare", str(base_run.path), str(base_copy))
+    assert differ.exit_code == 1 and differ.stdout.startswith("trials.steps: 1 rows differ")
+    empty = invoke("compare", str(base_run.path), str(tmp_path))
+    assert empty.exit_code == 2 and "holds no finished run tables" in empty.stderr
+    listed = invoke("policies")
+    assert listed.exit_code == 0 and {"nearest", "random"} <= set(listed.stdout.split())
