@@ -4,7 +4,9 @@ Run ``python -m bench.timing`` (``--help`` for options). It prints
 
 * the median wall time and step count of whole 40 m nearest-frontier trials;
 * the median time per step split into SLAM update, marginal recovery, virtual-map rebuild and
-  metrics, bucketed by the number of poses, for one long trial per map size.
+  metrics, bucketed by the number of poses, for one long trial per map size;
+* with ``--gcn``: the GCN decision time split into graph build and forward pass (frontier outputs,
+  2-hop), beside the full-graph torch forward on the same graphs, at the given map sizes.
 
 Timings are measurements of this machine, never asserted in tests.
 """
@@ -65,6 +67,50 @@ def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bu
     return lines
 
 
+def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
+    import torch
+
+    from explore.episode import TrialSeeds, run_episode
+    from explore.gcn import GCNPolicy, make_batch
+    from explore.graph import build_graph
+
+    torch.set_num_threads(1)
+
+    class Timed(GCNPolicy):
+        def __init__(self, cfg, rng):
+            super().__init__(cfg, rng, weights=weights)
+            self.rows: list[tuple[int, float, float, float, float]] = []
+
+        def decide(self, state):
+            t0 = time.perf_counter()
+            d = super().decide(state)
+            total = time.perf_counter() - t0
+            g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+            t1 = time.perf_counter()
+            with torch.no_grad():
+                b = make_batch([g], self.cfg.graph.self_loop_weight)
+                self.model.predict(b.x, b.adj)
+            full = time.perf_counter() - t1
+            self.rows.append((g.n_nodes, d.timings["graph_s"], d.timings["forward_s"], total, full))
+            return d
+
+    lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms (2-hop) | decide ms | "
+             "full-graph forward ms |", "|---|---|---|---|---|---|---|"]
+    for size in sizes:
+        cfg = make_config(profile, size)
+        rows = []
+        for k in range(trials):
+            seeds = TrialSeeds(seed, size, k)
+            pol = Timed(cfg, seeds.policy_rng("gcn"))
+            run_episode(cfg, seeds, pol)
+            rows += pol.rows
+        a = np.array(rows)
+        med = np.median(a, axis=0)
+        lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
+                     f"{med[2] * 1e3:.3f} | {med[3] * 1e3:.2f} | {med[4] * 1e3:.2f} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", default="paper")
@@ -73,7 +119,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", default="40:nearest,100:random",
                     help="map_size:policy pairs for the per-step split (random at 100 m passes 2000 poses)")
     ap.add_argument("--bucket", type=int, default=500)
+    ap.add_argument("--gcn", default=None, help="map sizes for the GCN decision-time split, e.g. 40,100")
+    ap.add_argument("--gcn-trials", type=int, default=2)
+    ap.add_argument("--weights", default=None, help="GCN weights [default: the shipped ones]")
     args = ap.parse_args(argv)
+    if args.gcn:
+        sizes = [float(x) for x in args.gcn.split(",")]
+        print("\n".join(gcn_split(args.profile, sizes, args.gcn_trials, args.seed, args.weights)))
+        return
     run_trial(make_config(args.profile, 40), args.seed, 0, "nearest")  # warm the numba cache
     walls, steps = whole_trials(args.profile, 40, "nearest", args.trials, args.seed)
     print(f"{args.profile} 40 m nearest, {args.trials} trials: median wall {statistics.median(walls):.3f} s "

@@ -79,6 +79,7 @@ def _loss_plot(losses: list[float], tc: TrainConfig, path: Path) -> None:
         ax.axvline(r * tc.epochs_per_round, color="0.85", lw=0.5, zorder=0)
     ax.set_xlabel("optimisation step (new batch of graphs at each grey line)")
     ax.set_ylabel("weighted BCE")
+    ax.set_yscale("log")
     ax.legend(frameon=False)
     fig.tight_layout()
     fig.savefig(path)
