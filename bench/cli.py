@@ -50,11 +50,16 @@ def run(
                                           help="Worker processes [default: number of cores]."),
     executor: str = typer.Option("local", "--executor", help="local (process pool) or serial (this process)."),
     record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
+    em_mode: Optional[str] = typer.Option(None, "--em-mode",
+                                          help="EM forward simulation: belief or oracle [default: the profile's]."),
+    weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
+                                           help="GCN weights [default: the ones shipped for the profile]."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
     try:
         plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
-                        out=out, name=name, workers=workers, executor=executor, record=record)
+                        out=out, name=name, workers=workers, executor=executor, record=record,
+                        em_mode=em_mode, weights=weights)
     except UsageError as exc:
         _fail(str(exc))
     err = Console(stderr=True)
@@ -129,6 +134,100 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
             typer.echo(d)
         raise typer.Exit(1)
     typer.echo(f"identical tables (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
+
+
+@app.command()
+def dataset(
+    out: Path = typer.Argument(Path("recordings/datasets/paper40"), help="Dataset folder (created; resumed)."),
+    maps: str = typer.Option("500", "--maps", metavar="N", help="Training maps (EM-teacher trials), N >= 1."),
+    map_size: float = typer.Option(40.0, "--map-size", help="Map side, metres."),
+    profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
+    seed: str = typer.Option("0", "--seed", help="Root seed of the training domain (never an evaluation seed)."),
+    workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes [default: cores]."),
+) -> None:
+    """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
+    from bench.dataset import DatasetSpec, generate
+    from bench.executors import available_cores
+    from bench.runner import _int
+    from explore.config import PROFILES, make_config
+
+    try:
+        n_maps = _int(maps, "--maps", 1)
+        root = _int(seed, "--seed", 0)
+        n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
+    except UsageError as exc:
+        _fail(str(exc))
+    if profile not in PROFILES:
+        _fail(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    try:
+        make_config(profile, map_size)
+    except ValueError as exc:
+        _fail(f"invalid configuration: {exc}")
+    err = Console(stderr=True)
+    columns = (TextColumn("[bold]maps"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("decisions {task.fields[decisions]}"), TimeElapsedColumn())
+    with Progress(*columns, console=err) as progress:
+        task = progress.add_task("maps", total=n_maps, decisions=0)
+
+        def prog(done: int, total: int, decisions: int) -> None:
+            progress.update(task, completed=done, decisions=decisions)
+
+        try:
+            summary = generate(out, n_maps, DatasetSpec(profile, map_size, root), n_workers, prog)
+        except ValueError as exc:
+            _fail(str(exc))
+        except OSError as exc:
+            _fail(f"cannot write {out}: {exc.strerror or exc}")
+    typer.echo(f"dataset folder: {out} ({summary['generated']} maps generated now, "
+               f"{summary['decisions_generated']} decisions)")
+
+
+@app.command()
+def train(
+    data: Path = typer.Argument(..., help="A dataset folder made by `explore-bench dataset`."),
+    out: Path = typer.Option(Path("recordings/gcn/gcn.pt"), "--out", help="Weight file to write."),
+    rounds: int = typer.Option(20, "--rounds", help="Rounds: a new random batch of graphs each."),
+    batch_graphs: int = typer.Option(32, "--batch-graphs", help="Graphs per batch."),
+    epochs: int = typer.Option(500, "--epochs", help="Optimisation steps on each batch."),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate."),
+    hidden: int = typer.Option(1000, "--hidden", help="Hidden units of the first convolution."),
+    loss_nodes: str = typer.Option("all", "--loss-nodes", help="all (labels of poses/landmarks are 0) or frontiers."),
+    heldout: float = typer.Option(0.1, "--heldout", help="Fraction of maps held out for evaluation."),
+    seed: int = typer.Option(0, "--seed", help="Training seed."),
+) -> None:
+    """Train the GCN (the paper's schedule by default); write weights, loss curve and model card."""
+    from bench.training import train_from_dataset
+    from explore.gcn import TrainConfig
+
+    if min(rounds, batch_graphs, epochs, hidden) < 1 or lr <= 0 or not (0 <= heldout < 1):
+        _fail("--rounds, --batch-graphs, --epochs, --hidden must be >= 1, --lr > 0, --heldout in [0, 1)")
+    if loss_nodes not in ("all", "frontiers"):
+        _fail(f"--loss-nodes must be all or frontiers, got {loss_nodes!r}")
+    if out.exists() and out.is_dir():
+        _fail(f"--out {out} is a folder; give a file name")
+    if not (data / "dataset.json").is_file():
+        _fail(f"{data} is not a dataset folder (no dataset.json)")
+    tc = TrainConfig(rounds=rounds, batch_graphs=batch_graphs, epochs_per_round=epochs, lr=lr, hidden=hidden,
+                     loss_nodes=loss_nodes, seed=seed)
+    err = Console(stderr=True)
+    columns = (TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn())
+    with Progress(*columns, console=err) as progress:
+        task = progress.add_task("train", total=rounds * epochs, loss=float("nan"))
+
+        def prog(step: int, total: int, loss: float) -> None:
+            if step % 25 == 0 or step == total:
+                progress.update(task, completed=step, loss=loss)
+
+        try:
+            card = train_from_dataset(data, out, tc, heldout, prog)
+        except ValueError as exc:
+            _fail(str(exc))
+    h = card["heldout_top1_label_rate"]
+    if h:
+        typer.echo(f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
+                   f"random {h['random']:.3f}, nearest {h['nearest']:.3f}")
+    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})")
 
 
 @app.command("policies")

@@ -10,7 +10,7 @@ import math
 import shlex
 import sys
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable
@@ -41,6 +41,7 @@ class RunPlan:
     workers: int
     record: bool = True
     notes: list[str] = field(default_factory=list)
+    em_mode: str | None = None
 
     @property
     def path(self) -> Path:
@@ -55,6 +56,11 @@ class RunPlan:
                 "--workers", str(self.workers), "--executor", self.executor]
         if not self.record:
             args.append("--no-record")
+        any_cfg = next(iter(self.configs.values()))
+        if self.em_mode is not None:
+            args += ["--em-mode", any_cfg.em.mode]
+        if any_cfg.graph.weights is not None:
+            args += ["--weights", any_cfg.graph.weights]
         return shlex.join(args)
 
     def config_dicts(self) -> dict[str, Any]:
@@ -112,7 +118,8 @@ def policy_problem(name: str, configs: dict[float, Config]) -> str | None:
 
 def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
              seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
-             workers: str | int | None = None, executor: str = "local", record: bool = True) -> RunPlan:
+             workers: str | int | None = None, executor: str = "local", record: bool = True,
+             em_mode: str | None = None, weights: str | Path | None = None) -> RunPlan:
     """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
     UsageError before writing anything, except creating ``out`` when it is missing."""
     if profile not in PROFILES:
@@ -136,8 +143,15 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if em_mode is not None and em_mode not in ("belief", "oracle"):
+        raise UsageError(f"--em-mode must be belief or oracle, got {em_mode!r}")
     try:
         configs = {float(s): make_config(profile, float(s)) for s in sorted(set(sizes))}
+        if em_mode is not None:
+            configs = {s: replace(c, em=replace(c.em, mode=em_mode)) for s, c in configs.items()}
+        if weights is not None:
+            wpath = str(Path(weights).resolve())
+            configs = {s: replace(c, graph=replace(c.graph, weights=wpath)) for s, c in configs.items()}
     except ValueError as exc:
         raise UsageError(f"invalid configuration: {exc}") from None
     usable, notes = [], []
@@ -145,7 +159,9 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         problem = policy_problem(p, configs)
         if problem is None:
             usable.append(p)
-        elif policies is None:  # the default "every policy": skip what cannot run here, and say so
+        elif policies is None and not (p == "gcn" and weights is not None):
+            # the default "every policy": skip what cannot run here, and say so (but weights the user
+            # named must work)
             notes.append(f"skipping policy {p!r}: {problem}")
         else:
             raise UsageError(f"policy {p!r} cannot run: {problem}")
@@ -156,7 +172,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         raise UsageError(f"--name must be a plain folder name, got {name!r}")
     out = Path(out)
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes)
+    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes, em_mode)
     try:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
     except RunConflict as exc:

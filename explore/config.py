@@ -153,6 +153,8 @@ class GraphConfig:
     hidden: int = 1000
     dropout: float = 0.5
     positive_weight: float = 21.0
+    weights: str | None = None
+    """GCN weight file for the gcn policy; None takes the weights shipped for the profile."""
 
 
 @dataclass(frozen=True)

@@ -320,7 +320,8 @@ class GCNPolicy:
 
     def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
         self.cfg = cfg
-        self.model, self.meta = load_weights(Path(weights) if weights else shipped_weights(cfg.profile), cfg)
+        path = weights or cfg.graph.weights
+        self.model, self.meta = load_weights(Path(path) if path else shipped_weights(cfg.profile), cfg)
         self.scorer = FrontierScorer(self.model, cfg.graph.self_loop_weight)
 
     def decide(self, state: DecisionState) -> Decision:
