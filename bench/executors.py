@@ -63,6 +63,8 @@ class SerialExecutor:
     def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
         on_event = on_event or _noop
         results: dict[TrialSpec, TrialResult] = {}
+        if jobs:
+            _warm_worker()
         for job in jobs:
             on_event("start", job.spec, None)
             results[job.spec] = run_job(job)
@@ -85,6 +87,13 @@ def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
                 os.environ[k] = v
 
 
+def _warm_worker() -> None:
+    """Pool initialiser: load the numba kernels before the first trial is timed."""
+    from explore.episode import warmup
+
+    warmup()
+
+
 class LocalExecutor:
     """A process pool of ``workers`` spawned interpreters."""
 
@@ -94,7 +103,7 @@ class LocalExecutor:
 
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                      max_tasks_per_child=self.max_tasks_per_child)
+                                      max_tasks_per_child=self.max_tasks_per_child, initializer=_warm_worker)
 
     def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
         on_event = on_event or _noop

@@ -287,3 +287,18 @@ def run_trial(cfg: Config, root_seed: int, trial: int, policy_name: str,
     seeds = TrialSeeds(root_seed, cfg.world.map_size, trial)
     policy = make_policy(policy_name, cfg, seeds.policy_rng(policy_name), **policy_kwargs)
     return run_episode(cfg, seeds, policy, observer)
+
+
+def warmup() -> None:
+    """Load (or compile, the first time on a machine) the numba kernels on a tiny problem, so that
+    the first trial of a process does not carry that cost in its wall time. Pure: no state kept."""
+    from explore.config import make_config
+    from explore.robot import Measurements
+
+    cfg = make_config("paper", 20)
+    grid = Grid.from_config(cfg)
+    slam = Slam(cfg, np.zeros(3), Measurements(np.array([0]), np.array([0.5]), np.array([2.0])))
+    slam.step(np.array([1.0, 0.0, 0.1]), Measurements(np.array([0]), np.array([0.6]), np.array([1.5])))
+    marg = slam.marginals()
+    build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks)
+

@@ -112,7 +112,12 @@ _REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": Ran
 
 
 def register(name: str, factory: PolicyFactory) -> None:
+    """Add a policy (e.g. a user's own) under ``name``; ``unregister`` removes it again."""
     _REGISTRY[name] = factory
+
+
+def unregister(name: str) -> None:
+    _REGISTRY.pop(name, None)
 
 
 def policy_names() -> list[str]:
