@@ -95,3 +95,43 @@ def test_train_writes_weights_curve_and_card_and_gcn_runs(tiny_dataset, tmp_path
 def test_load_dataset_rejects_a_foreign_folder(tmp_path):
     with pytest.raises(ValueError, match="not a dataset folder"):
         load_dataset(tmp_path)
+
+
+def test_shipped_weights_load_for_the_paper_profile():
+    from explore.gcn import shipped_weights
+
+    model, meta = load_weights(shipped_weights("paper"), make_config("paper", 40))
+    assert meta["profile"] == "paper" and meta["hidden"] == 1000
+    assert meta["card"]["dataset"]["maps"] >= 500
+    assert not model.training
+
+
+@pytest.mark.parametrize("content,needle", [(None, "not found"), (b"garbage", "corrupt")])
+def test_run_with_bad_weights_is_one_line_and_exit_2(tmp_path, content, needle):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    w = tmp_path / "w.pt"
+    if content is not None:
+        w.write_bytes(content)
+    res = CliRunner().invoke(app, ["run", "--trials", "1", "--policies", "gcn", "--weights", str(w),
+                                   "--out", str(tmp_path / "out"), "--name", "x", "--executor", "serial"])
+    assert res.exit_code == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0]
+    assert not (tmp_path / "out" / "x").exists()
+
+
+def test_train_and_dataset_bad_input(tmp_path):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    r = CliRunner()
+    res = r.invoke(app, ["train", str(tmp_path), "--out", str(tmp_path / "w.pt")])
+    assert res.exit_code == 2 and "not a dataset folder" in res.stderr
+    res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "0"])
+    assert res.exit_code == 2 and "--maps" in res.stderr
+    res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "1", "--profile", "nope"])
+    assert res.exit_code == 2 and "unknown profile" in res.stderr
