@@ -1,6 +1,6 @@
 """Timing of the science core: whole trials and the split of one step.
 
-Run ``python -m bench.timing`` (``--help`` for options). It prints
+Run ``explore-bench timing`` or ``python -m bench.timing`` (``--help`` for options). It prints
 
 * the median wall time and step count of whole 40 m nearest-frontier trials;
 * the median time per step split into SLAM update, marginal recovery, virtual-map rebuild and
@@ -112,7 +112,8 @@ def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="explore-bench timing", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", default="paper")
     ap.add_argument("--trials", type=int, default=10, help="whole 40 m trials for the median")
     ap.add_argument("--seed", type=int, default=0)
