@@ -230,6 +230,34 @@ def train(
     typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})")
 
 
+@app.command()
+def report(
+    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", help="Run folders (same seed and profile)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Report folder [default: <first RUN_DIR>/report]."),
+    rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Also write the aggregated curves to report.rrd."),
+) -> None:
+    """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against EM."""
+    from bench.report import ReportError, build_report
+
+    err = Console(stderr=True)
+    columns = (TextColumn("[bold]report"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stage]}"),
+               TimeElapsedColumn())
+    try:
+        with Progress(*columns, console=err, transient=True) as progress:
+            task = progress.add_task("report", total=None, stage="reading tables")
+
+            def stage(name: str) -> None:
+                progress.update(task, stage=name)
+                progress.advance(task)
+
+            result = build_report(run_dirs, out, rrd=rrd, progress=stage)
+    except ReportError as exc:
+        _fail(str(exc))
+    for note in result.notes:
+        err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
+    typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")
+
+
 @app.command("policies")
 def list_policies() -> None:
     """List the registered policies."""
