@@ -258,6 +258,60 @@ def report(
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")
 
 
+@app.command()
+def view(
+    run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder (made by `explore-bench run`)."),
+    map_size: Optional[str] = typer.Option(None, "--map-size", metavar="M",
+                                           help="Map side, metres [default: the run's smallest]."),
+    trial: Optional[str] = typer.Option(None, "--trial", metavar="K", help="Trial index [default: the lowest]."),
+    policy: Optional[list[str]] = typer.Option(None, "--policy", metavar="P",
+                                               help="A policy to open (repeat, or comma-separate) "
+                                                    "[default: every policy of the trial]."),
+    web: bool = typer.Option(False, "--web", help="Serve the web viewer even where a native one could start."),
+    screenshot: Optional[Path] = typer.Option(None, "--screenshot", metavar="PNG",
+                                              help="Instead: serve, screenshot the viewer in headless "
+                                                   "Chromium (see .ci/install-viewer), write PNG, stop."),
+) -> None:
+    """Open one trial's recordings in the Rerun viewer (native, or the web viewer on 127.0.0.1)."""
+    from bench import viewer
+
+    try:
+        sel = viewer.select(run_dir, map_size, trial, policy)
+    except UsageError as exc:
+        _fail(str(exc))
+    if screenshot is not None and (screenshot.is_dir() or screenshot.suffix.lower() != ".png"):
+        _fail(f"--screenshot must name a .png file, got {screenshot}")
+    for note in sel.notes:
+        typer.echo(note, err=True)
+    typer.echo(f"opening {sel.describe()}", err=True)
+    if screenshot is not None:
+        try:
+            shot = viewer.screenshot(list(sel.files), screenshot)
+        except UsageError as exc:
+            _fail(str(exc))
+        except RuntimeError as exc:
+            typer.echo(f"explore-bench: {exc}", err=True)
+            raise typer.Exit(1)
+        typer.echo(f"screenshot: {screenshot} ({shot.seconds:.0f} s until the viewer showed the recording)")
+        return
+    code = viewer.open_recordings(list(sel.files), web=web, echo=typer.echo,
+                                  note=lambda line: typer.echo(line, err=True))
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command(add_help_option=False,
+             context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def timing(ctx: typer.Context) -> None:
+    """Time the science core: whole trials, the split of a step, the GCN decision (timing --help)."""
+    from bench.timing import main as timing_main
+
+    try:
+        timing_main(list(ctx.args))
+    except SystemExit as exc:  # argparse: --help or bad arguments
+        raise typer.Exit(2 if exc.code not in (0, None) else 0)
+
+
 @app.command("policies")
 def list_policies() -> None:
     """List the registered policies."""
