@@ -74,7 +74,7 @@ PAIRED = ("final_landmark_uncertainty", "final_max_pose_uncertainty", "final_map
           "distance", "steps", "distance_to_target", "decisions", "decision_time_mean_s")
 FIG5_SIZES = (60.0, 80.0, 100.0)
 FIG4D_SIZES = (40.0, 60.0, 80.0, 100.0)
-GRID_POINTS = 300
+GRID_POINTS = 200
 N_BOOT = 10_000
 BOOT_SEED = 0
 APPLICATION_ID = "explore_bench_report"
@@ -515,12 +515,13 @@ def _plt():
     import matplotlib.pyplot as plt
 
     plt.rcParams["svg.hashsalt"] = "explore-bench"
+    plt.rcParams["svg.fonttype"] = "none"  # text stays text: smaller files
     return plt
 
 
 def _save(fig, out: Path, stem: str) -> list[Path]:
     paths = [out / f"{stem}.png", out / f"{stem}.svg"]
-    fig.savefig(paths[0], dpi=110, metadata={"Software": None})
+    fig.savefig(paths[0], dpi=100, metadata={"Software": None})
     fig.savefig(paths[1], metadata={"Date": None})
     _plt().close(fig)
     return paths

@@ -187,19 +187,31 @@ def _rewrite(path: Path, name: str, fn) -> None:
     pq.write_table(fn(table), path / f"{name}.parquet")
 
 
+def _stats(run_dirs: list[Path], out: Path):
+    """The statistics and tables of a report, without the figures (fast)."""
+    data = R.load_runs(run_dirs)
+    rows = R.summarize(data)
+    pairs, notes = R.paired_all(data)
+    out.mkdir()
+    R.write_tables(data, rows, pairs, data.notes + notes, out, [])
+    return pairs, data.notes + notes
+
+
 def test_pairing_ignores_row_order_and_leaves_out_a_missing_trial(tiny_runs, tmp_path):
     run40, _ = tiny_runs
-    base = R.build_report([run40], tmp_path / "a", rrd=False)
+    base, _ = _stats([run40], tmp_path / "a")
     # the same tables with every row shuffled give the same statistics
     shuffled = tmp_path / "shuffled"
     shutil.copytree(run40, shuffled)
     rng = np.random.default_rng(5)
     for name in ("steps", "decisions", "trials"):
         _rewrite(shuffled, name, lambda t: t.take(pa.array(rng.permutation(t.num_rows))))
-    again = R.build_report([shuffled], tmp_path / "b", rrd=False)
-    assert [(p.map_size, p.policy, p.quantity, p.trials, p.differences) for p in again.pairs] == \
-           [(p.map_size, p.policy, p.quantity, p.trials, p.differences) for p in base.pairs]
-    assert (tmp_path / "a" / "summary.csv").read_text() == (tmp_path / "b" / "summary.csv").read_text()
+    again, _ = _stats([shuffled], tmp_path / "b")
+    assert [(p.map_size, p.policy, p.quantity, p.trials, p.differences) for p in again] == \
+           [(p.map_size, p.policy, p.quantity, p.trials, p.differences) for p in base]
+    assert len(base) == 2 * len(R.PAIRED) and all(p.trials == (0, 1) for p in base)
+    a, b = (tmp_path / "a" / "summary.csv").read_text(), (tmp_path / "b" / "summary.csv").read_text()
+    assert a == b
 
     # trial 1 of random failed: it is left out of random's pairs (and said), the others are unchanged
     holed = tmp_path / "holed"
@@ -213,13 +225,13 @@ def test_pairing_ignores_row_order_and_leaves_out_a_missing_trial(tiny_runs, tmp
         return pa.Table.from_pylist(rows, schema=t.schema)
 
     _rewrite(holed, "trials", fail_random_1)
-    res = R.build_report([holed], tmp_path / "c", rrd=False)
-    rnd = [p for p in res.pairs if p.policy == "random" and p.quantity == "distance"][0]
+    pairs, notes = _stats([holed], tmp_path / "c")
+    rnd = [p for p in pairs if p.policy == "random" and p.quantity == "distance"][0]
     assert rnd.trials == (0,) and rnd.left_out == (1,)
-    near = [p for p in res.pairs if p.policy == "nearest" and p.quantity == "distance"][0]
+    near = [p for p in pairs if p.policy == "nearest" and p.quantity == "distance"][0]
     assert near.trials == (0, 1)
-    assert any("trials 1 finished for only one" in n for n in res.notes)
-    assert any("trial 1 random: failed (RuntimeError: injected)" in n for n in res.notes)
+    assert any("trials 1 finished for only one" in n for n in notes)
+    assert any("trial 1 random: failed (RuntimeError: injected)" in n for n in notes)
     assert "| random | 1 (+1 failed) |" in (tmp_path / "c" / "summary.md").read_text()
 
 
