@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from bench.runner import UsageError, execute, plan_run, policy_summary
+from bench.runner import UsageError, execute, plan_run, policy_summary, start_executor
 from bench.trials import TrialResult, TrialSpec
 
 app = typer.Typer(name="explore-bench", add_completion=False, no_args_is_help=True,
@@ -47,8 +47,12 @@ def run(
     name: Optional[str] = typer.Option(None, "--name", help="Run folder name [default: run-<timestamp>]. "
                                        "An existing folder of the same request is resumed."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
-                                          help="Worker processes [default: number of cores]."),
-    executor: str = typer.Option("local", "--executor", help="local (process pool) or serial (this process)."),
+                                          help="Worker processes [default: number of cores; with ray, every CPU "
+                                          "of the cluster]."),
+    executor: str = typer.Option("local", "--executor",
+                                 help="local (process pool), serial (this process) or ray (needs the ray extra)."),
+    address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
+                                          help="Ray cluster for --executor ray [default: start a local Ray]."),
     record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
     em_mode: Optional[str] = typer.Option(None, "--em-mode",
                                           help="EM forward simulation: belief or oracle [default: the profile's]."),
@@ -59,7 +63,9 @@ def run(
     try:
         plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
                         out=out, name=name, workers=workers, executor=executor, record=record,
-                        em_mode=em_mode, weights=weights)
+                        em_mode=em_mode, weights=weights, address=address)
+        # a local Ray, or the connection to the cluster at --address, before anything is written
+        pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     except UsageError as exc:
         _fail(str(exc))
     err = Console(stderr=True)
@@ -89,7 +95,7 @@ def run(
             progress.update(task, **state)
 
         try:
-            outcome = execute(plan, on_event=on_event, on_plan=on_plan)
+            outcome = execute(plan, on_event=on_event, on_plan=on_plan, executor=pool)
         except UsageError as exc:
             _fail(str(exc))
         except KeyboardInterrupt:

@@ -12,18 +12,36 @@ The returned dict is keyed by spec; callers order it by spec key, never by compl
   (including those that replace retired ones) inherits them before it imports anything. At most
   ``workers`` jobs are in flight, so "running" in the progress bar is exact.
 
-A Ray executor will fit the same interface (``ray.remote(run_job)``, results keyed by spec).
+* ``RayExecutor``: each job is a Ray task (one CPU, no retries, workers recycled with
+  ``max_calls``) on the cluster at ``address`` ("auto" or the head's "HOST:PORT"), or on a
+  local Ray started for the run (on 127.0.0.1) when there is none. Ray is an optional extra
+  (``pip install -e ".[ray]"``). A task writes its recording to a temporary folder on its node and
+  sends the bytes back; this process writes every file of the run folder, so the nodes need no
+  shared filesystem, only the same project installed.
+
+Every executor has ``start()`` (connect; raises ``ExecutorUnavailable`` with one line for the user,
+before anything is written) and ``close()``; ``run`` starts it if needed. Workers of every kind
+import the plugin modules named in ``$EXPLORE_BENCH_PLUGINS`` (e.g. one that registers a policy)
+before their first trial, then warm up the numba kernels.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib
+import importlib.util
 import multiprocessing as mp
 import os
+import re
+import socket
+import tempfile
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
-from typing import Iterator, Protocol
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Iterator, Protocol
 
 from bench.trials import TrialJob, TrialResult, TrialSpec, run_job
 
@@ -38,7 +56,28 @@ THREAD_ENV = {
     "NUMEXPR_NUM_THREADS": "1",
     "NUMBA_NUM_THREADS": "1",
 }
-EXECUTORS = ("serial", "local")
+EXECUTORS = ("serial", "local", "ray")
+#: Comma-separated modules that every worker (and the CLI) imports first, e.g. to register policies.
+PLUGINS_ENV = "EXPLORE_BENCH_PLUGINS"
+#: The Ray the ``ray`` extra pins (pyproject.toml), for the messages.
+RAY_REQUIREMENT = "ray==2.60.1"
+RAY_MISSING = ("--executor ray needs Ray, which is not installed here: "
+               "pip install -e '.[ray]' (" + RAY_REQUIREMENT + ")")
+
+
+class ExecutorUnavailable(Exception):
+    """The executor cannot start here (Ray missing, no cluster at the address): one line for the user."""
+
+
+def load_plugins() -> list[str]:
+    """Import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated), in order, and
+    return their names. A plugin registers its policies on import (``explore.policies.register``);
+    since every worker calls this before its first trial, a plugin's policy exists in spawned
+    workers and on Ray nodes too (the module must be importable there). Raises ImportError."""
+    names = [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]
+    for name in names:
+        importlib.import_module(name)
+    return names
 
 
 def available_cores() -> int:
@@ -49,7 +88,15 @@ def available_cores() -> int:
 
 
 class Executor(Protocol):
+    info: dict[str, Any]
+
+    def start(self) -> None:
+        ...
+
     def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+        ...
+
+    def close(self) -> None:
         ...
 
 
@@ -60,6 +107,15 @@ def _noop(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
 class SerialExecutor:
     """Run every job in this process, in spec order."""
 
+    def __init__(self) -> None:
+        self.info: dict[str, Any] = {}
+
+    def start(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
     def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
         on_event = on_event or _noop
         results: dict[TrialSpec, TrialResult] = {}
@@ -67,9 +123,25 @@ class SerialExecutor:
             _warm_worker()
         for job in jobs:
             on_event("start", job.spec, None)
-            results[job.spec] = run_job(job)
+            results[job.spec] = run_measured(job)
             on_event("done", job.spec, results[job.spec])
         return results
+
+
+def peak_rss_mb() -> float:
+    """The peak resident memory of this process so far, MiB (Linux reports ru_maxrss in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_measured(job: TrialJob) -> TrialResult:
+    """``run_job`` plus the worker's peak resident memory at the end of the trial, in the result's
+    summary as ``worker_peak_rss_mb`` (so in the manifest entry): the peak over the worker's life so
+    far, i.e. over this trial and the ones the worker ran before it (at most ``max_tasks_per_child``)."""
+    result = run_job(job)
+    result.summary["worker_peak_rss_mb"] = round(peak_rss_mb(), 1)
+    return result
 
 
 @contextmanager
@@ -88,9 +160,10 @@ def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
 
 
 def _warm_worker() -> None:
-    """Pool initialiser: load the numba kernels before the first trial is timed."""
+    """Pool initialiser: import the plugins, load the numba kernels before the first trial is timed."""
     from explore.episode import warmup
 
+    load_plugins()
     warmup()
 
 
@@ -100,6 +173,13 @@ class LocalExecutor:
     def __init__(self, workers: int | None = None, max_tasks_per_child: int = 25) -> None:
         self.workers = max(1, workers or available_cores())
         self.max_tasks_per_child = max_tasks_per_child
+        self.info: dict[str, Any] = {}
+
+    def start(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
@@ -123,7 +203,7 @@ class LocalExecutor:
                     while queue and len(in_flight) < workers:
                         job = queue[-1]
                         try:
-                            fut = pool.submit(run_job, job)
+                            fut = pool.submit(run_measured, job)
                         except cf.process.BrokenProcessPool:  # a worker died: start a new pool
                             pool.shutdown(wait=False, cancel_futures=True)
                             pool = self._pool(workers)
@@ -153,9 +233,193 @@ class LocalExecutor:
         return results
 
 
-def make_executor(name: str, workers: int | None = None) -> Executor:
+# -- Ray ------------------------------------------------------------------------------------------
+_ADDRESS = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>[0-9]{1,5})$")
+
+
+def ray_available() -> bool:
+    """Whether Ray can be imported here (the ``ray`` extra is installed)."""
+    try:
+        return importlib.util.find_spec("ray") is not None
+    except (ImportError, ValueError):  # a ray entry of None in sys.modules, a broken install
+        return False
+
+
+def check_address(address: str) -> tuple[str, int] | None:
+    """Validate ``--address``: "auto" (None: Ray finds the cluster this machine belongs to) or
+    "HOST:PORT" of the cluster's head node (its GCS port, 6379 by default) ((host, port)). Raises
+    ValueError with one line for the user."""
+    if address == "auto":
+        return None
+    m = _ADDRESS.match(address.strip())
+    if m is None or not 1 <= int(m["port"]) <= 65535:
+        raise ValueError(f"--address must be auto or HOST:PORT, got {address!r}")
+    return m["host"].strip("[]"), int(m["port"])
+
+
+def _resolve_auto() -> tuple[str, int] | None:
+    """Where "--address auto" leads ($RAY_ADDRESS, else the cluster last started on this machine),
+    as (host, port); None if this Ray does not say. Raises ConnectionError if there is none."""
+    try:
+        from ray._private.services import canonicalize_bootstrap_address
+    except ImportError:  # a Ray without this helper: let ray.init find it
+        return None
+    found = canonicalize_bootstrap_address("auto")
+    if not found or ":" not in found:
+        return None
+    host, _, port = found.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def _reachable(host: str, port: int, timeout_s: float = 5.0) -> str | None:
+    """None if something accepts a TCP connection at host:port, else why not (one line)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return None
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+
+
+_RAY_WARM = False
+
+
+def _ray_trial(job: TrialJob) -> tuple[TrialResult, bytes | None]:
+    """The Ray task: run one job with its recording in a temporary folder on the worker's node,
+    and return the result with the recording's bytes (the driver writes them into the run folder)."""
+    global _RAY_WARM
+    if not _RAY_WARM:
+        _warm_worker()
+        _RAY_WARM = True
+    with tempfile.TemporaryDirectory(prefix="explore-bench-") as tmp:
+        result = run_measured(replace(job, run_dir=tmp))
+        data = (Path(tmp) / result.rrd).read_bytes() if result.rrd is not None else None
+    return result, data
+
+
+class RayExecutor:
+    """Trials as Ray tasks on a cluster (``address``) or on a local Ray started for the run.
+
+    At most ``workers`` tasks are in flight (default: every CPU of the cluster), so "running" in the
+    progress bar is exact. A task uses one CPU and one thread for numpy/BLAS, numba and torch (the
+    thread variables are the job's runtime environment), is not retried, and a worker process is
+    replaced after ``max_calls`` tasks. ``info`` says what was started or joined, and how long that
+    took (the start-up overhead)."""
+
+    def __init__(self, workers: int | None = None, address: str | None = None, max_calls: int = 25) -> None:
+        self.workers = workers
+        self.address = address
+        self.max_calls = max_calls
+        self.info: dict[str, Any] = {}
+        self._owns_ray = False
+        self._started = False
+
+    def start(self) -> None:
+        if self._started:
+            return
+        if not ray_available():
+            raise ExecutorUnavailable(RAY_MISSING)
+        if self.address is not None:
+            # fail at once with one line, where ray.init would retry a dead address for minutes
+            try:
+                target = check_address(self.address) or _resolve_auto()
+            except (ValueError, ConnectionError) as exc:
+                raise ExecutorUnavailable(f"--address {self.address}: {str(exc).splitlines()[0]}") from None
+            if target is not None:
+                why = _reachable(*target)
+                if why is not None:
+                    where = self.address if self.address != "auto" else f"auto ({target[0]}:{target[1]})"
+                    raise ExecutorUnavailable(f"no Ray cluster answers at --address {where}: {why}")
+        t0 = time.perf_counter()
+        import logging
+
+        import ray
+
+        env = dict(THREAD_ENV)
+        if os.environ.get(PLUGINS_ENV):
+            env[PLUGINS_ENV] = os.environ[PLUGINS_ENV]
+        options: dict[str, Any] = dict(runtime_env={"env_vars": env}, log_to_driver=False,
+                                       logging_level=logging.WARNING, include_dashboard=False)
+        if ray.is_initialized():  # this process is already connected (a notebook, a test): use it
+            pass
+        elif self.address is None:  # a new local Ray for this run (even if $RAY_ADDRESS names a cluster)
+            ray.init(address="local", num_cpus=self.workers or available_cores(), _node_ip_address="127.0.0.1",
+                     **options)
+            self._owns_ray = True
+        else:
+            try:
+                ray.init(address=self.address, **options)
+            except (ConnectionError, RuntimeError) as exc:
+                raise ExecutorUnavailable(
+                    f"cannot connect to Ray at --address {self.address}: {str(exc).splitlines()[0]}") from None
+            self._owns_ray = True  # our connection: closing it leaves the cluster running
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        if cpus < 1:
+            self.close()
+            raise ExecutorUnavailable(f"the Ray cluster at {self.address or 'this machine'} has no CPUs")
+        self._task = ray.remote(num_cpus=1, max_retries=0, max_calls=self.max_calls)(_ray_trial)
+        self._started = True
+        self.info = {"address": self.address or "local", "cluster_cpus": cpus,
+                     "started_local_ray": self.address is None and self._owns_ray,
+                     "startup_s": round(time.perf_counter() - t0, 3), "ray": ray.__version__}
+
+    def close(self) -> None:
+        if self._owns_ray:
+            import ray
+
+            ray.shutdown()
+            self._owns_ray = False
+        self._started = False
+
+    def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+        on_event = on_event or _noop
+        results: dict[TrialSpec, TrialResult] = {}
+        if not jobs:
+            return results
+        started_here = not self._started
+        self.start()
+        import ray
+
+        cap = max(1, self.workers or self.info["cluster_cpus"])
+        queue = list(reversed(jobs))
+        in_flight: dict[Any, TrialJob] = {}
+        try:
+            while queue or in_flight:
+                while queue and len(in_flight) < cap:
+                    job = queue.pop()
+                    in_flight[self._task.remote(job)] = job
+                    on_event("start", job.spec, None)
+                ready, _ = ray.wait(list(in_flight), num_returns=1)
+                for ref in ready:
+                    job = in_flight.pop(ref)
+                    try:
+                        result, data = ray.get(ref)
+                        if data is not None:
+                            from bench.store import atomic_write_bytes
+
+                            atomic_write_bytes(Path(job.run_dir) / result.rrd, data)
+                    except Exception as exc:  # the worker died (killed, out of memory), or a write failed
+                        result = TrialResult(job.spec, "failed",
+                                             error=f"worker failed: {type(exc).__name__}: {exc}".splitlines()[0],
+                                             traceback=traceback.format_exc())
+                    results[job.spec] = result
+                    on_event("done", job.spec, result)
+        except BaseException:
+            for ref in in_flight:
+                ray.cancel(ref, force=True)
+            raise
+        finally:
+            if started_here:
+                self.close()
+        return results
+
+
+def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Executor:
+    if address is not None and name != "ray":
+        raise ValueError(f"--address is for --executor ray, not {name!r}")
     if name == "serial":
         return SerialExecutor()
     if name == "local":
         return LocalExecutor(workers)
+    if name == "ray":
+        return RayExecutor(workers, address)
     raise ValueError(f"--executor must be one of {', '.join(EXECUTORS)}, got {name!r}")

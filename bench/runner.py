@@ -22,7 +22,8 @@ import numpy as np
 from explore.config import PROFILES, Config, make_config
 from explore.policies import make_policy, policy_names
 
-from bench.executors import EXECUTORS, available_cores, make_executor
+from bench.executors import (EXECUTORS, RAY_MISSING, Executor, ExecutorUnavailable, available_cores,
+                             check_address, load_plugins, make_executor, ray_available)
 from bench.store import RunConflict, RunFolder, versions
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec
 
@@ -38,10 +39,11 @@ class RunPlan:
     out: Path
     name: str
     executor: str
-    workers: int
+    workers: int | None  # None: every CPU of the Ray cluster
     record: bool = True
     notes: list[str] = field(default_factory=list)
     em_mode: str | None = None
+    address: str | None = None
 
     @property
     def path(self) -> Path:
@@ -52,8 +54,12 @@ class RunPlan:
         r = self.request.to_dict()
         args = ["explore-bench", "run", "--trials", str(r["trials"]), "--policies", ",".join(r["policies"]),
                 "--map-sizes", ",".join(f"{s:g}" for s in r["map_sizes"]), "--profile", r["profile"],
-                "--seed", str(r["seed"]), "--out", str(self.out), "--name", self.name,
-                "--workers", str(self.workers), "--executor", self.executor]
+                "--seed", str(r["seed"]), "--out", str(self.out), "--name", self.name]
+        if self.workers is not None:
+            args += ["--workers", str(self.workers)]
+        args += ["--executor", self.executor]
+        if self.address is not None:
+            args += ["--address", self.address]
         if not self.record:
             args.append("--no-record")
         any_cfg = next(iter(self.configs.values()))
@@ -119,9 +125,15 @@ def policy_problem(name: str, configs: dict[float, Config]) -> str | None:
 def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
              seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
              workers: str | int | None = None, executor: str = "local", record: bool = True,
-             em_mode: str | None = None, weights: str | Path | None = None) -> RunPlan:
+             em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None) -> RunPlan:
     """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
-    UsageError before writing anything, except creating ``out`` when it is missing."""
+    UsageError before writing anything, except creating ``out`` when it is missing. The plugin
+    modules of ``$EXPLORE_BENCH_PLUGINS`` are imported first (their policies are then known)."""
+    try:
+        load_plugins()
+    except Exception as exc:  # a plugin that cannot be imported is bad input
+        raise UsageError(f"cannot import a plugin of $EXPLORE_BENCH_PLUGINS: {type(exc).__name__}: "
+                         f"{exc}".splitlines()[0]) from None
     if profile not in PROFILES:
         raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     n_trials = _int(trials, "--trials", 1)
@@ -140,9 +152,22 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             raise UsageError(f"--map-sizes must be positive, got {item}")
         sizes.append(size)
     root = _int(seed, "--seed", 0)
-    n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None:
+        n_workers: int | None = _int(workers, "--workers", 1)
+    else:  # Ray: as many trials in flight as the cluster has CPUs
+        n_workers = None if executor == "ray" else available_cores()
+    if address is not None and executor != "ray":
+        raise UsageError(f"--address is for --executor ray, not {executor}")
+    if executor == "ray":
+        if not ray_available():
+            raise UsageError(RAY_MISSING)
+        if address is not None:
+            try:
+                check_address(address)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
     if em_mode is not None and em_mode not in ("belief", "oracle"):
         raise UsageError(f"--em-mode must be belief or oracle, got {em_mode!r}")
     try:
@@ -172,7 +197,8 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         raise UsageError(f"--name must be a plain folder name, got {name!r}")
     out = Path(out)
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes, em_mode)
+    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes, em_mode,
+                   address)
     try:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
     except RunConflict as exc:
@@ -196,15 +222,48 @@ class RunOutcome:
 Event = Callable[[str, TrialSpec, TrialResult | None], None]
 
 
+def start_executor(plan: RunPlan, on_start: Callable[[str], None] | None = None) -> Executor:
+    """The plan's executor, started (a local Ray, or the connection to a cluster) if the run has
+    anything left to do; UsageError with one line if it cannot start. Nothing is written.
+    ``on_start(line)`` is told when a local Ray is about to be started (that takes seconds)."""
+    executor = make_executor(plan.executor, plan.workers, plan.address)
+    try:
+        existing = RunFolder.check(plan.path, plan.request.to_dict(), plan.config_dicts())
+    except RunConflict as exc:
+        raise UsageError(str(exc)) from None
+    if existing is None or any(e.get("status") != "done" for e in existing.get("trials", [])):
+        if on_start is not None and plan.executor == "ray" and plan.address is None:
+            on_start("starting a local Ray for this run (--address joins a running cluster)")
+        try:
+            executor.start()
+        except ExecutorUnavailable as exc:
+            raise UsageError(str(exc)) from None
+    return executor
+
+
 def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int, int], None] | None = None,
-            argv: list[str] | None = None) -> RunOutcome:
+            argv: list[str] | None = None, executor: Executor | None = None) -> RunOutcome:
     """Run the plan into its folder: finished trials of an earlier session are kept, the others
     run on the chosen executor; each result is stored as it arrives; the tables are written at the
     end (also after Ctrl-C, with the run marked "interrupted", so a later session resumes it).
-    ``on_plan(total, already_done)`` is called once before the first trial starts."""
+    ``on_plan(total, already_done)`` is called once before the first trial starts. ``executor``: one
+    from ``start_executor(plan)`` (default: started here); it is started before anything is
+    written (if it cannot start, UsageError and the run folder is untouched) and closed at the end."""
+    if executor is None:
+        executor = start_executor(plan)
+    try:
+        return _execute(plan, executor, on_event, on_plan, argv)
+    finally:
+        executor.close()
+
+
+def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan: Callable[[int, int], None] | None,
+             argv: list[str] | None) -> RunOutcome:
     vers = versions()
     session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
                "executor": plan.executor, "workers": plan.workers}
+    if executor.info:
+        session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()
     try:
         folder = RunFolder.open(plan.path, name=plan.name, request=plan.request.to_dict(),
@@ -231,7 +290,7 @@ def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int
                 on_event(kind, spec, result)
 
         try:
-            make_executor(plan.executor, plan.workers).run(jobs, event)
+            executor.run(jobs, event)
         except KeyboardInterrupt:
             outcome.status = "interrupted"
             folder.finalize("interrupted")
@@ -267,3 +326,77 @@ def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
             "decision_ms": 1e3 * sum(times) / len(times) if times else float("nan"),
         })
     return rows
+
+
+#: The executors of the determinism check: (executor, workers).
+DETERMINISM_EXECUTORS: tuple[tuple[str, int], ...] = (("serial", 1), ("local", 1), ("local", 2), ("ray", 2))
+
+
+@dataclass
+class DeterminismCheck:
+    """The runs of one request on several executors and how each differs from the first."""
+
+    runs: dict[str, Path]  # "serial-1", "local-2", "ray-2" ... -> run folder
+    differences: dict[str, list[str]]  # the same labels but the first -> differences (empty: identical)
+
+    @property
+    def identical(self) -> bool:
+        return not any(self.differences.values())
+
+
+def table_bytes(run_dir: Path | str, name: str) -> bytes:
+    """One table of a run serialised to Parquet in memory without its wall-clock columns: two runs
+    of the same request give the same bytes."""
+    import io
+
+    from bench.store import WALL_CLOCK_COLUMNS
+
+    table = pq.read_table(Path(run_dir) / f"{name}.parquet")
+    table = table.drop_columns([c for c in table.column_names if c in WALL_CLOCK_COLUMNS])
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    return buf.getvalue()
+
+
+def check_determinism(out: Path | str, executors: tuple[tuple[str, int], ...] = DETERMINISM_EXECUTORS, *,
+                      address: str | None = None, on_run: Callable[[str], None] | None = None,
+                      **request: Any) -> DeterminismCheck:
+    """The determinism check across executors: run the same request (``request``: the keyword
+    arguments of ``plan_run`` that say what to run, e.g. trials, policies, map_sizes, seed, record)
+    once per (executor, workers) into ``out/<executor>-<workers>``, then compare every run with the
+    first: ``compare_runs`` (every column exactly, but the wall-clock ones) and the bytes of each
+    table written without its wall-clock columns (``table_bytes``). ``address`` is the Ray cluster
+    of a "ray" entry (default: a local Ray). Raises UsageError if a run folder is already there
+    (it would be resumed, not run) or if a run has a failed trial."""
+    from bench.store import TABLES, compare_runs
+
+    for key in ("out", "name", "executor", "workers", "address"):
+        if key in request:
+            raise TypeError(f"check_determinism chooses {key} itself")
+    out = Path(out)
+    labels = [f"{ex}-{w}" for ex, w in executors]
+    if len(set(labels)) != len(labels) or len(labels) < 2:
+        raise UsageError(f"check_determinism needs at least two different executors, got {', '.join(labels)}")
+    for label in labels:
+        if (out / label).exists():
+            raise UsageError(f"{out / label} exists: the determinism check needs fresh run folders")
+    runs: dict[str, Path] = {}
+    for (ex, w), label in zip(executors, labels):
+        if on_run is not None:
+            on_run(label)
+        plan = plan_run(out=out, name=label, executor=ex, workers=w, address=address if ex == "ray" else None,
+                        **request)
+        outcome = execute(plan, argv=["check_determinism", label])
+        if outcome.failed:
+            raise UsageError(f"{label}: {len(outcome.failed)} trials failed, first {outcome.failed[0].spec.label}: "
+                             f"{outcome.failed[0].error}")
+        runs[label] = plan.path
+    first = labels[0]
+    differences: dict[str, list[str]] = {}
+    for label in labels[1:]:
+        diffs = compare_runs(runs[first], runs[label])
+        for name in TABLES:
+            if table_bytes(runs[first], name) != table_bytes(runs[label], name):
+                diffs.append(f"{name}: the Parquet bytes (wall-clock columns dropped) differ")
+        differences[label] = diffs
+    return DeterminismCheck(runs, differences)

@@ -219,6 +219,7 @@ class RunFolder:
         path.mkdir(parents=True, exist_ok=True)
         folder = cls(path, existing or {})
         folder._lock()
+        folder._remove_stale_temporaries()
         if existing is None:
             folder.manifest = {
                 "format": FORMAT, "name": name, "created": _now(), "updated": _now(), "status": "running",
@@ -239,6 +240,13 @@ class RunFolder:
                 e["status"] = "pending"
         folder._write_manifest()
         return folder
+
+    def _remove_stale_temporaries(self) -> None:
+        """Delete the temporary files (``.<name>.<pid>.tmp``) of a process that died before it could
+        rename them (killed, out of memory). Only called with the lock held: no live writer owns them."""
+        for tmp in self.path.rglob(".*.tmp"):
+            if tmp.is_file():
+                tmp.unlink()
 
     @staticmethod
     def _entry(spec: TrialSpec) -> dict[str, Any]:
