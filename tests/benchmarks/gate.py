@@ -1,6 +1,6 @@
 """The performance regression gate (docs/benchmarks.md): run the benchmark suite, divide every round
-by the calibration workload timed right before it, and compare the median ratio of each benchmark
-with the committed baseline (tests/benchmarks/baseline.json).
+by the calibration workload timed right before it, and compare the lower quartile of each
+benchmark's ratios with the committed baseline (tests/benchmarks/baseline.json).
 
     python tests/benchmarks/gate.py                      # the gate (what .ci/gate-bench runs)
     python tests/benchmarks/gate.py --update-baseline    # measure 3 runs, write the baseline
@@ -37,8 +37,9 @@ FORMAT = "explore-bench-perf-baseline/1"
 
 @dataclass(frozen=True)
 class Measure:
-    """One benchmark of one run: the median over rounds of round time / calibration time, the
-    median round time and calibration time (seconds of the run's timer), and the recorded sizes."""
+    """One benchmark of one run: the lower quartile over rounds of round time / calibration time
+    (see ``lower_quartile``), the median round time and calibration time (seconds of the run's
+    timer), and the recorded sizes."""
 
     ratio: float
     round_s: float
@@ -63,6 +64,15 @@ class GateError(Exception):
     """Bad input: an unreadable result or baseline, or one measured with another timer."""
 
 
+def lower_quartile(values: list[float]) -> float:
+    """The 25th percentile (linear interpolation, as numpy's default). Contention on a shared
+    machine only ever adds time, so the less disturbed rounds are the lower ones; the quartile
+    rather than the minimum keeps one lucky round from deciding (docs/benchmarks.md)."""
+    if len(values) == 1:
+        return float(values[0])
+    return statistics.quantiles(values, n=4, method="inclusive")[0]
+
+
 def measures(result: dict) -> dict[str, Measure]:
     """Per benchmark (by full test id) of a pytest-benchmark json written with --benchmark-json."""
     out: dict[str, Measure] = {}
@@ -76,7 +86,7 @@ def measures(result: dict) -> dict[str, Measure]:
             raise GateError(f"{b['fullname']} has no paired calibration times (use the calibrated fixture)")
         ratios = [t / c for t, c in zip(data, calib)]
         sizes = {k: v for k, v in b["extra_info"].items() if k != "calibration_s"}
-        out[b["fullname"]] = Measure(statistics.median(ratios), statistics.median(data), statistics.median(calib),
+        out[b["fullname"]] = Measure(lower_quartile(ratios), statistics.median(data), statistics.median(calib),
                                      len(data), sizes)
     return out
 
@@ -204,7 +214,8 @@ def update_baseline(args: argparse.Namespace) -> int:
                        "rounds": ms[0].rounds, "sizes": ms[0].sizes}
     last = runs[-1][1]
     cpu = last["machine_info"].get("cpu", {})
-    doc = {"format": FORMAT, "timer": TIMER, "statistic": "median over rounds of round time / calibration time",
+    doc = {"format": FORMAT, "timer": TIMER,
+           "statistic": "lower quartile over rounds of round time / calibration time; median over runs",
            "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "commit": last.get("commit_info", {}).get("id"),
            "machine": {"cpu": cpu.get("brand_raw"), "cores": cpu.get("count"),
                        "python": last["machine_info"].get("python_version")},

@@ -20,9 +20,11 @@ def baseline(**ratios):
 
 
 def test_measures_pair_each_round_with_its_calibration():
-    m = gate.measures(result(("a", [2.0, 4.0, 6.0, 9.0], [1.0, 2.0, 2.0, 1.0])))["a"]
-    assert m.ratio == 2.5  # median of 2, 2, 3, 9 (not 5.25 / 1.5)
+    m = gate.measures(result(("a", [1.0, 4.0, 6.0, 9.0], [1.0, 2.0, 2.0, 1.0])))["a"]
+    # ratios 1, 2, 3, 9: lower quartile 1 + 0.75 (2 - 1) (not the median 2.5, not 5 / 1.5)
+    assert m.ratio == pytest.approx(1.75)
     assert (m.round_s, m.calibration_s, m.rounds) == (5.0, 1.5, 4)
+    assert gate.measures(result(("b", [3.0], [2.0])))["b"].ratio == 1.5
     assert m.sizes == {"poses": 7}
 
 
