@@ -342,8 +342,14 @@ class RayExecutor:
         if ray.is_initialized():  # this process is already connected (a notebook, a test): use it
             pass
         elif self.address is None:  # a new local Ray for this run (even if $RAY_ADDRESS names a cluster)
-            ray.init(address="local", num_cpus=self.workers or available_cores(), _node_ip_address="127.0.0.1",
-                     **options)
+            try:
+                ray.init(address="local", num_cpus=self.workers or available_cores(), _node_ip_address="127.0.0.1",
+                         **options)
+            except Exception as exc:  # e.g. no room for its object store in /dev/shm
+                ray.shutdown()
+                raise ExecutorUnavailable(
+                    f"cannot start a local Ray: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                ) from None
             self._owns_ray = True
         else:
             try:

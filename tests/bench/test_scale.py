@@ -377,3 +377,17 @@ def _stop_head(head: subprocess.Popen, port: int) -> None:
     current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
     if current.is_file() and current.read_text().strip().endswith(f":{port}"):
         current.unlink()
+
+
+# -- the throughput benchmark's command ---------------------------------------------------------------
+def test_throughput_benchmark_runs_and_rejects_bad_input(tmp_path, capsys):
+    """``python -m bench.throughput`` (issue 7's speed benchmark; timings are not checked)."""
+    from bench.throughput import main
+
+    assert main(["--order", "1,x"]) == 2
+    assert "--order must be comma-separated integers" in capsys.readouterr().err
+    assert main(["--trials", "1", "--order", "1", "--out", str(tmp_path)]) == 0
+    row = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert row["label"] == "local1-0" and row["failed"] == 0 and row["trials"] == 1
+    assert row["wall_s"] > 0 and row["sum_trial_wall_s"] > 0 and row["worker_peak_rss_mb"] > 100
+    assert json.loads((tmp_path / "local1-0" / "manifest.json").read_text())["counts"] == {"done": 1}
