@@ -7,9 +7,9 @@ benchmark's ratios with the committed baseline (tests/benchmarks/baseline.json).
     python tests/benchmarks/gate.py --update-baseline --runs-from A.json B.json ...  # from saved runs
     python tests/benchmarks/gate.py --compare RUN.json   # compare a saved pytest-benchmark json
 
-A benchmark fails when its ratio is more than ``--threshold`` (1.5) times its baseline ratio in the
-full run and again in a rerun of just the benchmarks that tripped (noise rarely strikes the same
-benchmark twice; a real slowdown always does). A benchmark with no baseline, or a baseline entry
+A benchmark fails when its ratio is more than ``--threshold`` (1.5) times its baseline ratio in two
+of up to three runs: the full run, then reruns of just the benchmarks that tripped until two runs
+agree (noise rarely strikes the same benchmark twice; a real slowdown does every time). A benchmark with no baseline, or a baseline entry
 with no benchmark, fails too: the baseline must describe the suite. Exit codes: 0 pass, 1 a
 benchmark is slower (or the suite and the baseline disagree), 2 bad input or the suite itself
 failed.
@@ -112,6 +112,27 @@ def compare(current: dict[str, float], baseline: dict[str, float], threshold: fl
     return rows
 
 
+def verdict(ratios: list[float], baseline: float, threshold: float) -> bool | None:
+    """Majority of up to three runs: True (slower) when two are above threshold x baseline, False
+    when two are not, None while undecided (one run, or one each way)."""
+    above = sum(r > threshold * baseline for r in ratios)
+    if above >= 2:
+        return True
+    if len(ratios) - above >= 2:
+        return False
+    return None
+
+
+def decided_ratio(ratios: list[float], baseline: float, threshold: float) -> float:
+    """The ratio that stands for a benchmark's runs: the median of three; of two that agree (no third
+    run was needed), the one nearer the threshold, so that the reported change never overstates."""
+    if len(ratios) == 3:
+        return statistics.median(ratios)
+    if len(ratios) == 2:
+        return min(ratios) if verdict(ratios, baseline, threshold) else max(ratios)
+    return ratios[0]
+
+
 def failed(rows: list[Row]) -> list[Row]:
     return [r for r in rows if r.status in ("slower", "new", "missing")]
 
@@ -165,14 +186,22 @@ def gate(args: argparse.Namespace) -> int:
     print(table(rows, args.threshold))
     tripped = [r.name for r in rows if r.status == "slower"]
     notes: dict[str, str] = {}
-    if tripped and not args.compare and not args.no_rerun:
-        print(f"== gate-bench: {len(tripped)} above the threshold; rerunning them to tell noise from a slowdown")
-        again = measures(run_suite(args.out / "run2.json", tripped))
+    reran = bool(tripped) and not args.compare and not args.no_rerun
+    if reran:
+        seen = {name: [first[name].ratio] for name in tripped}
+        for attempt in (2, 3):
+            pending = [n for n in tripped if verdict(seen[n], base_ratio[n], args.threshold) is None]
+            if not pending:
+                break
+            print(f"== gate-bench: {len(pending)} above the threshold; rerun {attempt - 1} of at most 2 of those "
+                  "to tell noise from a slowdown (a benchmark fails when 2 of its runs are above)", flush=True)
+            again = measures(run_suite(args.out / f"run{attempt}.json", pending))
+            for n in pending:
+                seen[n].append(again[n].ratio)
         final = {k: m.ratio for k, m in first.items()}
         for name in tripped:
-            if name in again:
-                notes[name] = f" (first run {final[name]:.3f}, rerun {again[name].ratio:.3f}; the lower counts)"
-                final[name] = min(final[name], again[name].ratio)
+            final[name] = decided_ratio(seen[name], base_ratio[name], args.threshold)
+            notes[name] = f" (runs {', '.join(f'{v:.3f}' for v in seen[name])})"
         rows = compare(final, base_ratio, args.threshold)
         print(table(rows, args.threshold, notes))
     bad = failed(rows)
@@ -181,7 +210,8 @@ def gate(args: argparse.Namespace) -> int:
             print(f"== gate-bench: note: {r.name} is {1 / r.change:.2f}x faster than its baseline; refresh the "
                   "baseline (gate.py --update-baseline) so that the gate keeps its sensitivity")
     for r in bad:
-        why = {"slower": f"{r.change:.2f}x its baseline ratio (limit {args.threshold:g}x) in both runs",
+        runs = "in 2 of its runs" if reran else "in its one run (no reruns with --compare or --no-rerun)"
+        why = {"slower": f"{r.change:.2f}x its baseline ratio (limit {args.threshold:g}x), {runs}",
                "new": "no baseline: run tests/benchmarks/gate.py --update-baseline and commit baseline.json",
                "missing": "in the baseline but not in the suite: refresh the baseline"}[r.status]
         print(f"== gate-bench: FAILED: {r.name}: {why}", file=sys.stderr)

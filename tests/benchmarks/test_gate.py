@@ -44,6 +44,19 @@ def test_compare_rules():
     assert {r.name: r.change for r in rows}["slow"] == pytest.approx(1.51)
 
 
+def test_verdict_is_the_majority_of_up_to_three_runs():
+    thr, base = 1.5, 2.0  # the limit is a ratio of 3.0
+    assert gate.verdict([3.5], base, thr) is None
+    assert gate.verdict([3.5, 3.1], base, thr) is True
+    assert gate.verdict([3.5, 2.4], base, thr) is None
+    assert gate.verdict([3.5, 2.4, 3.2], base, thr) is True
+    assert gate.verdict([3.5, 2.4, 2.9], base, thr) is False
+    assert gate.verdict([3.0, 3.0], base, thr) is False  # exactly at the limit is not above it
+    assert gate.decided_ratio([3.5, 2.4, 3.2], base, thr) == 3.2
+    assert gate.decided_ratio([3.5, 3.1], base, thr) == 3.1
+    assert gate.decided_ratio([2.9, 2.1], base, thr) == 2.9
+
+
 def test_main_on_a_saved_run(tmp_path, capsys):
     base = tmp_path / "baseline.json"
     base.write_text(json.dumps(baseline(a=1.0, b=2.0)))
@@ -55,7 +68,7 @@ def test_main_on_a_saved_run(tmp_path, capsys):
     assert gate.main(args + ["--compare", str(ok)]) == 0
     assert gate.main(args + ["--compare", str(slow)]) == 1
     err = capsys.readouterr().err
-    assert "FAILED: a: 2.00x its baseline ratio (limit 1.5x)" in err
+    assert "FAILED: a: 2.00x its baseline ratio (limit 1.5x), in its one run" in err
     assert gate.main(args + ["--compare", str(slow), "--threshold", "2.5"]) == 0
 
 
