@@ -268,23 +268,35 @@ def report(
 def view(
     run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder (made by `explore-bench run`)."),
     map_size: Optional[str] = typer.Option(None, "--map-size", metavar="M",
-                                           help="Map side, metres [default: the run's smallest]."),
-    trial: Optional[str] = typer.Option(None, "--trial", metavar="K", help="Trial index [default: the lowest]."),
+                                           help="Map side, metres (default: the run's smallest)."),
+    trial: Optional[str] = typer.Option(None, "--trial", metavar="K", help="Trial index (default: the lowest)."),
     policy: Optional[list[str]] = typer.Option(None, "--policy", metavar="P",
                                                help="A policy to open (repeat, or comma-separate) "
-                                                    "[default: every policy of the trial]."),
+                                                    "(default: every policy of the trial)."),
     web: bool = typer.Option(False, "--web", help="Serve the web viewer even where a native one could start."),
+    web_port: Optional[str] = typer.Option(None, "--web-port", metavar="P",
+                                           help="Web viewer page port (default: 9090 if free, else any)."),
+    grpc_port: Optional[str] = typer.Option(None, "--grpc-port", metavar="Q",
+                                            help="Port the recordings are served on (default: 9876 if free, else any)."),
     screenshot: Optional[Path] = typer.Option(None, "--screenshot", metavar="PNG",
                                               help="Instead: serve, screenshot the viewer in headless "
                                                    "Chromium (see .ci/install-viewer), write PNG, stop."),
 ) -> None:
     """Open one trial's recordings in the Rerun viewer (native, or the web viewer on 127.0.0.1)."""
     from bench import viewer
+    from bench.runner import _int
 
     try:
         sel = viewer.select(run_dir, map_size, trial, policy)
+        ports = {name: None if value is None else _int(value, name, 1) for name, value in
+                 (("--web-port", web_port), ("--grpc-port", grpc_port))}
     except UsageError as exc:
         _fail(str(exc))
+    for name, port in ports.items():
+        if port is not None and (port > 65535 or not viewer.port_is_free(port)):
+            _fail(f"{name} {port} is not a free port on {viewer.HOST}")
+    if ports["--web-port"] is not None and ports["--web-port"] == ports["--grpc-port"]:
+        _fail("--web-port and --grpc-port must differ")
     if screenshot is not None and (screenshot.is_dir() or screenshot.suffix.lower() != ".png"):
         _fail(f"--screenshot must name a .png file, got {screenshot}")
     for note in sel.notes:
@@ -300,7 +312,8 @@ def view(
             raise typer.Exit(1)
         typer.echo(f"screenshot: {screenshot} ({shot.seconds:.0f} s until the viewer showed the recording)")
         return
-    code = viewer.open_recordings(list(sel.files), web=web, echo=typer.echo,
+    code = viewer.open_recordings(list(sel.files), web=web, web_port=ports["--web-port"],
+                                  grpc_port=ports["--grpc-port"], echo=typer.echo,
                                   note=lambda line: typer.echo(line, err=True))
     if code:
         raise typer.Exit(code)

@@ -52,7 +52,7 @@ CHROMIUM_FLAGS = ("--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-sw
 UNKNOWN_GREY = (128, 128, 128)
 #: How long a native viewer must stay up to count as started (it exits within a second without a
 #: usable display).
-NATIVE_GRACE_S = 3.0
+NATIVE_GRACE_S = 5.0
 
 _SIZE_DIR = re.compile(r"^(\d+(?:\.\d+)?)m$")
 _TRIAL_DIR = re.compile(r"^trial(\d+)$")
@@ -180,6 +180,7 @@ def rerun_binary() -> str:
 
 
 def port_is_free(port: int, host: str = HOST) -> bool:
+    """Whether ``port`` can be bound on ``host`` now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         try:
             s.bind((host, port))
@@ -313,7 +314,7 @@ def serve_web(files: Sequence[Path], web_port: int | None = None, grpc_port: int
               log: Path | None = None, timeout: float = 30.0) -> WebServer:
     """Serve ``files`` with the web viewer on loopback ports (rerun's defaults when free, else free
     ones) and return once both ports accept connections. Raises RuntimeError if rerun exits."""
-    web = web_port if web_port is not None else free_port(DEFAULT_WEB_PORT)
+    web = web_port if web_port is not None else free_port(DEFAULT_WEB_PORT, exclude=[grpc_port or 0])
     grpc = grpc_port if grpc_port is not None else free_port(DEFAULT_GRPC_PORT, exclude=[web])
     log = log or Path(tempfile.mkstemp(prefix="explore-bench-view-", suffix=".log")[1])
     proc = start_group([rerun_binary(), "--serve-web", "--bind", HOST, "--web-viewer-port", str(web),
@@ -331,9 +332,10 @@ def serve_web(files: Sequence[Path], web_port: int | None = None, grpc_port: int
     return server
 
 
-def start_native(files: Sequence[Path], log: Path, grace_s: float = NATIVE_GRACE_S) -> subprocess.Popen | None:
+def start_native(files: Sequence[Path], log: Path, grpc_port: int | None = None,
+                 grace_s: float = NATIVE_GRACE_S) -> subprocess.Popen | None:
     """Start the native viewer; None if it exited within ``grace_s`` (no usable display or GPU)."""
-    grpc = free_port(DEFAULT_GRPC_PORT)
+    grpc = grpc_port if grpc_port is not None else free_port(DEFAULT_GRPC_PORT)
     proc = start_group([rerun_binary(), "--bind", HOST, "--port", str(grpc), *map(str, files)], log)
     deadline = time.monotonic() + grace_s
     while time.monotonic() < deadline:
@@ -363,16 +365,18 @@ def _wait_interruptible(proc: subprocess.Popen) -> int | None:
             signal.signal(s, h)
 
 
-def open_recordings(files: Sequence[Path], *, web: bool = False, echo: Callable[[str], None] = print,
+def open_recordings(files: Sequence[Path], *, web: bool = False, web_port: int | None = None,
+                    grpc_port: int | None = None, echo: Callable[[str], None] = print,
                     note: Callable[[str], None] = print) -> int:
     """Show ``files`` until the viewer is closed or the user presses Ctrl-C; every process started
     here is stopped before returning. Returns 0 (closed or interrupted) or the viewer's exit code.
+    Ports left None are rerun's defaults when free, else free ones.
 
     ``echo`` gets the line a user needs (the URL), ``note`` the informational ones."""
     log = Path(tempfile.mkstemp(prefix="explore-bench-view-", suffix=".log")[1])
     try:
         if not web and has_display():
-            proc = start_native(files, log)
+            proc = start_native(files, log, grpc_port)
             if proc is not None:
                 note("native viewer started (close its window or press Ctrl-C to stop)")
                 try:
@@ -385,7 +389,7 @@ def open_recordings(files: Sequence[Path], *, web: bool = False, echo: Callable[
         elif not web:
             note("no display (neither DISPLAY nor WAYLAND_DISPLAY is set): serving the web viewer")
         try:
-            server = serve_web(files, log=log)
+            server = serve_web(files, web_port, grpc_port, log=log)
         except RuntimeError as exc:
             note(str(exc))
             return 1

@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -36,8 +37,6 @@ def _alive(pid: int) -> bool:
 
 
 def _listening(port: int) -> bool:
-    import socket
-
     with socket.socket() as s:
         s.settimeout(0.2)
         return s.connect_ex(("127.0.0.1", port)) == 0
@@ -101,13 +100,21 @@ def _tree(path: Path) -> dict[str, tuple[int, int]]:
     (["{run}", "--policy", "nearest,gcn"], "no recording of policy 'gcn' for trial 0 at 40 m in {run} "
                                            "(policies recorded: nearest, random)"),
     (["{run}", "--screenshot", "{empty}/shot.jpg"], "--screenshot must name a .png file, got {empty}/shot.jpg"),
+    (["{run}", "--web-port", "0"], "--web-port must be at least 1, got 0"),
+    (["{run}", "--grpc-port", "x"], "--grpc-port must be an integer, got 'x'"),
+    (["{run}", "--web-port", "70000"], "--web-port 70000 is not a free port on 127.0.0.1"),
+    (["{run}", "--web-port", "{busy}"], "--web-port {busy} is not a free port on 127.0.0.1"),
 ])
 def test_view_bad_input_is_one_line_and_exit_2(base_run, tmp_path, args, message):
     empty = tmp_path / "empty-run"
     empty.mkdir()
-    names = {"missing": tmp_path / "no-such-run", "empty": empty, "run": base_run.path}
-    before = _tree(base_run.path)
-    result = CliRunner().invoke(app, ["view", *(a.format(**names) for a in args)])
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        names = {"missing": tmp_path / "no-such-run", "empty": empty, "run": base_run.path,
+                 "busy": busy.getsockname()[1]}
+        before = _tree(base_run.path)
+        result = CliRunner().invoke(app, ["view", *(a.format(**names) for a in args)])
     assert result.exit_code == 2, result.output
     assert result.stdout == ""
     assert result.stderr == f"explore-bench: error: {message.format(**names)}\n"
@@ -122,8 +129,13 @@ def test_view_serves_the_web_viewer_and_ctrl_c_stops_every_process(base_run, dis
     if display is not None:
         assert not Path(f"/tmp/.X11-unix/X{display[1:]}").exists(), f"an X server runs on {display}"
         env["DISPLAY"] = display  # the native viewer is tried, cannot connect, and view falls back
-    proc = subprocess.Popen([EXPLORE_BENCH, "view", str(base_run.path)], stdout=subprocess.PIPE,
+    # free ports of our own: rerun's defaults may be taken by a user's viewer or a parallel run
+    want_web = viewer.free_port()
+    want_grpc = viewer.free_port(exclude=[want_web])
+    proc = subprocess.Popen([EXPLORE_BENCH, "view", str(base_run.path), "--web-port", str(want_web),
+                             "--grpc-port", str(want_grpc)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    started: list[int] = []
     try:
         line = proc.stdout.readline()
         assert line.startswith("open http://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
@@ -131,6 +143,7 @@ def test_view_serves_the_web_viewer_and_ctrl_c_stops_every_process(base_run, dis
         web_port = int(url.split(":")[2].split("/")[0])
         grpc_port = int(url.rsplit("%3A", 1)[1].split("%2F")[0])
         assert url == viewer.viewer_url(web_port, grpc_port)
+        assert (web_port, grpc_port) == (want_web, want_grpc)
         with urllib.request.urlopen(url, timeout=10) as page:
             assert page.status == 200
             assert "Rerun" in page.read().decode()
@@ -147,9 +160,15 @@ def test_view_serves_the_web_viewer_and_ctrl_c_stops_every_process(base_run, dis
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends to the foreground group
         assert proc.wait(timeout=20) == 0
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # a failed check: leave no server behind either
+            started = started or viewer.descendants(proc.pid)
             proc.kill()
             proc.wait()
+            for pid in started:
+                try:
+                    os.killpg(os.getpgid(pid), signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
     err = proc.stderr.read()
     assert err.startswith(f"opening 2 recordings of 40 m trial 0 (nearest, random) from {base_run.path}\n")
     if display is None:
