@@ -739,7 +739,7 @@ def _p(p: float) -> str:
 
 
 def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], notes: list[str],
-                 out: Path, figures: list[Path]) -> list[Path]:
+                 out: Path, figures: list[Path], rrd: bool = False) -> list[Path]:
     label = dict(FINALS)
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -800,7 +800,7 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
     if notes:
         md += ["## Notes (missing data)", ""] + [f"- {n}" for n in notes] + [""]
     md += ["## Files", ""] + [f"- [{p.name}]({p.name})" for p in figures] + \
-          ["- [summary.csv](summary.csv), [paired.csv](paired.csv), report.rrd", ""]
+          ["- [summary.csv](summary.csv), [paired.csv](paired.csv)" + (", report.rrd" if rrd else ""), ""]
     (out / "summary.md").write_text("\n".join(md))
     return [out / "summary.md", out / "summary.csv", out / "paired.csv"]
 
@@ -856,7 +856,7 @@ def build_report(run_dirs: Sequence[Path | str], out: Path | str | None = None, 
     notes += n
     files += figures
     step("tables")
-    files += write_tables(data, rows, pairs, notes, out, figures)
+    files += write_tables(data, rows, pairs, notes, out, figures, rrd)
     if rrd:
         step("report.rrd")
         write_rrd(data, out / "report.rrd")

@@ -176,7 +176,7 @@ def test_report_over_real_runs_writes_every_figure_and_the_summary(tiny_runs, tm
 
     md = (out / "summary.md").read_text()
     for text in ("## 40 m maps", "## 60 m maps", "Paired differences against em", "| nearest |", "| em |",
-                 "fig4abc_40m.png", "no em trials"):
+                 "fig4abc_40m.png", "no em trials", "report.rrd"):
         assert text in md, text
     verify = verify_rrd(out / "report.rrd")
     assert verify.returncode == 0, verify.stderr
