@@ -14,7 +14,7 @@ The returned dict is keyed by spec; callers order it by spec key, never by compl
 
 * ``RayExecutor``: each job is a Ray task (one CPU, no retries, workers recycled with
   ``max_calls``) on the cluster at ``address`` ("auto" or the head's "HOST:PORT"), or on a
-  local Ray started for the run (on 127.0.0.1) when there is none. Ray is an optional extra
+  local Ray started for the run when there is none. Ray is an optional extra
   (``pip install -e ".[ray]"``). A task writes its recording to a temporary folder on its node and
   sends the bytes back; this process writes every file of the run folder, so the nodes need no
   shared filesystem, only the same project installed.
@@ -343,8 +343,7 @@ class RayExecutor:
             pass
         elif self.address is None:  # a new local Ray for this run (even if $RAY_ADDRESS names a cluster)
             try:
-                ray.init(address="local", num_cpus=self.workers or available_cores(), _node_ip_address="127.0.0.1",
-                         **options)
+                ray.init(address="local", num_cpus=self.workers or available_cores(), **options)
             except Exception as exc:  # e.g. no room for its object store in /dev/shm
                 ray.shutdown()
                 raise ExecutorUnavailable(

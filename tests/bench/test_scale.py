@@ -34,7 +34,7 @@ HERE = Path(__file__).resolve().parent
 EXE = Path(sys.executable).parent / "explore-bench"
 SMALL = dict(trials=2, policies="nearest", map_sizes="40")
 SLOW = os.environ.get("EXPLORE_BENCH_SLOW") == "1"
-SLOW_REASON = "starts Ray (10-30 s each): set EXPLORE_BENCH_SLOW=1 (CI runs them in .ci/gate-ray)"
+SLOW_REASON = "starts Ray (30-60 s each): set EXPLORE_BENCH_SLOW=1 (CI runs them in .ci/gate-ray)"
 NO_RAY = "Ray is not installed (pip install -e '.[ray]')"
 
 
@@ -304,36 +304,27 @@ def test_check_determinism_all_executors_with_ray(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not SLOW, reason=SLOW_REASON)
 @pytest.mark.skipif(not ray_available(), reason=NO_RAY)
-def test_failed_trial_is_isolated_on_ray(failing_run, tmp_path):
-    """The same failing request on Ray workers (the plugin reaches them through the job's runtime
-    environment): the same failure, the same tables as on the local pool."""
-    _, local = failing_run
-    out = tmp_path / "out"
-    proc = subprocess.run([str(EXE), "run", "--trials", "2", "--policies", "flaky,nearest", "--map-sizes", "40",
-                           "--out", str(out), "--name", "f", "--executor", "ray", "--workers", "2"],
-                          capture_output=True, text=True, env=_env(**_plugin_env()), cwd=tmp_path, timeout=300)
-    assert proc.returncode == 1, proc.stderr
-    assert f"failed: 40m/trial1/flaky: RuntimeError: {flaky_policy.ERROR}" in proc.stderr.splitlines()
-    m = json.loads((out / "f" / "manifest.json").read_text())
-    bad = {e["key"]: e for e in m["trials"]}["40m/trial1/flaky"]
-    assert bad["status"] == "failed" and "flaky_policy.py" in bad["traceback"]
-    assert m["counts"] == {"done": 3, "failed": 1}
-    assert compare_runs(local, out / "f") == []
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not SLOW, reason=SLOW_REASON)
-@pytest.mark.skipif(not ray_available(), reason=NO_RAY)
-def test_ray_cluster_at_an_address(base_run, tmp_path):
-    """A Ray cluster started on its own (``ray start --head`` on 127.0.0.1, as on a cluster's head
-    node), then ``run --executor ray --address HOST:PORT``: the same tables as the local pool; the
-    cluster is still running afterwards (the run only disconnected)."""
+def test_ray_cluster_at_an_address_with_a_failing_trial(tmp_path, monkeypatch):
+    """A Ray cluster started on its own (``ray start --head`` on this machine, as on a cluster's
+    head node, with the plugin importable there), then ``run --executor ray --address HOST:PORT``
+    of "flaky" and nearest: the failing trial is isolated on the Ray workers as on one machine
+    (exit 1, the trial named, reason and traceback in the manifest), the tables equal a serial run
+    of the same request, and the cluster is still running afterwards (the run only disconnected)."""
+    for k, v in _plugin_env().items():
+        monkeypatch.setenv(k, v)
+    args = ["run", "--trials", "2", "--policies", "flaky,nearest", "--map-sizes", "40"]
+    try:
+        serial = invoke(*args, "--out", str(tmp_path / "ref"), "--name", "serial", "--executor", "serial")
+    finally:
+        policies.unregister(flaky_policy.NAME)
+        sys.modules.pop("flaky_policy", None)
+    assert serial.exit_code == 1, serial.stderr
     port = _free_port()
     ray_exe = Path(sys.executable).parent / "ray"
     head = subprocess.Popen([str(ray_exe), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
-                             "--node-ip-address=127.0.0.1", "--include-dashboard=false", "--disable-usage-stats"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=tmp_path,
-                            start_new_session=True)
+                             "--include-dashboard=false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(**_plugin_env()),
+                            cwd=tmp_path, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while True:
@@ -345,16 +336,24 @@ def test_ray_cluster_at_an_address(base_run, tmp_path):
                 assert time.monotonic() < deadline, "the Ray head did not open its port in 120 s"
                 time.sleep(0.5)
         out = tmp_path / "out"
-        proc = subprocess.run([str(EXE), *BASE_ARGS, "--out", str(out), "--name", "c", "--executor", "ray",
-                               "--address", f"127.0.0.1:{port}"], capture_output=True, text=True, env=_env(),
-                              cwd=tmp_path, timeout=300)
-        assert proc.returncode == 0, proc.stderr
-        assert compare_runs(base_run.path, out / "c") == []
+        proc = subprocess.run([str(EXE), *args, "--out", str(out), "--name", "c", "--executor", "ray",
+                               "--address", f"127.0.0.1:{port}"], capture_output=True, text=True,
+                              env=_env(**_plugin_env()), cwd=tmp_path, timeout=300)
+        assert proc.returncode == 1, proc.stderr
+        assert [line for line in proc.stderr.splitlines() if line.startswith("failed: ")] == [
+            f"failed: 40m/trial1/flaky: RuntimeError: {flaky_policy.ERROR}"]
         m = json.loads((out / "c" / "manifest.json").read_text())
+        assert m["counts"] == {"done": 3, "failed": 1}
+        bad = {e["key"]: e for e in m["trials"]}["40m/trial1/flaky"]
+        assert bad["status"] == "failed" and bad["error"] == f"RuntimeError: {flaky_policy.ERROR}"
+        assert "flaky_policy.py" in bad["traceback"]
+        assert compare_runs(tmp_path / "ref" / "serial", out / "c") == []
         info = m["sessions"][0]["executor_info"]
         assert info["address"] == f"127.0.0.1:{port}" and info["started_local_ray"] is False
         assert info["cluster_cpus"] == 2
         assert "--address 127.0.0.1:" in m["command"] and "--workers" not in m["command"]
+        for e in m["trials"]:  # the recordings came back from the workers, the partial one too
+            assert verify_rrd(out / "c" / e["rrd"]).returncode == 0
         assert head.poll() is None, "the run stopped the cluster it only joined"
     finally:
         _stop_head(head, port)
