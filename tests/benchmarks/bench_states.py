@@ -99,7 +99,7 @@ def seeded_random(seed: int) -> Callable[[Candidates], int]:
 
 def state40() -> Snapshot:
     """A 40 m decision state (paper profile, seeds (0, 40, 1)) after the initial scan and 30
-    nearest-frontier decisions executed through ``TrialState.step`` itself: 110 poses, 6 mapped
+    nearest-frontier decisions executed through ``TrialState.step`` itself: 106 poses, 6 mapped
     landmarks, 7 candidates (a 40 m trial has 4 in the median, so this is a busier decision)."""
     state, _, _ = start_trial(make_config("paper", 40), TrialSeeds(0, 40, 1))
     for _ in range(30):
