@@ -39,25 +39,25 @@ def main() -> None:
 def run(
     trials: str = typer.Option("2", "--trials", metavar="N", help="Trials (seeded worlds) per map size, N >= 1."),
     policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
-                                           help="Comma-separated policies [default: every registered policy]."),
+                                           help="Comma-separated policies (default: every registered policy)."),
     map_sizes: str = typer.Option("40", "--map-sizes", metavar="L1,L2", help="Comma-separated map sides, metres."),
     profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
     seed: str = typer.Option("0", "--seed", metavar="S", help="Root seed (>= 0) of the whole run."),
     out: Path = typer.Option(Path("recordings"), "--out", help="Folder that holds run folders."),
-    name: Optional[str] = typer.Option(None, "--name", help="Run folder name [default: run-<timestamp>]. "
+    name: Optional[str] = typer.Option(None, "--name", help="Run folder name (default: run-<timestamp>). "
                                        "An existing folder of the same request is resumed."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
-                                          help="Worker processes [default: number of cores; with ray, every CPU "
-                                          "of the cluster]."),
+                                          help="Worker processes (default: number of cores; with ray, every CPU "
+                                          "of the cluster)."),
     executor: str = typer.Option("local", "--executor",
                                  help="local (process pool), serial (this process) or ray (needs the ray extra)."),
     address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
-                                          help="Ray cluster for --executor ray [default: start a local Ray]."),
+                                          help="Ray cluster for --executor ray (default: start a local Ray)."),
     record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
     em_mode: Optional[str] = typer.Option(None, "--em-mode",
-                                          help="EM forward simulation: belief or oracle [default: the profile's]."),
+                                          help="EM forward simulation: belief or oracle (default: the profile's)."),
     weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
-                                           help="GCN weights [default: the ones shipped for the profile]."),
+                                           help="GCN weights (default: the ones shipped for the profile)."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
     try:
@@ -149,7 +149,7 @@ def dataset(
     map_size: float = typer.Option(40.0, "--map-size", help="Map side, metres."),
     profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
     seed: str = typer.Option("0", "--seed", help="Root seed of the training domain (never an evaluation seed)."),
-    workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes [default: cores]."),
+    workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes (default: cores)."),
 ) -> None:
     """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
     from bench.dataset import DatasetSpec, generate
@@ -239,7 +239,7 @@ def train(
 @app.command()
 def report(
     run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", help="Run folders (same seed and profile)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Report folder [default: <first RUN_DIR>/report]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Report folder (default: <first RUN_DIR>/report)."),
     rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Also write the aggregated curves to report.rrd."),
 ) -> None:
     """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against EM."""
