@@ -6,8 +6,9 @@ runs the same request (``--trials`` 40 m nearest-frontier trials by default) on 
 with the worker counts of ``--order`` (alternating, so that a change of the machine's load hits
 both), then optionally on a local Ray with 2 CPUs, each into a fresh run folder, and prints one
 JSON line per run (wall time of start + execute, trials per minute, the executor's start-up time,
-the summed trial wall time, the load average before and after, the workers' peak RSS) and the
-ratio of the mean wall times of 1 and 2 workers. Timings are wall clock: on a shared machine, say
+the steady rate between the first and the last finished trial, the summed trial wall time, the
+load average before and after, the workers' peak RSS) and the ratios of 1 and 2 workers (mean wall
+times; mean steady rates, which leave out each worker's start-up and warm-up). Timings are wall clock: on a shared machine, say
 what else ran.
 """
 
@@ -41,12 +42,20 @@ def one_run(out: Path, label: str, executor: str, workers: int, trials: int, pol
     t0 = time.perf_counter()
     ex = start_executor(plan)
     started = time.perf_counter() - t0
-    outcome = execute(plan, executor=ex, argv=["bench.throughput", label])
+    done: list[float] = []
+
+    def on_event(kind: str, spec: Any, result: Any) -> None:
+        if kind == "done":
+            done.append(time.perf_counter())
+
+    outcome = execute(plan, executor=ex, on_event=on_event, argv=["bench.throughput", label])
     wall = time.perf_counter() - t0
+    # steady state: between the first and the last finished trial (no pool start, no warm-up)
+    steady = 60 * (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 and done[-1] > done[0] else float("nan")
     m = json.loads((plan.path / "manifest.json").read_text())
     return {"label": label, "executor": executor, "workers": workers, "trials": trials, "failed": len(outcome.failed),
             "wall_s": round(wall, 2), "executor_start_s": round(started, 2),
-            "trials_per_min": round(60 * trials / wall, 2),
+            "trials_per_min": round(60 * trials / wall, 2), "steady_trials_per_min": round(steady, 2),
             "sum_trial_wall_s": round(sum(e.get("wall_time_s", 0.0) for e in m["trials"]), 2),
             "worker_peak_rss_mb": max((e.get("worker_peak_rss_mb", 0.0) for e in m["trials"]), default=0.0),
             "load_before": load_before, "load_after": _load()}
@@ -83,9 +92,13 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     walls = {w: [r["wall_s"] for r in rows if r["executor"] == "local" and r["workers"] == w] for w in (1, 2)}
+    rates = {w: [r["steady_trials_per_min"] for r in rows if r["executor"] == "local" and r["workers"] == w]
+             for w in (1, 2)}
     if walls[1] and walls[2]:
         ratio = (sum(walls[1]) / len(walls[1])) / (sum(walls[2]) / len(walls[2]))
-        print(json.dumps({"ratio_wall_1_over_2_workers": round(ratio, 3), "out": str(out)}))
+        steady = (sum(rates[2]) / len(rates[2])) / (sum(rates[1]) / len(rates[1]))
+        print(json.dumps({"ratio_wall_1_over_2_workers": round(ratio, 3),
+                          "ratio_steady_rate_2_over_1_workers": round(steady, 3), "out": str(out)}))
     return 0
 
 
