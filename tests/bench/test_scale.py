@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -84,8 +85,6 @@ def test_check_determinism_serial_and_local_pools(tmp_path):
     decisions = pq.read_table(runs["local-2"] / "decisions.parquet")
     chosen = decisions.column("chosen").to_pylist()
     chosen[-1] += 1
-    import pyarrow as pa
-
     pq.write_table(decisions.set_column(decisions.column_names.index("chosen"), "chosen", pa.array(chosen)),
                    runs["local-2"] / "decisions.parquet")
     assert compare_runs(runs["serial-1"], runs["local-2"])[0].startswith("decisions.chosen: 1 rows differ")
