@@ -158,7 +158,7 @@ def test_view_serves_the_web_viewer_and_ctrl_c_stops_every_process(base_run, dis
             assert "--bind 127.0.0.1" in c
             assert c.endswith(f"{base_run.path}/rrd/40m/trial0/nearest.rrd {base_run.path}/rrd/40m/trial0/random.rrd")
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends to the foreground group
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=60) == 0  # generous: a loaded 2-core machine stops rerun slowly
     finally:
         if proc.poll() is None:  # a failed check: leave no server behind either
             started = started or viewer.descendants(proc.pid)
