@@ -68,21 +68,14 @@ def test_train_writes_weights_curve_and_card_and_gcn_runs(tiny_dataset, tmp_path
     model, meta = load_weights(out, make_config("paper", 40))
     assert meta["hidden"] == 32 and meta["profile"] == "paper"
 
-    class Keep:
+    from explore.episode import NullObserver
+
+    class Keep(NullObserver):
         def __init__(self):
             self.d = []
 
-        def on_start(self, s):
-            pass
-
-        def on_step(self, r):
-            pass
-
         def on_decision(self, d):
             self.d.append(d)
-
-        def on_end(self, s):
-            pass
 
     keep = Keep()
     summary = run_trial(make_config("paper", 40), 0, 0, "gcn", keep, weights=str(out))

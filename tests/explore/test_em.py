@@ -115,20 +115,13 @@ def test_oracle_rewards_share_noise_and_leave_state_untouched():
 
 @pytest.mark.parametrize("profile", ["paper", "lab"])
 def test_em_policy_runs_a_trial(profile):
-    class Rec:
+    from explore.episode import NullObserver
+
+    class Rec(NullObserver):
         decisions = []
-
-        def on_start(self, s):
-            pass
-
-        def on_step(self, r):
-            pass
 
         def on_decision(self, d):
             self.decisions.append(d)
-
-        def on_end(self, s):
-            pass
 
     rec = Rec()
     rec.decisions = []
