@@ -83,7 +83,6 @@ def map_path(folder: Path, index: int) -> Path:
 
 
 def _generate_one(spec: DatasetSpec, index: int, folder: str) -> tuple[int, int, str]:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from explore.episode import TRAIN, TrialSeeds, run_episode
     from explore.gcn import TeacherPolicy
 
