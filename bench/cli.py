@@ -334,7 +334,7 @@ def timing(ctx: typer.Context) -> None:
 @app.command("policies")
 def list_policies() -> None:
     """List the registered policies."""
-    from explore.policies import policy_names
+    from explore.registry import policy_names
 
     for p in policy_names():
         typer.echo(p)

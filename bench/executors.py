@@ -71,7 +71,7 @@ class ExecutorUnavailable(Exception):
 
 def load_plugins() -> list[str]:
     """Import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated), in order, and
-    return their names. A plugin registers its policies on import (``explore.policies.register``);
+    return their names. A plugin registers its policies on import (``explore.registry.register``);
     since every worker calls this before its first trial, a plugin's policy exists in spawned
     workers and on Ray nodes too (the module must be importable there). Raises ImportError."""
     names = [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]

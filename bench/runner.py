@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 import numpy as np
 
 from explore.config import PROFILES, Config, make_config
-from explore.policies import make_policy, policy_names
+from explore.registry import make_policy, policy_names
 
 from bench.executors import (EXECUTORS, RAY_MISSING, Executor, ExecutorUnavailable, available_cores,
                              check_address, load_plugins, make_executor, ray_available)

@@ -28,7 +28,8 @@ from explore.geometry import Grid
 from explore.metrics import (StepMetrics, landmark_error, landmark_uncertainty, map_entropy_binary,
                              map_entropy_lab, max_pose_uncertainty)
 from explore.planner import plan
-from explore.policies import Decision, DecisionState, Policy, make_policy
+from explore.policies import Decision, DecisionState, Policy
+from explore.registry import make_policy
 from explore.robot import Simulator
 from explore.slam import Marginals, Slam
 from explore.virtual_map import VirtualMap, build_virtual_map

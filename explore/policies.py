@@ -2,13 +2,13 @@
 
 A policy sees the whole decision state and returns the chosen candidate and one score per
 candidate. It owns a ``numpy.random.Generator`` for any randomness of its own. EM and GCN fit the
-same protocol (``register`` adds them).
+same protocol; ``explore.registry`` maps names to factories.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -91,40 +91,3 @@ class RandomFrontier:
             return Decision(int(hit[0]) if hit.size else -1, scores, goal)
         choice = int(self.rng.integers(k))
         return Decision(choice, scores, cand.positions[choice].copy())
-
-
-PolicyFactory = Callable[..., Policy]
-
-
-def _em(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
-    from explore.em import EMPolicy  # em imports this module
-
-    return EMPolicy(cfg, rng, **kwargs)
-
-
-def _gcn(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
-    from explore.gcn import GCNPolicy  # torch is imported only when the GCN is used
-
-    return GCNPolicy(cfg, rng, **kwargs)
-
-
-_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em, "gcn": _gcn}
-
-
-def register(name: str, factory: PolicyFactory) -> None:
-    """Add a policy (e.g. a user's own) under ``name``; ``unregister`` removes it again."""
-    _REGISTRY[name] = factory
-
-
-def unregister(name: str) -> None:
-    _REGISTRY.pop(name, None)
-
-
-def policy_names() -> list[str]:
-    return list(_REGISTRY)
-
-
-def make_policy(name: str, cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown policy {name!r}; known: {', '.join(_REGISTRY)}")
-    return _REGISTRY[name](cfg, rng, **kwargs)

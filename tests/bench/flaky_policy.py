@@ -14,7 +14,8 @@ import numpy as np
 
 from explore.config import Config
 from explore.episode import TrialSeeds
-from explore.policies import NearestFrontier, register
+from explore.policies import NearestFrontier
+from explore.registry import register
 
 NAME = "flaky"
 ROOT_SEED = 0

@@ -97,8 +97,9 @@ class _NeedsWeights:
 
 def test_policy_that_cannot_be_built_is_bad_input(tmp_path, monkeypatch):
     import explore.policies
+    import explore.registry
 
-    monkeypatch.setitem(explore.policies._REGISTRY, "needs_weights", _NeedsWeights)
+    monkeypatch.setitem(explore.registry._REGISTRY, "needs_weights", _NeedsWeights)
     run = invoke("run", "--trials", "1", "--policies", "nearest,needs_weights", "--out", str(tmp_path / "out"))
     _assert_usage_error(run, "policy 'needs_weights' cannot run: ValueError: weights not found: /nowhere/model.pt")
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
@@ -106,8 +107,9 @@ def test_policy_that_cannot_be_built_is_bad_input(tmp_path, monkeypatch):
 
 def test_default_policies_skip_what_cannot_be_built(tmp_path, monkeypatch):
     import explore.policies
+    import explore.registry
 
-    monkeypatch.setattr(explore.policies, "_REGISTRY", {"nearest": explore.policies.NearestFrontier,
+    monkeypatch.setattr(explore.registry, "_REGISTRY", {"nearest": explore.policies.NearestFrontier,
                                                         "needs_weights": _NeedsWeights})
     run = invoke("run", "--trials", "1", "--out", str(tmp_path), "--name", "d", "--executor", "serial")
     assert run.exit_code == 0, run.stderr

@@ -14,7 +14,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from explore.policies import _REGISTRY, NearestFrontier
+from explore.policies import NearestFrontier
+from explore.registry import _REGISTRY
 
 from bench.store import WALL_CLOCK_COLUMNS, compare_runs, read_tables
 from harness_helpers import BASE_ARGS, invoke, verify_rrd

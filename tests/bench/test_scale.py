@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from explore import policies
+from explore import registry
 
 from bench.executors import PLUGINS_ENV, ray_available
 from bench.runner import UsageError, check_determinism, table_bytes
@@ -179,7 +179,7 @@ def failing_run(tmp_path_factory):
                      "--name", "f", "--workers", "2", "--executor", "local")
     finally:
         mp.undo()
-        policies.unregister(flaky_policy.NAME)
+        registry.unregister(flaky_policy.NAME)
         sys.modules.pop("flaky_policy", None)
     return run, out / "f"
 
@@ -315,7 +315,7 @@ def test_ray_cluster_at_an_address_with_a_failing_trial(tmp_path, monkeypatch):
     try:
         serial = invoke(*args, "--out", str(tmp_path / "ref"), "--name", "serial", "--executor", "serial")
     finally:
-        policies.unregister(flaky_policy.NAME)
+        registry.unregister(flaky_policy.NAME)
         sys.modules.pop("flaky_policy", None)
     assert serial.exit_code == 1, serial.stderr
     port = _free_port()

@@ -7,7 +7,7 @@ import pytest
 
 from explore.config import make_config
 from explore.episode import TrialSeeds, run_episode, run_trial, start_trial
-from explore.policies import make_policy
+from explore.registry import make_policy
 
 
 class Collect:
