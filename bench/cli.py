@@ -1,8 +1,14 @@
-"""The ``explore-bench`` command line: a thin shell over bench.runner and bench.store.
+"""The ``explore-bench`` command line: a thin shell over the library functions of bench.
 
-Exit codes: 0 everything done; 1 some trial failed (the others ran; see the manifest); 2 bad input
-(one line on stderr, nothing written in an existing run folder); 130 interrupted (resume with the
-same command and ``--name``).
+Errors: every ``bench.errors.BenchError`` raised by a command is caught once, here
+(``BenchGroup.main``), and printed as one line ``explore-bench: error: ...`` with its exit code;
+so are the command line's own usage errors (an unknown option, a missing argument). Exit codes:
+0 everything done; 1 some trial failed (the others ran; see the manifest) or the disk filled up;
+2 bad input (one line on stderr, nothing written or overwritten); 130, 143, 129 interrupted by
+SIGINT, SIGTERM, SIGHUP (resume with the same command and ``--name``).
+
+Heavy modules (gtsam, numba, torch, pyarrow, matplotlib) are imported only inside the commands that
+need them, so ``--help``, ``policies`` and ``view`` start fast.
 """
 
 from __future__ import annotations
@@ -10,24 +16,54 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
+import click
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from typer.core import TyperGroup
 
-from bench.runner import UsageError, execute, plan_run, policy_summary, start_executor
-from bench.trials import TrialResult, TrialSpec
+from bench.errors import BenchError, UsageError
 
-app = typer.Typer(name="explore-bench", add_completion=False, no_args_is_help=True,
+PROG = "explore-bench"
+
+
+class BenchGroup(TyperGroup):
+    """The command group whose ``main`` turns every BenchError and every usage error of the
+    command line into one line on stderr and its exit code."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as exc:  # usage errors of the command line itself
+            hint = ""
+            if isinstance(exc, click.UsageError) and exc.ctx is not None:
+                hint = f" (see {exc.ctx.command_path} --help)"
+            code = _report(exc.format_message() + hint, exc.exit_code)
+        except click.exceptions.Abort:
+            code = _report("aborted", 130)
+        except BenchError as exc:
+            code = _report(str(exc), exc.exit_code)
+        else:
+            code = rv if isinstance(rv, int) else 0
+        if standalone_mode:
+            sys.exit(code)
+        return code
+
+
+def _report(message: str, code: int) -> int:
+    click.echo(f"{PROG}: error: {' '.join(message.split())}", err=True)
+    return code
+
+
+app = typer.Typer(name=PROG, cls=BenchGroup, add_completion=False, no_args_is_help=True,
                   pretty_exceptions_enable=False,
                   help="Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019).")
 
 
 def _fail(message: str, code: int = 2) -> None:
-    typer.echo(f"explore-bench: error: {message}", err=True)
-    raise typer.Exit(code)
+    raise BenchError(message, code)
 
 
 @app.callback()
@@ -60,14 +96,16 @@ def run(
                                            help="GCN weights (default: the ones shipped for the profile)."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
-    try:
-        plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
-                        out=out, name=name, workers=workers, executor=executor, record=record,
-                        em_mode=em_mode, weights=weights, address=address)
-        # a local Ray, or the connection to the cluster at --address, before anything is written
-        pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
-    except UsageError as exc:
-        _fail(str(exc))
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from bench.runner import execute, plan_run, release, start_executor
+    from bench.trials import TrialResult, TrialSpec
+
+    plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
+                    out=out, name=name, workers=workers, executor=executor, record=record,
+                    em_mode=em_mode, weights=weights, address=address)
+    # a local Ray, or the connection to the cluster at --address, before anything is written
+    pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     err = Console(stderr=True)
     for note in plan.notes:
         err.print(note, soft_wrap=True, markup=False, highlight=False)
@@ -96,11 +134,11 @@ def run(
 
         try:
             outcome = execute(plan, on_event=on_event, on_plan=on_plan, executor=pool)
-        except UsageError as exc:
-            _fail(str(exc))
-        except KeyboardInterrupt:
-            err.print(f"interrupted; resume with: {plan.command()}", soft_wrap=True, markup=False, highlight=False)
-            raise typer.Exit(130)
+        finally:
+            release(plan)
+    for key in outcome.redone:
+        err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
+                  highlight=False)
     _print_summary(plan.path)
     for r in outcome.failed:
         typer.echo(f"failed: {r.spec.label}: {r.error}", err=True)
@@ -114,27 +152,41 @@ def _fmt(v: float, digits: int = 3) -> str:
 
 
 def _print_summary(run_dir: Path) -> None:
-    table = Table(title="Per policy (means over finished trials; final values at the end of each trial)")
-    for col in ("policy", "trials", "steps", "distance m", "explored", "lm error m", "lm unc", "max pose unc",
-                "decision ms"):
-        table.add_column(col, justify="left" if col == "policy" else "right")
+    """The table per map size and policy, compact enough for an 80-column terminal."""
+    from rich import box
+    from rich.table import Table
+
+    from bench.runner import policy_summary
+
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
+    for col in ("map", "policy", "done", "steps", "dist", "explored", "lm err", "lm unc", "pose unc", "dec ms"):
+        table.add_column(col, justify="left" if col == "policy" else "right", no_wrap=col == "policy")
     for r in policy_summary(run_dir):
-        table.add_row(r["policy"], f"{r['done']}/{r['total']}", _fmt(r["steps"], 4), _fmt(r["distance"], 4),
-                      _fmt(r["explored"]), _fmt(r["landmark_error"]), _fmt(r["landmark_uncertainty"]),
-                      _fmt(r["max_pose_uncertainty"]), _fmt(r["decision_ms"]))
-    Console(width=max(110, Console().width)).print(table)
+        table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", _fmt(r["steps"], 4),
+                      _fmt(r["distance"], 4), _fmt(r["explored"]), _fmt(r["landmark_error"]),
+                      _fmt(r["landmark_uncertainty"]), _fmt(r["max_pose_uncertainty"]), _fmt(r["decision_ms"]))
+    console = Console()
+    console.print("Means over finished trials of the final values (map, dist, lm err in m; dec: decision time)",
+                  soft_wrap=False, markup=False, highlight=False)
+    console.print(table)
 
 
 @app.command()
 def compare(run_a: Path = typer.Argument(..., help="A run folder."),
             run_b: Path = typer.Argument(..., help="Another run folder.")) -> None:
-    """Check that two runs have identical tables (every column except wall-clock times)."""
-    from bench.store import WALL_CLOCK_COLUMNS, compare_runs
+    """Check that two runs have identical tables (every column except wall-clock times). Exit 0
+    identical, 1 they differ, 2 a run cannot be read."""
+    from bench.determinism import compare_runs
+    from bench.store import has_tables
+    from bench.tables import WALL_CLOCK_COLUMNS
 
     for p in (run_a, run_b):
-        if not all((p / f"{t}.parquet").exists() for t in ("steps", "decisions", "trials")):
+        if not has_tables(p):
             _fail(f"{p} holds no finished run tables")
-    diffs = compare_runs(run_a, run_b)
+    try:
+        diffs = compare_runs(run_a, run_b)
+    except (OSError, ValueError) as exc:  # pyarrow's errors derive from these
+        _fail(f"cannot read the tables: {exc}")
     if diffs:
         for d in diffs:
             typer.echo(d)
@@ -152,17 +204,16 @@ def dataset(
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes (default: cores)."),
 ) -> None:
     """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from bench.dataset import DatasetSpec, generate
     from bench.executors import available_cores
-    from bench.runner import _int
+    from bench.parse import parse_int, parse_seed
     from explore.config import PROFILES, make_config
 
-    try:
-        n_maps = _int(maps, "--maps", 1)
-        root = _int(seed, "--seed", 0)
-        n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
-    except UsageError as exc:
-        _fail(str(exc))
+    n_maps = parse_int(maps, "--maps", 1, 1_000_000)
+    root = parse_seed(seed)
+    n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
     if profile not in PROFILES:
         _fail(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     try:
@@ -202,6 +253,8 @@ def train(
     seed: int = typer.Option(0, "--seed", help="Training seed."),
 ) -> None:
     """Train the GCN (the paper's schedule by default); write weights, loss curve and model card."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from bench.training import train_from_dataset
     from explore.gcn import TrainConfig
 
@@ -243,22 +296,21 @@ def report(
     rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Also write the aggregated curves to report.rrd."),
 ) -> None:
     """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against EM."""
-    from bench.report import ReportError, build_report
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from bench.report import build_report
 
     err = Console(stderr=True)
     columns = (TextColumn("[bold]report"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stage]}"),
                TimeElapsedColumn())
-    try:
-        with Progress(*columns, console=err, transient=True) as progress:
-            task = progress.add_task("report", total=None, stage="reading tables")
+    with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task("report", total=None, stage="reading tables")
 
-            def stage(name: str) -> None:
-                progress.update(task, stage=name)
-                progress.advance(task)
+        def stage(name: str) -> None:
+            progress.update(task, stage=name)
+            progress.advance(task)
 
-            result = build_report(run_dirs, out, rrd=rrd, progress=stage)
-    except ReportError as exc:
-        _fail(str(exc))
+        result = build_report(run_dirs, out, rrd=rrd, progress=stage)
     for note in result.notes:
         err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")
@@ -284,16 +336,13 @@ def view(
 ) -> None:
     """Open one trial's recordings in the Rerun viewer (native, or the web viewer on 127.0.0.1)."""
     from bench import viewer
-    from bench.runner import _int
+    from bench.parse import parse_int
 
-    try:
-        sel = viewer.select(run_dir, map_size, trial, policy)
-        ports = {name: None if value is None else _int(value, name, 1) for name, value in
-                 (("--web-port", web_port), ("--grpc-port", grpc_port))}
-    except UsageError as exc:
-        _fail(str(exc))
+    sel = viewer.select(run_dir, map_size, trial, policy)
+    ports = {name: None if value is None else parse_int(value, name, 1, 65535) for name, value in
+             (("--web-port", web_port), ("--grpc-port", grpc_port))}
     for name, port in ports.items():
-        if port is not None and (port > 65535 or not viewer.port_is_free(port)):
+        if port is not None and not viewer.port_is_free(port):
             _fail(f"{name} {port} is not a free port on {viewer.HOST}")
     if ports["--web-port"] is not None and ports["--web-port"] == ports["--grpc-port"]:
         _fail("--web-port and --grpc-port must differ")
@@ -305,8 +354,6 @@ def view(
     if screenshot is not None:
         try:
             shot = viewer.screenshot(list(sel.files), screenshot)
-        except UsageError as exc:
-            _fail(str(exc))
         except RuntimeError as exc:
             typer.echo(f"explore-bench: {exc}", err=True)
             raise typer.Exit(1)

@@ -1,9 +1,11 @@
 """Executors: run trial jobs and hand back their results, keyed by spec.
 
-An executor has one method, ``run(jobs, on_event) -> {spec: TrialResult}``. It calls
-``on_event(kind, spec, result)`` with kind "start" when a job is sent to a worker and "done" when
-its result is back (a trial that raises is a "done" event with a failed result: the others go on).
-The returned dict is keyed by spec; callers order it by spec key, never by completion order.
+An executor has one method, ``run(jobs, on_event) -> {job.key: result}`` over the jobs of
+``bench.worker`` (trials, dataset maps). It calls ``on_event(kind, key, result)`` with kind "start"
+when a job is sent to a worker and "done" when its result is back (a job that raises is a "done"
+event with a failed result: the others go on). The returned dict is keyed by job key; callers order
+it by key, never by completion order. Any other exception (a signal turned into ``Interrupted``, a
+full disk on the driver) stops the workers at once (``stop_pool``) and propagates.
 
 * ``SerialExecutor``: in this process, one job after the other (debugging, tests, one core).
 * ``LocalExecutor``: a ``ProcessPoolExecutor`` with the spawn context and ``max_tasks_per_child``.
@@ -34,50 +36,22 @@ import multiprocessing as mp
 import os
 import re
 import socket
-import tempfile
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Any, Protocol
 
-from bench.trials import TrialJob, TrialResult, TrialSpec, run_job
+from bench.errors import ExecutorUnavailable, one_line
+from bench.worker import PLUGINS_ENV, THREAD_ENV, Job, init_worker, run_detached, run_job, thread_env, warm
 
-EventCallback = Callable[[str, TrialSpec, TrialResult | None], None]
+EventCallback = Callable[[str, Any, Any], None]
 
-#: Environment variables that pin one thread per worker (numpy/BLAS, OpenMP, numba, torch).
-THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "VECLIB_MAXIMUM_THREADS": "1",
-    "NUMEXPR_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
 EXECUTORS = ("serial", "local", "ray")
-#: Comma-separated modules that every worker (and the CLI) imports first, e.g. to register policies.
-PLUGINS_ENV = "EXPLORE_BENCH_PLUGINS"
 #: The Ray the ``ray`` extra pins (pyproject.toml), for the messages.
 RAY_REQUIREMENT = "ray==2.60.1"
-RAY_MISSING = ("--executor ray needs Ray, which is not installed here: "
-               "pip install -e '.[ray]' (" + RAY_REQUIREMENT + ")")
-
-
-class ExecutorUnavailable(Exception):
-    """The executor cannot start here (Ray missing, no cluster at the address): one line for the user."""
-
-
-def load_plugins() -> list[str]:
-    """Import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated), in order, and
-    return their names. A plugin registers its policies on import (``explore.registry.register``);
-    since every worker calls this before its first trial, a plugin's policy exists in spawned
-    workers and on Ray nodes too (the module must be importable there). Raises ImportError."""
-    names = [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]
-    for name in names:
-        importlib.import_module(name)
-    return names
+RAY_MISSING = ("--executor ray needs Ray, which is not installed here: pip install 'explore-bench[ray]' "
+               "(from a checkout: pip install -e '.[ray]'; " + RAY_REQUIREMENT + ")")
 
 
 def available_cores() -> int:
@@ -93,14 +67,14 @@ class Executor(Protocol):
     def start(self) -> None:
         ...
 
-    def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
         ...
 
     def close(self) -> None:
         ...
 
 
-def _noop(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
+def _noop(kind: str, key: Any, result: Any) -> None:
     pass
 
 
@@ -116,55 +90,33 @@ class SerialExecutor:
     def close(self) -> None:
         pass
 
-    def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
         on_event = on_event or _noop
-        results: dict[TrialSpec, TrialResult] = {}
+        results: dict[Any, Any] = {}
         if jobs:
-            _warm_worker()
+            warm()
         for job in jobs:
-            on_event("start", job.spec, None)
-            results[job.spec] = run_measured(job)
-            on_event("done", job.spec, results[job.spec])
+            on_event("start", job.key, None)
+            results[job.key] = run_job(job)
+            on_event("done", job.key, results[job.key])
         return results
 
 
-def peak_rss_mb() -> float:
-    """The peak resident memory of this process so far, MiB (Linux reports ru_maxrss in KiB)."""
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def run_measured(job: TrialJob) -> TrialResult:
-    """``run_job`` plus the worker's peak resident memory at the end of the trial, in the result's
-    summary as ``worker_peak_rss_mb`` (so in the manifest entry): the peak over the worker's life so
-    far, i.e. over this trial and the ones the worker ran before it (at most ``max_tasks_per_child``)."""
-    result = run_job(job)
-    result.summary["worker_peak_rss_mb"] = round(peak_rss_mb(), 1)
-    return result
-
-
-@contextmanager
-def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
-    """Set ``env`` in os.environ for the duration of the block, then restore it."""
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-def _warm_worker() -> None:
-    """Pool initialiser: import the plugins, load the numba kernels before the first trial is timed."""
-    from explore.episode import warmup
-
-    load_plugins()
-    warmup()
+def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
+    """Stop a process pool now: cancel what has not started, terminate the workers (SIGTERM, then
+    SIGKILL after ``timeout_s``) and reap them, so that no worker outlives the run or writes into
+    its folder after the lock is released."""
+    procs = list(getattr(pool, "_processes", {}).values())  # CPython's pool keeps them there
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
 
 
 class LocalExecutor:
@@ -183,11 +135,11 @@ class LocalExecutor:
 
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                      max_tasks_per_child=self.max_tasks_per_child, initializer=_warm_worker)
+                                      max_tasks_per_child=self.max_tasks_per_child, initializer=init_worker)
 
-    def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
         on_event = on_event or _noop
-        results: dict[TrialSpec, TrialResult] = {}
+        results: dict[Any, Any] = {}
         if not jobs:
             return results
         queue = list(jobs)
@@ -196,38 +148,36 @@ class LocalExecutor:
         with thread_env():
             pool = self._pool(workers)
             try:
-                in_flight: dict[cf.Future, TrialJob] = {}
+                in_flight: dict[cf.Future, Job] = {}
 
                 def submit() -> None:
                     nonlocal pool
                     while queue and len(in_flight) < workers:
                         job = queue[-1]
                         try:
-                            fut = pool.submit(run_measured, job)
+                            fut = pool.submit(run_job, job)
                         except cf.process.BrokenProcessPool:  # a worker died: start a new pool
-                            pool.shutdown(wait=False, cancel_futures=True)
+                            stop_pool(pool)
                             pool = self._pool(workers)
                             continue
                         queue.pop()
                         in_flight[fut] = job
-                        on_event("start", job.spec, None)
+                        on_event("start", job.key, None)
 
                 submit()
                 while in_flight:
                     done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
-                    for fut in sorted(done, key=lambda f: in_flight[f].spec.key):
+                    for fut in sorted(done, key=lambda f: in_flight[f].key):
                         job = in_flight.pop(fut)
                         try:
                             result = fut.result()
                         except Exception as exc:  # the worker died (killed, out of memory, crash)
-                            result = TrialResult(job.spec, "failed",
-                                                 error=f"worker failed: {type(exc).__name__}: {exc}".splitlines()[0],
-                                                 traceback=traceback.format_exc())
-                        results[job.spec] = result
-                        on_event("done", job.spec, result)
+                            result = job.failed(f"worker failed: {one_line(exc)}", traceback.format_exc())
+                        results[job.key] = result
+                        on_event("done", job.key, result)
                     submit()
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
+            except BaseException:  # a signal, a full disk, Ctrl-C: no worker may outlive this
+                stop_pool(pool)
                 raise
             pool.shutdown(wait=True)
         return results
@@ -278,22 +228,6 @@ def _reachable(host: str, port: int, timeout_s: float = 5.0) -> str | None:
             return None
     except OSError as exc:
         return exc.strerror or type(exc).__name__
-
-
-_RAY_WARM = False
-
-
-def _ray_trial(job: TrialJob) -> tuple[TrialResult, bytes | None]:
-    """The Ray task: run one job with its recording in a temporary folder on the worker's node,
-    and return the result with the recording's bytes (the driver writes them into the run folder)."""
-    global _RAY_WARM
-    if not _RAY_WARM:
-        _warm_worker()
-        _RAY_WARM = True
-    with tempfile.TemporaryDirectory(prefix="explore-bench-") as tmp:
-        result = run_measured(replace(job, run_dir=tmp))
-        data = (Path(tmp) / result.rrd).read_bytes() if result.rrd is not None else None
-    return result, data
 
 
 class RayExecutor:
@@ -361,7 +295,7 @@ class RayExecutor:
         if cpus < 1:
             self.close()
             raise ExecutorUnavailable(f"the Ray cluster at {self.address or 'this machine'} has no CPUs")
-        self._task = ray.remote(num_cpus=1, max_retries=0, max_calls=self.max_calls)(_ray_trial)
+        self._task = ray.remote(num_cpus=1, max_retries=0, max_calls=self.max_calls)(run_detached)
         self._started = True
         self.info = {"address": self.address or "local", "cluster_cpus": cpus,
                      "started_local_ray": self.address is None and self._owns_ray,
@@ -375,9 +309,9 @@ class RayExecutor:
             self._owns_ray = False
         self._started = False
 
-    def run(self, jobs: Sequence[TrialJob], on_event: EventCallback | None = None) -> dict[TrialSpec, TrialResult]:
+    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
         on_event = on_event or _noop
-        results: dict[TrialSpec, TrialResult] = {}
+        results: dict[Any, Any] = {}
         if not jobs:
             return results
         started_here = not self._started
@@ -386,28 +320,24 @@ class RayExecutor:
 
         cap = max(1, self.workers or self.info["cluster_cpus"])
         queue = list(reversed(jobs))
-        in_flight: dict[Any, TrialJob] = {}
+        in_flight: dict[Any, Any] = {}
         try:
             while queue or in_flight:
                 while queue and len(in_flight) < cap:
                     job = queue.pop()
                     in_flight[self._task.remote(job)] = job
-                    on_event("start", job.spec, None)
+                    on_event("start", job.key, None)
                 ready, _ = ray.wait(list(in_flight), num_returns=1)
                 for ref in ready:
                     job = in_flight.pop(ref)
                     try:
-                        result, data = ray.get(ref)
-                        if data is not None:
-                            from bench.store import atomic_write_bytes
-
-                            atomic_write_bytes(Path(job.run_dir) / result.rrd, data)
-                    except Exception as exc:  # the worker died (killed, out of memory), or a write failed
-                        result = TrialResult(job.spec, "failed",
-                                             error=f"worker failed: {type(exc).__name__}: {exc}".splitlines()[0],
-                                             traceback=traceback.format_exc())
-                    results[job.spec] = result
-                    on_event("done", job.spec, result)
+                        result = job.land(*ray.get(ref))
+                    except OSError:  # the driver cannot write (a full disk): the run stops
+                        raise
+                    except Exception as exc:  # the worker died (killed, out of memory)
+                        result = job.failed(f"worker failed: {one_line(exc)}", traceback.format_exc())
+                    results[job.key] = result
+                    on_event("done", job.key, result)
         except BaseException:
             for ref in in_flight:
                 ray.cancel(ref, force=True)
@@ -420,11 +350,11 @@ class RayExecutor:
 
 def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Executor:
     if address is not None and name != "ray":
-        raise ValueError(f"--address is for --executor ray, not {name!r}")
+        raise ExecutorUnavailable(f"--address is for --executor ray, not {name!r}")
     if name == "serial":
         return SerialExecutor()
     if name == "local":
         return LocalExecutor(workers)
     if name == "ray":
         return RayExecutor(workers, address)
-    raise ValueError(f"--executor must be one of {', '.join(EXECUTORS)}, got {name!r}")
+    raise ExecutorUnavailable(f"--executor must be one of {', '.join(EXECUTORS)}, got {name!r}")

@@ -41,6 +41,8 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from bench.files import atomic_path, sha256_file
+
 from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 from explore.metrics import StepMetrics
 
@@ -129,6 +131,41 @@ def strips_array(strips: list[np.ndarray] | np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIP_TYPE)
 
 
+RRD_FOOTER = b"RRF2FOOT"
+
+
+def verify_rrd(path: Path | str) -> None:
+    """Check that a recording is complete: it ends with the RRD footer and the SDK reads its
+    manifest. Raises OSError(ENOSPC) when the file is cut short and the disk is full, else
+    RuntimeError naming what is wrong."""
+    import errno
+    import warnings
+
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - 12))
+        tail = f.read()
+    problem = None
+    if RRD_FOOTER not in tail:
+        problem = "no RRD footer (the file is cut short)"
+    else:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                from rerun.chunk import RrdReader
+
+                RrdReader(str(path))
+        except Exception as exc:  # the SDK's reader says what is wrong
+            problem = f"{type(exc).__name__}: {exc}".splitlines()[0]
+    if problem is None:
+        return
+    st = os.statvfs(path.parent)
+    if st.f_bavail * st.f_frsize < 1 << 20:
+        raise OSError(errno.ENOSPC, f"No space left on device (recording {path.name}: {problem})")
+    raise RuntimeError(f"recording {path.name} failed verification: {problem}")
+
+
 class _Thinned:
     """Rows (step, payload, n_points) kept at every ``stride``-th step; the stride doubles while
     the kept points exceed ``budget``. The newest row is always available as ``last``."""
@@ -200,6 +237,7 @@ class Recorder:
         self.budget_points = budget_points
         self.time_s = 0.0
         self.closed = False
+        self.sha256: str | None = None
         self.start: EpisodeStart | None = None
         self.summary: EpisodeSummary | None = None
         # per-step buffers
@@ -290,30 +328,36 @@ class Recorder:
 
     # -- writing ----------------------------------------------------------------------------------
     def close(self, error: str | None = None) -> None:
-        """Send everything buffered and write the file (temporary name, then rename). With
-        ``error`` (a trial that raised), the partial recording ends with an ERROR log line."""
+        """Send everything buffered and write the file (``bench.files.atomic_path``); the file is
+        verified (``verify_rrd``) before it is renamed into place, so a recording cut short (a full
+        disk: the SDK's file sink drops what it cannot write) raises instead of passing as done.
+        With ``error`` (a trial that raised), the partial recording ends with an ERROR log line."""
         if self.closed:
             return
         t0 = time.perf_counter()
         self.closed = True
         if error is not None:
             self.log.append((self.steps[-1] if self.steps else 0, None, "ERROR", f"trial failed: {error}"))
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        try:
-            lo, hi = self._bounds()
-            rec.save(tmp, default_blueprint=blueprint(lo, hi))
-            rec.send_recording_name(self.recording_name)
-            self._send_properties(rec, error)
-            self._send_static(rec)
-            self._send_steps(rec)
-            self._send_decisions(rec)
-            self._send_log(rec)
-        finally:
-            rec.disconnect()
-        os.replace(tmp, self.path)
+        with atomic_path(self.path) as tmp:
+            rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+            try:
+                lo, hi = self._bounds()
+                rec.save(tmp, default_blueprint=blueprint(lo, hi))
+                rec.send_recording_name(self.recording_name)
+                self._send_properties(rec, error)
+                self._send_static(rec)
+                self._send_steps(rec)
+                self._send_decisions(rec)
+                self._send_log(rec)
+            finally:
+                rec.disconnect()
+            verify_rrd(tmp)
+            self.sha256 = sha256_file(tmp)
         self.time_s += time.perf_counter() - t0
+
+    def finish(self) -> str | None:
+        """The SHA-256 of the written recording (after the episode ended), or None."""
+        return self.sha256
 
     def _bounds(self) -> tuple[float, float]:
         if self.start is None:

@@ -46,7 +46,9 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 import pyarrow.parquet as pq
 
-from bench.store import DECISIONS_SCHEMA, FORMAT, STEPS_SCHEMA, TRIALS_SCHEMA
+from bench.errors import UsageError
+from bench.store import FORMAT
+from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA, TRIALS_SCHEMA
 
 #: The reference policy of the paired comparisons.
 REFERENCE = "em"
@@ -82,7 +84,7 @@ APPLICATION_ID = "explore_bench_report"
 POLICY_SECTIONS = frozenset({"em", "graph"})
 
 
-class ReportError(Exception):
+class ReportError(UsageError):
     """Bad input to the report: the message is one line for the user (the CLI exits with code 2)."""
 
 

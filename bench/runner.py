@@ -2,14 +2,24 @@
 goes (raising ``UsageError`` with one clear line, before anything is written), ``execute`` runs it
 into its run folder, ``policy_summary`` turns the tables into the per-policy table the CLI prints.
 The CLI (bench.cli) is a thin shell over these.
+
+Faults: SIGINT, SIGTERM and SIGHUP during ``execute`` stop the workers, write the tables of what
+finished, mark the manifest "interrupted" and raise ``Interrupted`` (exit 130, 143, 129); a full disk
+stops the run the same way and raises ``DiskFull`` (exit 1). Either way the same command resumes.
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 import shlex
+import signal
 import sys
 import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -22,14 +32,24 @@ import numpy as np
 from explore.config import PROFILES, Config, make_config
 from explore.registry import make_policy, policy_names
 
-from bench.executors import (EXECUTORS, RAY_MISSING, Executor, ExecutorUnavailable, available_cores,
-                             check_address, load_plugins, make_executor, ray_available)
-from bench.store import RunConflict, RunFolder, versions
-from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec
+from bench.errors import DiskFull, ExecutorUnavailable, Interrupted, UsageError, is_disk_full
+from bench.executors import EXECUTORS, RAY_MISSING, Executor, available_cores, check_address, make_executor, ray_available
+from bench.files import versions
+from bench.parse import MAX_SEED, check_name, parse_int, parse_list, parse_seed
+from bench.store import RunFolder, read_table
+from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
+from bench.worker import load_plugins
 
+__all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
-class UsageError(Exception):
-    """Bad input: the message is one line for the user; the CLI exits with code 2."""
+#: Bounds of a request (the specs are built in memory before anything runs).
+MAX_TRIALS = 100_000
+MAX_SPECS = 1_000_000
+MAX_MAP_SIZE = 1000.0
+#: Workers beyond this many per core are refused (trials are CPU-bound).
+MAX_WORKERS_PER_CORE = 4
+#: The signals that stop a run cleanly.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass
@@ -44,6 +64,7 @@ class RunPlan:
     notes: list[str] = field(default_factory=list)
     em_mode: str | None = None
     address: str | None = None
+    reserved: bool = False  # the run folder was created empty by plan_run (an automatic name)
 
     @property
     def path(self) -> Path:
@@ -73,29 +94,21 @@ class RunPlan:
         return {f"{size:g}": cfg.to_dict() for size, cfg in self.configs.items()}
 
 
-def _int(text: str | int, option: str, minimum: int) -> int:
-    try:
-        value = int(str(text).strip())
-    except ValueError:
-        raise UsageError(f"{option} must be an integer, got {text!r}") from None
-    if value < minimum:
-        raise UsageError(f"{option} must be at least {minimum}, got {value}")
-    return value
 
 
-def _list(text: str, option: str) -> list[str]:
-    items = [p.strip() for p in str(text).split(",")]
-    if not any(items) or not all(items):
-        raise UsageError(f"{option} must be a comma-separated list without empty items, got {text!r}")
-    return items
-
-
-def default_name(out: Path) -> str:
+def reserve_default_name(out: Path) -> str:
+    """``run-<timestamp>[-k]``, reserved by creating the (empty) folder: two runs started in the same
+    second never share one (mkdir is atomic)."""
     base = datetime.now().strftime("run-%Y%m%d-%H%M%S")
     name, k = base, 2
-    while (out / name).exists():
-        name, k = f"{base}-{k}", k + 1
-    return name
+    while True:
+        try:
+            (out / name).mkdir()
+            return name
+        except FileExistsError:
+            name, k = f"{base}-{k}", k + 1
+        except OSError as exc:
+            raise UsageError(f"--out {out} cannot be written: {exc.strerror or exc}") from None
 
 
 def check_writable(out: Path) -> None:
@@ -136,26 +149,33 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
                          f"{exc}".splitlines()[0]) from None
     if profile not in PROFILES:
         raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
-    n_trials = _int(trials, "--trials", 1)
+    n_trials = parse_int(trials, "--trials", 1, MAX_TRIALS)
     known = policy_names()
-    chosen = _list(policies, "--policies") if policies is not None else list(known)
+    chosen = parse_list(policies, "--policies") if policies is not None else list(known)
     for p in chosen:
         if p not in known:
             raise UsageError(f"unknown policy {p!r}; known: {', '.join(known)}")
     sizes: list[float] = []
-    for item in _list(map_sizes, "--map-sizes"):
+    for item in parse_list(map_sizes, "--map-sizes"):
         try:
             size = float(item)
         except ValueError:
             raise UsageError(f"--map-sizes must be numbers, got {item!r}") from None
         if not (math.isfinite(size) and size > 0):
             raise UsageError(f"--map-sizes must be positive, got {item}")
+        if size > MAX_MAP_SIZE:
+            raise UsageError(f"--map-sizes must be at most {MAX_MAP_SIZE:g} m, got {item}")
         sizes.append(size)
-    root = _int(seed, "--seed", 0)
+    check_size_labels(sizes)
+    root = parse_seed(seed)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if workers is not None:
-        n_workers: int | None = _int(workers, "--workers", 1)
+        cap = None if executor == "ray" else MAX_WORKERS_PER_CORE * available_cores()
+        n_workers: int | None = parse_int(workers, "--workers", 1)
+        if cap is not None and n_workers > cap:
+            raise UsageError(f"--workers {n_workers} is more than {MAX_WORKERS_PER_CORE} per core "
+                             f"({available_cores()} cores here, at most {cap})")
     else:  # Ray: as many trials in flight as the cluster has CPUs
         n_workers = None if executor == "ray" else available_cores()
     if address is not None and executor != "ray":
@@ -193,17 +213,37 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     if not usable:
         raise UsageError("no registered policy can run: " + "; ".join(notes))
     request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(usable)), root)
-    if name is not None and (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name):
-        raise UsageError(f"--name must be a plain folder name, got {name!r}")
+    n_specs = len(request.map_sizes) * n_trials * len(usable)
+    if n_specs > MAX_SPECS:
+        raise UsageError(f"the request has {n_specs} trials in all (map sizes x trials x policies); at most "
+                         f"{MAX_SPECS} in one run")
+    if n_workers is not None and executor != "ray" and n_workers > available_cores():
+        notes.append(f"--workers {n_workers} is more than the {available_cores()} cores here: trials share "
+                     "cores (their wall times grow)")
+    if name is not None:
+        check_name(name)
     out = Path(out)
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or default_name(out), executor, n_workers, record, notes, em_mode,
-                   address)
-    try:
+    plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, em_mode, address)
+    if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
-    except RunConflict as exc:
-        raise UsageError(str(exc)) from None
+    else:
+        plan.name = reserve_default_name(out)
+        plan.reserved = True
     return plan
+
+
+def check_size_labels(sizes: list[float]) -> None:
+    """Map sizes name folders ("40m") and seed trees (millimetres): two sizes that share either are
+    refused, e.g. 40 and 40.0000001."""
+    seen: dict[tuple[str, int], float] = {}
+    for size in sorted(set(sizes)):
+        for key in ((size_label(size), 0), ("", int(round(size * 1000)))):
+            if key in seen:
+                raise UsageError(f"--map-sizes {seen[key]!r} and {size!r} are too close: they would share "
+                                 f"{'the folder ' + key[0] if key[0] else 'a seed tree'} (use sizes that "
+                                 "differ by at least 1 mm)")
+            seen[key] = size
 
 
 @dataclass
@@ -213,6 +253,7 @@ class RunOutcome:
     skipped: list[TrialSpec]
     results: dict[TrialSpec, TrialResult] = field(default_factory=dict)
     status: str = "done"
+    redone: list[str] = field(default_factory=list)  # done trials whose files were damaged or missing
 
     @property
     def failed(self) -> list[TrialResult]:
@@ -224,55 +265,85 @@ Event = Callable[[str, TrialSpec, TrialResult | None], None]
 
 def start_executor(plan: RunPlan, on_start: Callable[[str], None] | None = None) -> Executor:
     """The plan's executor, started (a local Ray, or the connection to a cluster) if the run has
-    anything left to do; UsageError with one line if it cannot start. Nothing is written.
-    ``on_start(line)`` is told when a local Ray is about to be started (that takes seconds)."""
-    executor = make_executor(plan.executor, plan.workers, plan.address)
+    anything left to do; ExecutorUnavailable (one line) if it cannot start, and then a run folder
+    that ``plan_run`` reserved is removed again. ``on_start(line)`` is told when a local Ray is
+    about to be started (that takes seconds)."""
     try:
+        executor = make_executor(plan.executor, plan.workers, plan.address)
         existing = RunFolder.check(plan.path, plan.request.to_dict(), plan.config_dicts())
-    except RunConflict as exc:
-        raise UsageError(str(exc)) from None
-    if existing is None or any(e.get("status") != "done" for e in existing.get("trials", [])):
-        if on_start is not None and plan.executor == "ray" and plan.address is None:
-            on_start("starting a local Ray for this run (--address joins a running cluster)")
-        try:
+        if existing is None or any(e.status != "done" for e in existing.trials):
+            if on_start is not None and plan.executor == "ray" and plan.address is None:
+                on_start("starting a local Ray for this run (--address joins a running cluster)")
             executor.start()
-        except ExecutorUnavailable as exc:
-            raise UsageError(str(exc)) from None
+    except BaseException:
+        release(plan)
+        raise
     return executor
+
+
+def release(plan: RunPlan) -> None:
+    """Remove the run folder ``plan_run`` reserved, if nothing was written into it."""
+    if plan.reserved:
+        try:
+            plan.path.rmdir()
+        except OSError:
+            pass
+
+
+@contextmanager
+def stop_signals(command: str) -> Iterator[None]:
+    """While the block runs (in the main thread), SIGINT, SIGTERM and SIGHUP raise ``Interrupted``
+    (once: the clean-up that follows ignores further signals, so a second Ctrl-C cannot break it)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        raise Interrupted(signum, f"interrupted by {signal.Signals(signum).name}; resume with: {command}")
+
+    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int, int], None] | None = None,
             argv: list[str] | None = None, executor: Executor | None = None) -> RunOutcome:
     """Run the plan into its folder: finished trials of an earlier session are kept, the others
     run on the chosen executor; each result is stored as it arrives; the tables are written at the
-    end (also after Ctrl-C, with the run marked "interrupted", so a later session resumes it).
-    ``on_plan(total, already_done)`` is called once before the first trial starts. ``executor``: one
-    from ``start_executor(plan)`` (default: started here); it is started before anything is
-    written (if it cannot start, UsageError and the run folder is untouched) and closed at the end."""
-    if executor is None:
-        executor = start_executor(plan)
-    try:
-        return _execute(plan, executor, on_event, on_plan, argv)
-    finally:
-        executor.close()
+    end (also after a stop signal or a full disk, with the run marked "interrupted" or "disk full",
+    so a later session resumes it). ``on_plan(total, already_done)`` is called once before the first
+    trial starts. ``executor``: one from ``start_executor(plan)`` (default: started here); it is
+    started before anything is written and closed at the end."""
+    with stop_signals(plan.command()):
+        if executor is None:
+            executor = start_executor(plan)
+        try:
+            return _execute(plan, executor, on_event, on_plan, argv)
+        finally:
+            executor.close()
 
 
 def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan: Callable[[int, int], None] | None,
              argv: list[str] | None) -> RunOutcome:
     vers = versions()
     session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
-               "executor": plan.executor, "workers": plan.workers}
+               "executor": plan.executor, "workers": plan.workers, "pid": os.getpid()}
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()
     try:
         folder = RunFolder.open(plan.path, name=plan.name, request=plan.request.to_dict(),
                                 configs=plan.config_dicts(), specs=specs, session=session)
-    except RunConflict as exc:
-        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise _disk_error(plan, exc) from None
     try:
         todo = [s for s in specs if not folder.is_done(s)]
-        outcome = RunOutcome(plan.path, specs, [s for s in specs if folder.is_done(s)])
+        outcome = RunOutcome(plan.path, specs, [s for s in specs if folder.is_done(s)], redone=list(folder.redone))
         if on_plan is not None:
             on_plan(len(specs), len(outcome.skipped))
         jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
@@ -284,6 +355,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
             if kind == "start":
                 folder.mark_running(spec)
             if kind == "done" and result is not None:
+                if result.disk_full:  # the worker could not write its recording: stop, redo it later
+                    raise OSError(errno.ENOSPC, result.error or "No space left on device")
                 folder.record(result)
                 outcome.results[spec] = result
             if on_event is not None:
@@ -291,112 +364,62 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
 
         try:
             executor.run(jobs, event)
-        except KeyboardInterrupt:
+        except Interrupted:
             outcome.status = "interrupted"
-            folder.finalize("interrupted")
+            _finalize_quietly(folder, "interrupted")
             raise
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            outcome.status = "disk full"
+            _finalize_quietly(folder, "disk full")
+            raise _disk_error(plan, exc) from None
         outcome.status = "failed" if outcome.failed else "done"
-        folder.finalize(outcome.status)
+        try:
+            folder.finalize(outcome.status)
+        except OSError as exc:
+            raise _disk_error(plan, exc) from None
     finally:
         folder.close()
     return outcome
 
 
+def _disk_error(plan: RunPlan, exc: OSError) -> Exception:
+    if not is_disk_full(exc):
+        return UsageError(f"{plan.path} cannot be written: {exc.strerror or exc}")
+    return DiskFull(f"no space left on the device of {plan.path} ({exc.strerror or exc}); finished trials are "
+                    f"kept: free some space and resume with: {plan.command()}")
+
+
+def _finalize_quietly(folder: RunFolder, status: str) -> None:
+    """Write the tables of what finished; on a full disk the manifest as last written stays (it is
+    consistent: a trial is done only with its files)."""
+    try:
+        folder.finalize(status)
+    except OSError:
+        pass
+
+
 def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
-    """One row per policy: trials done / total, means over done trials of steps, distance, the
-    final metrics, and the mean decision time."""
-    run_dir = Path(run_dir)
-    trials = pq.read_table(run_dir / "trials.parquet").to_pylist()
-    decisions = pq.read_table(run_dir / "decisions.parquet", columns=["policy", "decision_time_s"]).to_pylist()
+    """One row per (map size, policy): trials done / total, means over done trials of steps,
+    distance, the final metrics, and the mean decision time."""
+    trials = read_table(run_dir, "trials").to_pylist()
+    decisions = read_table(run_dir, "decisions", columns=["map_size", "policy", "decision_time_s"]).to_pylist()
     rows = []
-    for policy in sorted({t["policy"] for t in trials}):
-        mine = [t for t in trials if t["policy"] == policy]
+    for size, policy in sorted({(t["map_size"], t["policy"]) for t in trials}):
+        mine = [t for t in trials if t["policy"] == policy and t["map_size"] == size]
         done = [t for t in mine if t["status"] == "done"]
-        times = [d["decision_time_s"] for d in decisions if d["policy"] == policy]
+        times = [d["decision_time_s"] for d in decisions if d["policy"] == policy and d["map_size"] == size]
 
         def mean(key: str) -> float:
             vals = [t[key] for t in done if t[key] is not None]
             return sum(vals) / len(vals) if vals else float("nan")
 
         rows.append({
-            "policy": policy, "done": len(done), "total": len(mine), "steps": mean("steps"),
+            "map_size": size, "policy": policy, "done": len(done), "total": len(mine), "steps": mean("steps"),
             "distance": mean("distance"), "explored": mean("final_explored"),
             "landmark_error": mean("final_landmark_error"), "landmark_uncertainty": mean("final_landmark_uncertainty"),
             "max_pose_uncertainty": mean("final_max_pose_uncertainty"),
             "decision_ms": 1e3 * sum(times) / len(times) if times else float("nan"),
         })
     return rows
-
-
-#: The executors of the determinism check: (executor, workers).
-DETERMINISM_EXECUTORS: tuple[tuple[str, int], ...] = (("serial", 1), ("local", 1), ("local", 2), ("ray", 2))
-
-
-@dataclass
-class DeterminismCheck:
-    """The runs of one request on several executors and how each differs from the first."""
-
-    runs: dict[str, Path]  # "serial-1", "local-2", "ray-2" ... -> run folder
-    differences: dict[str, list[str]]  # the same labels but the first -> differences (empty: identical)
-
-    @property
-    def identical(self) -> bool:
-        return not any(self.differences.values())
-
-
-def table_bytes(run_dir: Path | str, name: str) -> bytes:
-    """One table of a run serialised to Parquet in memory without its wall-clock columns: two runs
-    of the same request give the same bytes."""
-    import io
-
-    from bench.store import WALL_CLOCK_COLUMNS
-
-    table = pq.read_table(Path(run_dir) / f"{name}.parquet")
-    table = table.drop_columns([c for c in table.column_names if c in WALL_CLOCK_COLUMNS])
-    buf = io.BytesIO()
-    pq.write_table(table, buf)
-    return buf.getvalue()
-
-
-def check_determinism(out: Path | str, executors: tuple[tuple[str, int], ...] = DETERMINISM_EXECUTORS, *,
-                      address: str | None = None, on_run: Callable[[str], None] | None = None,
-                      **request: Any) -> DeterminismCheck:
-    """The determinism check across executors: run the same request (``request``: the keyword
-    arguments of ``plan_run`` that say what to run, e.g. trials, policies, map_sizes, seed, record)
-    once per (executor, workers) into ``out/<executor>-<workers>``, then compare every run with the
-    first: ``compare_runs`` (every column exactly, but the wall-clock ones) and the bytes of each
-    table written without its wall-clock columns (``table_bytes``). ``address`` is the Ray cluster
-    of a "ray" entry (default: a local Ray). Raises UsageError if a run folder is already there
-    (it would be resumed, not run) or if a run has a failed trial."""
-    from bench.store import TABLES, compare_runs
-
-    for key in ("out", "name", "executor", "workers", "address"):
-        if key in request:
-            raise TypeError(f"check_determinism chooses {key} itself")
-    out = Path(out)
-    labels = [f"{ex}-{w}" for ex, w in executors]
-    if len(set(labels)) != len(labels) or len(labels) < 2:
-        raise UsageError(f"check_determinism needs at least two different executors, got {', '.join(labels)}")
-    for label in labels:
-        if (out / label).exists():
-            raise UsageError(f"{out / label} exists: the determinism check needs fresh run folders")
-    runs: dict[str, Path] = {}
-    for (ex, w), label in zip(executors, labels):
-        if on_run is not None:
-            on_run(label)
-        plan = plan_run(out=out, name=label, executor=ex, workers=w, address=address if ex == "ray" else None,
-                        **request)
-        outcome = execute(plan, argv=["check_determinism", label])
-        if outcome.failed:
-            raise UsageError(f"{label}: {len(outcome.failed)} trials failed, first {outcome.failed[0].spec.label}: "
-                             f"{outcome.failed[0].error}")
-        runs[label] = plan.path
-    first = labels[0]
-    differences: dict[str, list[str]] = {}
-    for label in labels[1:]:
-        diffs = compare_runs(runs[first], runs[label])
-        for name in TABLES:
-            if table_bytes(runs[first], name) != table_bytes(runs[label], name):
-                diffs.append(f"{name}: the Parquet bytes (wall-clock columns dropped) differ")
-        differences[label] = diffs
-    return DeterminismCheck(runs, differences)

@@ -1,165 +1,50 @@
-"""The run folder: Parquet tables, the manifest, resume, atomic writes.
+"""The run folder: the one reader and writer of itself. Parquet tables, the typed manifest,
+resume, part-file checksums.
 
 Layout of ``<out>/<name>/``::
 
     manifest.json       request, resolved config per map size, command line, versions, root seed,
-                        the status of every trial, one entry per session that worked on the run
+                        the status of every trial (with the checksums of its files), one entry per
+                        session that worked on the run
     steps.parquet       one row per (map_size, trial, policy, step)
     decisions.parquet   one row per (map_size, trial, policy, decision)
     trials.parquet      one row per (map_size, trial, policy), failed trials included
     rrd/<size>m/trial<k>/<policy>.rrd
     parts/<size>m/trial<k>/<policy>.{steps,decisions}.parquet   per-trial rows, kept for resume
+    .lock               held (flock) by the one process working in the folder
 
-Every file is written to a temporary name in its folder and renamed into place. Rows are sorted
-by (map_size, trial, policy, step | decision), never by completion order, so the same request
-gives the same tables whatever the executor or the number of workers.
+Every file is written through ``bench.files`` (temporary name, fsync, rename, fsync of the folder).
+A trial is "done" only once its part files are written and their SHA-256 are in the manifest (and
+its recording was verified by the worker and its checksum recorded too); on resume a done trial
+whose files are missing or do not match their checksums is redone, never merged. Rows are sorted
+by (map_size, trial, policy, step | decision), never by completion order, so the same request gives
+the same tables whatever the executor or the number of workers.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
+import io
 import json
 import os
-import platform
-from dataclasses import fields
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
-from explore.metrics import StepMetrics
-
-from bench.trials import TrialResult, TrialSpec, size_label
+from bench.errors import RunConflict
+from bench.files import atomic_write_bytes, atomic_write_json, atomic_write_table, remove_temporaries, sha256_file
+from bench.tables import DECISIONS_SCHEMA, ORDER, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA
+from bench.trials import TrialResult, TrialSpec
 
 FORMAT = "explore-bench-run/1"
-METRICS = tuple(f.name for f in fields(StepMetrics))
-KEY = [("map_size", pa.float64()), ("trial", pa.int64()), ("policy", pa.string())]
-
-STEPS_SCHEMA = pa.schema(KEY + [
-    ("step", pa.int64()), ("phase", pa.string()), ("decision", pa.int64()),
-    ("distance", pa.float64()), ("explored", pa.float64()), ("map_entropy", pa.float64()),
-    ("map_entropy_true", pa.float64()), ("landmark_error", pa.float64()),
-    ("landmark_uncertainty", pa.float64()), ("max_pose_uncertainty", pa.float64()),
-    ("n_landmarks_mapped", pa.int64()),
-    ("x", pa.float64()), ("y", pa.float64()), ("theta", pa.float64()),
-    ("true_x", pa.float64()), ("true_y", pa.float64()), ("true_theta", pa.float64()),
-])
-DECISIONS_SCHEMA = pa.schema(KEY + [
-    ("decision", pa.int64()), ("step", pa.int64()), ("decision_time_s", pa.float64()),
-    ("n_candidates", pa.int64()), ("chosen", pa.int64()), ("chosen_score", pa.float64()),
-    ("goal_x", pa.float64()), ("goal_y", pa.float64()), ("n_commands", pa.int64()),
-    ("candidate_x", pa.list_(pa.float64())), ("candidate_y", pa.list_(pa.float64())),
-    ("scores", pa.list_(pa.float64())),
-    ("timings", pa.map_(pa.string(), pa.float64())),
-])
-TRIALS_SCHEMA = pa.schema(KEY + [
-    ("profile", pa.string()), ("seed", pa.int64()), ("status", pa.string()), ("reason", pa.string()),
-    ("steps", pa.int64()), ("decisions", pa.int64()), ("distance", pa.float64()),
-    ("wall_time_s", pa.float64()), ("record_time_s", pa.float64()), ("world_attempt", pa.int64()),
-    ("final_explored", pa.float64()), ("final_map_entropy", pa.float64()),
-    ("final_map_entropy_true", pa.float64()), ("final_landmark_error", pa.float64()),
-    ("final_landmark_uncertainty", pa.float64()), ("final_max_pose_uncertainty", pa.float64()),
-    ("final_n_landmarks_mapped", pa.int64()), ("error", pa.string()), ("rrd", pa.string()),
-])
-TABLES = {"steps": STEPS_SCHEMA, "decisions": DECISIONS_SCHEMA, "trials": TRIALS_SCHEMA}
-#: Columns that are wall-clock measurements: they differ between two runs of the same request.
-WALL_CLOCK_COLUMNS = frozenset({"decision_time_s", "timings", "wall_time_s", "record_time_s"})
-VERSION_PACKAGES = ("explore-bench", "gtsam", "rerun-sdk", "numpy", "scipy", "numba", "torch", "pyarrow",
-                    "typer", "rich")
-
-
-_ENTRY_KEYS = ("key", "map_size", "trial", "policy", "rrd")
-
-
-class RunConflict(Exception):
-    """The run folder holds something else (a different run, or files that are not a run)."""
-
-
-# -- atomic writes ------------------------------------------------------------------------------
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
-
-
-def atomic_write_table(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
-
-
-# -- rows ---------------------------------------------------------------------------------------
-class RowCollector:
-    """Episode observer that keeps the step and decision rows of one spec."""
-
-    def __init__(self, spec: TrialSpec) -> None:
-        self.spec = spec
-        self.steps: list[tuple] = []
-        self.decisions: list[tuple] = []
-
-    def on_start(self, start: EpisodeStart) -> None:
-        pass
-
-    def on_step(self, r: StepRecord) -> None:
-        m, p, t = r.metrics, r.poses[-1], r.true_pose
-        self.steps.append((int(r.step), r.phase, int(r.decision), *(float(getattr(m, k)) for k in METRICS[:-1]),
-                           int(m.n_landmarks_mapped), float(p[0]), float(p[1]), float(p[2]),
-                           float(t[0]), float(t[1]), float(t[2])))
-
-    def on_decision(self, r: DecisionRecord) -> None:
-        scores = np.asarray(r.scores, dtype=float)
-        k = int(r.candidates.shape[0])
-        chosen_score = float(scores[r.choice]) if 0 <= r.choice < k else float("nan")
-        self.decisions.append((int(r.decision), int(r.step), float(r.time_s), k, int(r.choice), chosen_score,
-                               float(r.goal[0]), float(r.goal[1]), int(len(r.commands)),
-                               [float(v) for v in r.candidates[:, 0]], [float(v) for v in r.candidates[:, 1]],
-                               [float(v) for v in scores],
-                               sorted((str(k), float(v)) for k, v in getattr(r, "timings", {}).items())))
-
-    def on_end(self, summary: EpisodeSummary) -> None:
-        pass
-
-    def _columns(self, rows: list[tuple], schema: pa.Schema) -> dict[str, list]:
-        names = schema.names[len(KEY):]
-        cols: dict[str, list] = {"map_size": [self.spec.map_size] * len(rows), "trial": [self.spec.trial] * len(rows),
-                                 "policy": [self.spec.policy] * len(rows)}
-        for j, name in enumerate(names):
-            cols[name] = [row[j] for row in rows]
-        return cols
-
-    def steps_columns(self) -> dict[str, list]:
-        return self._columns(self.steps, STEPS_SCHEMA)
-
-    def decision_columns(self) -> dict[str, list]:
-        return self._columns(self.decisions, DECISIONS_SCHEMA)
-
-
-def versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for p in VERSION_PACKAGES:
-        try:
-            out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            out[p] = "not installed"
-    return out
+PART_TABLES = ("steps", "decisions")
+STATUSES = ("pending", "running", "done", "failed")
+RUN_STATUSES = ("running", "done", "failed", "interrupted", "disk full")
 
 
 def _now() -> str:
@@ -170,180 +55,142 @@ def _json_roundtrip(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-# -- the run folder -----------------------------------------------------------------------------
-class RunFolder:
-    """One run folder and its manifest. ``open`` creates it or resumes it; ``record`` stores one
-    trial's result (part files, then the manifest); ``finalize`` writes the three tables."""
+# -- the typed manifest ---------------------------------------------------------------------------
+@dataclass
+class TrialEntry:
+    """One (map size, trial, policy) of the run. ``summary``: the trial's summary values (reason,
+    steps, final metrics, worker memory...), stored flat in the entry; ``parts``: table name ->
+    SHA-256 of its part file; ``rrd_sha256``: the recording's, when one was written."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any]) -> None:
-        self.path = path
-        self.manifest = manifest
-        self._lock_fd: int | None = None
+    key: str
+    map_size: float
+    trial: int
+    policy: str
+    rrd: str
+    status: str = "pending"
+    rrd_written: bool = False
+    record_time_s: float | None = None
+    parts: dict[str, str] = field(default_factory=dict)
+    rrd_sha256: str | None = None
+    error: str | None = None
+    traceback: str | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
 
-    # identity: what must match for a folder to be resumed
-    @staticmethod
-    def identity(request: dict[str, Any], configs: dict[str, Any]) -> dict[str, Any]:
-        return _json_roundtrip({"request": request, "config": configs})
-
-    @classmethod
-    def check(cls, path: Path, request: dict[str, Any], configs: dict[str, Any]) -> dict[str, Any] | None:
-        """Without touching anything: the existing manifest if ``path`` holds the same run, None if
-        the folder is absent or empty; raises RunConflict if it holds anything else."""
-        if not path.exists():
-            return None
-        if not path.is_dir():
-            raise RunConflict(f"{path} exists and is not a folder")
-        mpath = path / "manifest.json"
-        if not mpath.exists():
-            if any(path.iterdir()):
-                raise RunConflict(f"{path} is not empty and holds no explore-bench run (no manifest.json)")
-            return None
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (OSError, ValueError) as exc:
-            raise RunConflict(f"{mpath} cannot be read: {exc}") from exc
-        if manifest.get("format") != FORMAT:
-            raise RunConflict(f"{path} holds a run of another format ({manifest.get('format')!r})")
-        mine = cls.identity(request, configs)
-        theirs = {"request": manifest.get("request"), "config": manifest.get("config")}
-        if mine != theirs:
-            diff = _first_difference(theirs, mine)
-            raise RunConflict(f"{path} holds a different run ({diff}); choose another --name")
-        return manifest
+    _FIXED = ("key", "map_size", "trial", "policy", "rrd", "status", "rrd_written", "record_time_s", "parts",
+              "rrd_sha256", "error", "traceback")
 
     @classmethod
-    def open(cls, path: Path, *, name: str, request: dict[str, Any], configs: dict[str, Any],
-             specs: list[TrialSpec], session: dict[str, Any]) -> "RunFolder":
-        """Create the folder (or resume the same run in it) and write the manifest."""
-        existing = cls.check(path, request, configs)
-        path.mkdir(parents=True, exist_ok=True)
-        folder = cls(path, existing or {})
-        folder._lock()
-        folder._remove_stale_temporaries()
-        if existing is None:
-            folder.manifest = {
-                "format": FORMAT, "name": name, "created": _now(), "updated": _now(), "status": "running",
-                "root_seed": request["seed"], "request": _json_roundtrip(request),
-                "config": _json_roundtrip(configs), "command": session["command"], "argv": session["argv"],
-                "versions": session["versions"], "sessions": [], "counts": {},
-                "trials": [cls._entry(s) for s in specs],
-            }
-        m = folder.manifest
-        m["status"] = "running"
-        m["command"], m["argv"], m["versions"] = session["command"], session["argv"], session["versions"]
-        m["sessions"].append({**session, "started": _now()})
-        # a trial that is not done (pending, running when interrupted, failed) is redone
-        for e in m["trials"]:
-            if e["status"] != "done" or not folder._complete(e):
-                for k in [k for k in e if k not in _ENTRY_KEYS]:
-                    del e[k]
-                e["status"] = "pending"
-        folder._write_manifest()
-        return folder
+    def of(cls, spec: TrialSpec) -> "TrialEntry":
+        return cls(spec.label, spec.map_size, spec.trial, spec.policy, spec.rrd_relpath)
 
-    def _remove_stale_temporaries(self) -> None:
-        """Delete the temporary files (``.<name>.<pid>.tmp``) of a process that died before it could
-        rename them (killed, out of memory). Only called with the lock held: no live writer owns them."""
-        for tmp in self.path.rglob(".*.tmp"):
-            if tmp.is_file():
-                tmp.unlink()
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "TrialEntry":
+        for k in ("key", "map_size", "trial", "policy", "status"):
+            if k not in d:
+                raise ValueError(f"a trial entry has no {k!r}")
+        if d["status"] not in STATUSES:
+            raise ValueError(f"trial {d['key']} has an unknown status {d['status']!r}")
+        fixed = {k: d[k] for k in cls._FIXED if k in d and d[k] is not None}
+        fixed.setdefault("rrd", "")
+        fixed.setdefault("parts", {})
+        return cls(**fixed, summary={k: v for k, v in d.items() if k not in cls._FIXED})
 
-    @staticmethod
-    def _entry(spec: TrialSpec) -> dict[str, Any]:
-        return {"key": spec.label, "map_size": spec.map_size, "trial": spec.trial, "policy": spec.policy,
-                "status": "pending", "rrd": spec.rrd_relpath}
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"key": self.key, "map_size": self.map_size, "trial": self.trial,
+                             "policy": self.policy, "status": self.status, "rrd": self.rrd}
+        if self.status in ("done", "failed"):
+            d.update(rrd_written=self.rrd_written, record_time_s=self.record_time_s)
+            d.update(self.summary)
+            if self.parts:
+                d["parts"] = dict(self.parts)
+            if self.rrd_sha256:
+                d["rrd_sha256"] = self.rrd_sha256
+            if self.error is not None:
+                d["error"], d["traceback"] = self.error, self.traceback
+        return d
 
-    def _complete(self, e: dict[str, Any]) -> bool:
-        base = self.path / "parts" / Path(e["key"]).parent
-        pol = e["policy"]
-        files = [base / f"{pol}.steps.parquet", base / f"{pol}.decisions.parquet"]
-        if e.get("rrd_written"):
-            files.append(self.path / e["rrd"])
-        return all(f.exists() for f in files)
+    def reset(self) -> None:
+        """Back to pending (to be run again)."""
+        self.status, self.rrd_written, self.record_time_s = "pending", False, None
+        self.parts, self.rrd_sha256, self.error, self.traceback, self.summary = {}, None, None, None, {}
 
-    def _lock(self) -> None:
-        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            os.close(fd)
-            raise RunConflict(f"{self.path} is in use by another explore-bench process") from exc
-        self._lock_fd = fd
+    def row(self) -> dict[str, Any]:
+        """This trial's values by trials-table column name (the key, status, summary, error, rrd)."""
+        values = {"map_size": self.map_size, "trial": self.trial, "policy": self.policy, "status": self.status,
+                  "record_time_s": self.record_time_s, "error": self.error,
+                  "rrd": self.rrd if self.rrd_written else None, **self.summary}
+        return {name: values.get(name) for name in TRIALS_SCHEMA.names}
 
-    def close(self) -> None:
-        if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
 
-    def _write_manifest(self) -> None:
-        m = self.manifest
+@dataclass
+class Manifest:
+    """``manifest.json``: what the run is (request, config), what produced it (command, versions,
+    sessions), and where every trial stands."""
+
+    name: str
+    request: dict[str, Any]
+    config: dict[str, Any]
+    command: str
+    argv: list[str]
+    versions: dict[str, str]
+    trials: list[TrialEntry]
+    status: str = "running"
+    created: str = field(default_factory=_now)
+    updated: str = field(default_factory=_now)
+    sessions: list[dict[str, Any]] = field(default_factory=list)
+    format: str = FORMAT
+
+    @property
+    def root_seed(self) -> int:
+        return int(self.request["seed"])
+
+    def counts(self) -> dict[str, int]:
         counts: dict[str, int] = {}
-        for e in m["trials"]:
-            counts[e["status"]] = counts.get(e["status"], 0) + 1
-        m["counts"] = counts
-        m["updated"] = _now()
-        atomic_write_json(self.path / "manifest.json", m)
+        for e in self.trials:
+            counts[e.status] = counts.get(e.status, 0) + 1
+        return counts
 
-    # -- trials ---------------------------------------------------------------------------------
-    def entry(self, spec: TrialSpec) -> dict[str, Any]:
-        for e in self.manifest["trials"]:
-            if e["key"] == spec.label:
-                return e
-        raise KeyError(spec.label)
+    def identity(self) -> dict[str, Any]:
+        return {"request": self.request, "config": self.config}
 
-    def is_done(self, spec: TrialSpec) -> bool:
-        return self.entry(spec)["status"] == "done"
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Manifest":
+        if d.get("format") != FORMAT:
+            raise ValueError(f"a run of another format ({d.get('format')!r}, this is {FORMAT})")
+        for k in ("name", "request", "config", "trials"):
+            if k not in d:
+                raise ValueError(f"no {k!r}")
+        return cls(name=d["name"], request=d["request"], config=d["config"], command=d.get("command", ""),
+                   argv=list(d.get("argv", [])), versions=dict(d.get("versions", {})),
+                   trials=[TrialEntry.from_json(e) for e in d["trials"]], status=d.get("status", "running"),
+                   created=d.get("created", ""), updated=d.get("updated", ""), sessions=list(d.get("sessions", [])))
 
-    def mark_running(self, spec: TrialSpec) -> None:
-        self.entry(spec)["status"] = "running"
-        self._write_manifest()
+    def to_json(self) -> dict[str, Any]:
+        return {"format": self.format, "name": self.name, "created": self.created, "updated": self.updated,
+                "status": self.status, "root_seed": self.root_seed, "request": self.request, "config": self.config,
+                "command": self.command, "argv": self.argv, "versions": self.versions, "sessions": self.sessions,
+                "counts": self.counts(), "trials": [e.to_json() for e in self.trials]}
 
-    def record(self, result: TrialResult) -> None:
-        """Store one trial's result: its part tables (if done), then its manifest entry."""
-        spec = result.spec
-        base = self.path / "parts" / size_label(spec.map_size) / f"trial{spec.trial}"
-        if result.status == "done":
-            atomic_write_table(base / f"{spec.policy}.steps.parquet",
-                               pa.Table.from_pydict(result.steps, schema=STEPS_SCHEMA))
-            atomic_write_table(base / f"{spec.policy}.decisions.parquet",
-                               pa.Table.from_pydict(result.decisions, schema=DECISIONS_SCHEMA))
-        e = self.entry(spec)
-        e["status"] = result.status
-        e["rrd_written"] = result.rrd is not None
-        e["record_time_s"] = result.record_time_s
-        e.update(result.summary)
-        if result.error is not None:
-            e["error"] = result.error
-            e["traceback"] = result.traceback
-        else:
-            e.pop("error", None)
-            e.pop("traceback", None)
-        self._write_manifest()
 
-    def finalize(self, status: str) -> None:
-        """Merge the parts of every done trial into the three tables and close the manifest."""
-        entries = sorted(self.manifest["trials"], key=lambda e: (e["map_size"], e["trial"], e["policy"]))
-        done = [e for e in entries if e["status"] == "done"]
-        for table in ("steps", "decisions"):
-            parts = [pq.read_table(self.path / "parts" / Path(e["key"]).parent / f"{e['policy']}.{table}.parquet")
-                     for e in done]
-            merged = pa.concat_tables(parts) if parts else TABLES[table].empty_table()
-            order = "step" if table == "steps" else "decision"
-            merged = merged.sort_by([("map_size", "ascending"), ("trial", "ascending"),
-                                     ("policy", "ascending"), (order, "ascending")])
-            atomic_write_table(self.path / f"{table}.parquet", merged.cast(TABLES[table]))
-        rows = []
-        req = self.manifest["request"]
-        for e in entries:
-            row = {name: e.get(name) for name in TRIALS_SCHEMA.names}
-            row["profile"], row["seed"] = req["profile"], req["seed"]
-            if not e.get("rrd_written"):
-                row["rrd"] = None
-            rows.append(row)
-        atomic_write_table(self.path / "trials.parquet", pa.Table.from_pylist(rows, schema=TRIALS_SCHEMA))
-        self.manifest["status"] = status
-        self._write_manifest()
+def read_manifest(path: Path) -> Manifest | None:
+    """The manifest of the run folder ``path``; None if the folder is absent or empty. Raises
+    RunConflict (one line) if the folder holds anything else or the manifest cannot be read."""
+    if not path.exists():
+        return None
+    if not path.is_dir():
+        raise RunConflict(f"{path} exists and is not a folder")
+    mpath = path / "manifest.json"
+    if not mpath.exists():
+        if any(p.name != ".lock" for p in path.iterdir()):
+            raise RunConflict(f"{path} is not empty and holds no explore-bench run (no manifest.json)")
+        return None
+    try:
+        raw = json.loads(mpath.read_text())
+        if not isinstance(raw, dict):
+            raise ValueError("not a JSON object")
+        return Manifest.from_json(raw)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise RunConflict(f"{mpath} cannot be read as a run manifest: {exc}".splitlines()[0]) from None
 
 
 def _first_difference(a: Any, b: Any, where: str = "") -> str:
@@ -361,48 +208,186 @@ def _first_difference(a: Any, b: Any, where: str = "") -> str:
     return f"{w}: {json.dumps(a)[:60]} there, {json.dumps(b)[:60]} asked"
 
 
-# -- reading and comparing ------------------------------------------------------------------------
+def _parquet_bytes(table: pa.Table) -> bytes:
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    return buf.getvalue()
+
+
+# -- the run folder -----------------------------------------------------------------------------
+class RunFolder:
+    """One run folder and its manifest. ``open`` creates it or resumes it (holding its lock until
+    ``close``); ``record`` stores one trial's result (part files, then the manifest); ``finalize``
+    writes the three tables."""
+
+    def __init__(self, path: Path, manifest: Manifest) -> None:
+        self.path = path
+        self.manifest = manifest
+        self._lock_fd: int | None = None
+        self.redone: list[str] = []  # done trials whose files were missing or damaged (run again)
+
+    @staticmethod
+    def identity(request: dict[str, Any], configs: dict[str, Any]) -> dict[str, Any]:
+        return _json_roundtrip({"request": request, "config": configs})
+
+    @classmethod
+    def check(cls, path: Path, request: dict[str, Any], configs: dict[str, Any]) -> Manifest | None:
+        """Without touching anything: the existing manifest if ``path`` holds the same run, None if
+        the folder is absent or empty; raises RunConflict if it holds anything else."""
+        manifest = read_manifest(path)
+        if manifest is None:
+            return None
+        mine = cls.identity(request, configs)
+        theirs = _json_roundtrip(manifest.identity())
+        if mine != theirs:
+            raise RunConflict(f"{path} holds a different run ({_first_difference(theirs, mine)}); "
+                              "choose another --name")
+        return manifest
+
+    @classmethod
+    def open(cls, path: Path, *, name: str, request: dict[str, Any], configs: dict[str, Any],
+             specs: list[TrialSpec], session: dict[str, Any]) -> "RunFolder":
+        """Create the folder (or resume the same run in it), take its lock and write the manifest.
+        A trial that is not done (pending, running when interrupted, failed), or whose files are
+        missing or damaged, is set back to pending."""
+        existing = cls.check(path, request, configs)
+        path.mkdir(parents=True, exist_ok=True)
+        manifest = existing or Manifest(name=name, request=_json_roundtrip(request), config=_json_roundtrip(configs),
+                                        command=session["command"], argv=session["argv"],
+                                        versions=session["versions"], trials=[TrialEntry.of(s) for s in specs])
+        folder = cls(path, manifest)
+        folder._lock()
+        try:
+            remove_temporaries(path)
+            manifest.status = "running"
+            manifest.command, manifest.argv, manifest.versions = session["command"], session["argv"], session["versions"]
+            manifest.sessions.append({**session, "started": _now()})
+            for e in manifest.trials:
+                if e.status == "done" and not folder._intact(e):
+                    folder.redone.append(e.key)
+                    e.reset()
+                elif e.status != "done":
+                    e.reset()
+            folder.write_manifest()
+        except BaseException:
+            folder.close()
+            raise
+        return folder
+
+    def _part(self, e: TrialEntry | TrialSpec, table: str) -> Path:
+        key = e.key if isinstance(e, TrialEntry) else e.label
+        return self.path / "parts" / Path(key).parent / f"{e.policy}.{table}.parquet"
+
+    def _intact(self, e: TrialEntry) -> bool:
+        """Whether a done trial's files are all there and match their checksums (a run folder made
+        before checksums were kept: whether its part files can be read as Parquet)."""
+        files: list[tuple[Path, str | None]] = [(self._part(e, t), e.parts.get(t)) for t in PART_TABLES]
+        if e.rrd_written:
+            files.append((self.path / e.rrd, e.rrd_sha256))
+        for f, digest in files:
+            try:
+                if digest is not None:
+                    if sha256_file(f) != digest:
+                        return False
+                elif f.suffix == ".parquet":
+                    pq.read_metadata(f)
+                elif not f.is_file():
+                    return False
+            except (OSError, pa.ArrowException):
+                return False
+        return True
+
+    def _lock(self) -> None:
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            raise RunConflict(f"{self.path} is in use by another explore-bench process") from exc
+        self._lock_fd = fd
+
+    def close(self) -> None:
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def write_manifest(self) -> None:
+        self.manifest.updated = _now()
+        atomic_write_json(self.path / "manifest.json", self.manifest.to_json())
+
+    # -- trials ---------------------------------------------------------------------------------
+    def entry(self, spec: TrialSpec) -> TrialEntry:
+        for e in self.manifest.trials:
+            if e.key == spec.label:
+                return e
+        raise KeyError(spec.label)
+
+    def is_done(self, spec: TrialSpec) -> bool:
+        return self.entry(spec).status == "done"
+
+    def mark_running(self, spec: TrialSpec) -> None:
+        self.entry(spec).status = "running"
+        self.write_manifest()
+
+    def record(self, result: TrialResult) -> None:
+        """Store one trial's result: its part tables (if done) with their checksums, then its
+        manifest entry. An OSError (a full disk) leaves the entry as it was."""
+        spec = result.spec
+        parts: dict[str, str] = {}
+        if result.status == "done":
+            for table, cols, schema in (("steps", result.steps, STEPS_SCHEMA),
+                                        ("decisions", result.decisions, DECISIONS_SCHEMA)):
+                data = _parquet_bytes(pa.Table.from_pydict(cols, schema=schema))
+                atomic_write_bytes(self._part(spec, table), data)
+                parts[table] = hashlib.sha256(data).hexdigest()
+        e = self.entry(spec)
+        e.reset()
+        e.status = result.status
+        e.rrd_written = result.rrd is not None
+        e.rrd_sha256 = result.rrd_sha256
+        e.record_time_s = result.record_time_s
+        e.parts = parts
+        e.summary = dict(result.summary)
+        e.error, e.traceback = result.error, result.traceback
+        self.write_manifest()
+
+    def finalize(self, status: str) -> None:
+        """Merge the parts of every done trial into the three tables and close the manifest. A part
+        file that cannot be read any more sets its trial back to pending (redone on resume)."""
+        entries = sorted(self.manifest.trials, key=lambda e: (e.map_size, e.trial, e.policy))
+        parts: dict[str, list[pa.Table]] = {t: [] for t in PART_TABLES}
+        for e in entries:
+            if e.status != "done":
+                continue
+            try:
+                tables = {t: pq.read_table(self._part(e, t)) for t in PART_TABLES}
+            except (OSError, pa.ArrowException):
+                self.redone.append(e.key)
+                e.reset()
+                continue
+            for t, tab in tables.items():
+                parts[t].append(tab)
+        for table in PART_TABLES:
+            merged = pa.concat_tables(parts[table]) if parts[table] else TABLES[table].empty_table()
+            merged = merged.sort_by([(k, "ascending") for k in ("map_size", "trial", "policy", ORDER[table])])
+            atomic_write_table(self.path / f"{table}.parquet", merged.cast(TABLES[table]))
+        req = self.manifest.request
+        rows = [{**e.row(), "profile": req["profile"], "seed": req["seed"]} for e in entries]
+        atomic_write_table(self.path / "trials.parquet", pa.Table.from_pylist(rows, schema=TRIALS_SCHEMA))
+        self.manifest.status = status
+        self.write_manifest()
+
+
+def read_table(run_dir: Path | str, name: str, columns: list[str] | None = None) -> pa.Table:
+    """One table of a run folder (``name``: steps, decisions or trials)."""
+    return pq.read_table(Path(run_dir) / f"{name}.parquet", columns=columns)
+
+
 def read_tables(run_dir: Path | str) -> dict[str, pa.Table]:
     """The three tables of a run folder."""
-    run_dir = Path(run_dir)
-    return {name: pq.read_table(run_dir / f"{name}.parquet") for name in TABLES}
+    return {name: read_table(run_dir, name) for name in TABLES}
 
 
-def compare_runs(a: Path | str, b: Path | str, ignore: Iterable[str] = WALL_CLOCK_COLUMNS) -> list[str]:
-    """The determinism check: compare the tables of two run folders and return the differences
-    (an empty list means identical).
-
-    Every column of ``steps``, ``decisions`` and ``trials`` is compared exactly (same schema, same
-    rows in the same order, same values, NaN equal to NaN), except the wall-clock measurements in
-    ``ignore`` (by default ``decision_time_s``, ``wall_time_s`` and ``record_time_s``), which
-    measure this machine's speed and cannot repeat between runs."""
-    skip = set(ignore)
-    ta, tb = read_tables(a), read_tables(b)
-    diffs: list[str] = []
-    for name in TABLES:
-        x, y = ta[name], tb[name]
-        if x.schema != y.schema:
-            diffs.append(f"{name}: schemas differ")
-            continue
-        if x.num_rows != y.num_rows:
-            diffs.append(f"{name}: {x.num_rows} rows vs {y.num_rows}")
-            continue
-        for col in x.column_names:
-            if col in skip:
-                continue
-            if not x.column(col).equals(y.column(col)):
-                cx, cy = x.column(col).to_pylist(), y.column(col).to_pylist()
-                bad = [i for i, (u, v) in enumerate(zip(cx, cy)) if not _same(u, v)]
-                if bad:
-                    diffs.append(f"{name}.{col}: {len(bad)} rows differ (first row {bad[0]}: {cx[bad[0]]!r} vs "
-                                 f"{cy[bad[0]]!r})")
-    return diffs
-
-
-def _same(u: Any, v: Any) -> bool:
-    if isinstance(u, float) and isinstance(v, float) and u != u and v != v:
-        return True
-    if isinstance(u, list) and isinstance(v, list):
-        return len(u) == len(v) and all(_same(p, q) for p, q in zip(u, v))
-    return u == v
-
+def has_tables(run_dir: Path | str) -> bool:
+    return all((Path(run_dir) / f"{t}.parquet").is_file() for t in TABLES)

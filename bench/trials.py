@@ -13,7 +13,7 @@ import math
 import time
 import traceback
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -136,24 +136,12 @@ class Tee:
             o.on_end(summary)
 
 
-@dataclass(frozen=True)
-class TrialJob:
-    """What a worker needs to run one spec: the spec, its resolved config, where the run folder is
-    and the run's name (for the recording id), and whether to write the ``.rrd``."""
-
-    spec: TrialSpec
-    cfg: Config
-    run_dir: str
-    run_name: str
-    record: bool = True
-    properties: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-
 @dataclass
 class TrialResult:
     """What a worker sends back: the status ("done" or "failed"), the error line and traceback of a
-    failure, the summary (a flat dict of plain values), the step and decision rows (column name ->
-    list), and the time spent in the recorder."""
+    failure (``disk_full``: it failed writing for lack of space, which stops the run), the summary
+    (a flat dict of plain values by trials-table column), the step and decision rows (column name ->
+    list), the time spent in the recorder, and the recording's relative path and SHA-256."""
 
     spec: TrialSpec
     status: str
@@ -164,36 +152,68 @@ class TrialResult:
     traceback: str | None = None
     record_time_s: float = 0.0
     rrd: str | None = None
+    rrd_sha256: str | None = None
+    disk_full: bool = False
 
 
-def summary_dict(summary: EpisodeSummary) -> dict[str, Any]:
-    f = summary.final
-    return {
-        "reason": summary.reason,
-        "steps": int(summary.steps),
-        "decisions": int(summary.decisions),
-        "distance": float(summary.distance),
-        "wall_time_s": float(summary.wall_time_s),
-        "world_attempt": int(summary.world_attempt),
-        "final_explored": float(f.explored),
-        "final_map_entropy": float(f.map_entropy),
-        "final_map_entropy_true": float(f.map_entropy_true),
-        "final_landmark_error": float(f.landmark_error),
-        "final_landmark_uncertainty": float(f.landmark_uncertainty),
-        "final_max_pose_uncertainty": float(f.max_pose_uncertainty),
-        "final_n_landmarks_mapped": int(f.n_landmarks_mapped),
-    }
+@dataclass(frozen=True)
+class TrialJob:
+    """What a worker needs to run one spec: the spec, its resolved config, where the run folder is
+    and the run's name (for the recording id), and whether to write the ``.rrd``. A job of
+    ``bench.worker`` (keyed by its spec)."""
+
+    spec: TrialSpec
+    cfg: Config
+    run_dir: str
+    run_name: str
+    record: bool = True
+    properties: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def key(self) -> TrialSpec:
+        return self.spec
+
+    def run(self) -> TrialResult:
+        """Run the trial here, plus the worker's peak resident memory at its end in the summary
+        (``worker_peak_rss_mb``: the peak over the worker's life so far, i.e. over this trial and
+        the ones the worker ran before it)."""
+        from bench.worker import peak_rss_mb
+
+        result = run_job(self)
+        result.summary["worker_peak_rss_mb"] = round(peak_rss_mb(), 1)
+        return result
+
+    def failed(self, error: str, tb: str) -> TrialResult:
+        return TrialResult(self.spec, "failed", error=error, traceback=tb)
+
+    def run_detached(self) -> tuple[TrialResult, dict[str, bytes]]:
+        """Run with the recording in a temporary folder of this node; return it as bytes."""
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="explore-bench-") as tmp:
+            result = replace(self, run_dir=tmp).run()
+            files = {result.rrd: (Path(tmp) / result.rrd).read_bytes()} if result.rrd is not None else {}
+        return result, files
+
+    def land(self, result: TrialResult, files: dict[str, bytes]) -> TrialResult:
+        from bench.files import atomic_write_bytes
+
+        for rel, data in files.items():
+            atomic_write_bytes(Path(self.run_dir) / rel, data)
+        return result
 
 
 def run_job(job: TrialJob) -> TrialResult:
     """Run one spec to its end (in a worker or in this process). Never raises for a failing trial:
     the failure comes back as a result with status "failed" (and the partial recording, if any, is
-    still written, ending with an ERROR log line)."""
+    still written, ending with an ERROR log line). The recording is verified before the trial
+    counts as done."""
+    from bench.errors import is_disk_full, one_line
     from bench.recorder import Recorder
-    from bench.store import RowCollector
+    from bench.tables import RowCollector, summary_values
 
     spec = job.spec
-    rows = RowCollector(spec)
+    rows = RowCollector({"map_size": spec.map_size, "trial": spec.trial, "policy": spec.policy})
     recorder = None
     observers: list[Any] = [rows]
     rrd_path = Path(job.run_dir) / spec.rrd_relpath
@@ -204,18 +224,19 @@ def run_job(job: TrialJob) -> TrialResult:
     t0 = time.perf_counter()
     try:
         summary = run_trial(job.cfg, spec.seed, spec.trial, spec.policy, Tee(*observers))
+        digest = recorder.finish() if recorder is not None else None
     except Exception as exc:  # a failing trial is a result, not a crash of the run
-        error = f"{type(exc).__name__}: {exc}".splitlines()[0]
         tb = traceback.format_exc()
         wrote = None
-        if recorder is not None:
+        if recorder is not None and not recorder.closed:
             try:
-                recorder.close(error=error)
+                recorder.close(error=one_line(exc))
                 wrote = spec.rrd_relpath
             except Exception:  # the recording is best effort once the trial failed
                 pass
-        return TrialResult(spec, "failed", {"wall_time_s": time.perf_counter() - t0}, error=error,
-                           traceback=tb, record_time_s=recorder.time_s if recorder else 0.0, rrd=wrote)
-    return TrialResult(spec, "done", summary_dict(summary), rows.steps_columns(), rows.decision_columns(),
+        return TrialResult(spec, "failed", {"wall_time_s": time.perf_counter() - t0}, error=one_line(exc),
+                           traceback=tb, record_time_s=recorder.time_s if recorder else 0.0, rrd=wrote,
+                           disk_full=is_disk_full(exc))
+    return TrialResult(spec, "done", summary_values(summary), rows.steps_columns(), rows.decision_columns(),
                        record_time_s=recorder.time_s if recorder else 0.0,
-                       rrd=spec.rrd_relpath if recorder else None)
+                       rrd=spec.rrd_relpath if recorder else None, rrd_sha256=digest)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from harness_helpers import BASE_ARGS, Run, invoke
+from tests.bench.harness_helpers import BASE_ARGS, Run, invoke
 
 
 @pytest.fixture(scope="session")

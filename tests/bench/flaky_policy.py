@@ -2,7 +2,7 @@
 frontier policy except that on one trial (FAILING_TRIAL of root seed ROOT_SEED, any map size) its
 second decision raises the error gtsam raises for a singular system. It is named in
 $EXPLORE_BENCH_PLUGINS, so spawned workers and Ray workers import it before their first trial
-(bench.executors.load_plugins); it must be importable there (this folder on PYTHONPATH).
+(bench.worker.load_plugins); it must be importable there (the repository root on PYTHONPATH).
 
 The policy knows its trial by its random generator: the episode builds every policy with
 ``TrialSeeds(root, map size, trial).policy_rng(name)``, so the generator's state names the trial.

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from harness_helpers import BASE_ARGS, invoke
+from tests.bench.harness_helpers import BASE_ARGS, invoke
 
 
 def _snapshot(root: Path) -> dict[str, str]:
@@ -40,7 +40,7 @@ def _assert_usage_error(run, *needles: str) -> None:
     (["--seed", "-1"], ["--seed must be at least 0"]),
     (["--workers", "0"], ["--workers must be at least 1"]),
     (["--executor", "cluster"], ["--executor must be one of serial, local"]),
-    (["--name", "../escape"], ["--name must be a plain folder name"]),
+    (["--name", "../escape"], ["--name must be 1-100 letters"]),
 ])
 def test_bad_option(tmp_path, args, needles):
     out = tmp_path / "out"

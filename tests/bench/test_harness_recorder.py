@@ -15,7 +15,7 @@ from explore.episode import run_trial
 
 from bench.recorder import APPLICATION_ID, METRICS, VIRIDIS, Recorder, _Thinned, ellipse_strips, score_colors, strips_array
 from bench.trials import TrialSpec
-from harness_helpers import verify_rrd
+from tests.bench.harness_helpers import verify_rrd
 
 SPECS = [(t, p) for t in (0, 1) for p in ("nearest", "random")]
 

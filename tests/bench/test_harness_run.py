@@ -17,8 +17,10 @@ import pytest
 from explore.policies import NearestFrontier
 from explore.registry import _REGISTRY
 
-from bench.store import WALL_CLOCK_COLUMNS, compare_runs, read_tables
-from harness_helpers import BASE_ARGS, invoke, verify_rrd
+from bench.determinism import compare_runs
+from bench.store import read_tables
+from bench.tables import WALL_CLOCK_COLUMNS
+from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
 
 STEP_COLUMNS = ["map_size", "trial", "policy", "step", "distance", "explored", "map_entropy", "map_entropy_true",
                 "landmark_error", "landmark_uncertainty", "max_pose_uncertainty"]
@@ -30,9 +32,9 @@ SPECS = [(40.0, t, p) for t in (0, 1) for p in ("nearest", "random")]
 def test_run_folder_layout(base_run):
     root = base_run.path
     assert f"run folder: {root}" in base_run.stdout
-    for policy in ("nearest", "random"):  # the per-policy table
-        assert any(line.split("│")[1:2] and line.split("│")[1].strip() == policy and "2/2" in line
-                   for line in base_run.stdout.splitlines()), base_run.stdout
+    for policy in ("nearest", "random"):  # the table per map size and policy
+        assert any(line.split()[:3] == ["40", policy, "2/2"] for line in base_run.stdout.splitlines()), \
+            base_run.stdout
     for name in ("manifest.json", "steps.parquet", "decisions.parquet", "trials.parquet"):
         assert (root / name).is_file()
     rrds = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.rrd"))

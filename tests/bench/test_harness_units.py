@@ -12,8 +12,10 @@ import pytest
 
 from explore.config import make_config
 
-from bench.executors import THREAD_ENV, LocalExecutor, SerialExecutor, thread_env
-from bench.store import DECISIONS_SCHEMA, STEPS_SCHEMA, atomic_write_table
+from bench.executors import LocalExecutor, SerialExecutor
+from bench.worker import THREAD_ENV, thread_env
+from bench.files import atomic_write_table
+from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA
 from bench.trials import RunRequest, TrialJob, TrialSpec, size_label
 
 

@@ -21,7 +21,7 @@ from typer.testing import CliRunner
 from bench import report as R
 from bench.cli import app
 from bench.runner import execute, plan_run
-from harness_helpers import verify_rrd
+from tests.bench.harness_helpers import verify_rrd
 
 
 # -- statistics on small fixed tables -------------------------------------------------------------

@@ -24,14 +24,18 @@ import pytest
 
 from explore import registry
 
-from bench.executors import PLUGINS_ENV, ray_available
-from bench.runner import UsageError, check_determinism, table_bytes
-from bench.store import TABLES, compare_runs, read_tables
-from harness_helpers import BASE_ARGS, invoke, verify_rrd
+from bench.executors import ray_available
+from bench.worker import PLUGINS_ENV
+from bench.determinism import check_determinism, compare_runs, table_bytes
+from bench.errors import UsageError
+from bench.store import read_tables
+from bench.tables import TABLES
+from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
 
-import flaky_policy
+from tests.bench import flaky_policy
 
 HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
 EXE = Path(sys.executable).parent / "explore-bench"
 SMALL = dict(trials=2, policies="nearest", map_sizes="40")
 SLOW = os.environ.get("EXPLORE_BENCH_SLOW") == "1"
@@ -46,8 +50,9 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def _plugin_env() -> dict[str, str]:
-    path = os.pathsep.join([str(HERE), os.environ["PYTHONPATH"]]) if os.environ.get("PYTHONPATH") else str(HERE)
-    return {PLUGINS_ENV: "flaky_policy", "PYTHONPATH": path}
+    root = str(REPO)
+    path = os.pathsep.join([root, os.environ["PYTHONPATH"]]) if os.environ.get("PYTHONPATH") else root
+    return {PLUGINS_ENV: flaky_policy.__name__, "PYTHONPATH": path}
 
 
 def _free_port() -> int:
@@ -180,7 +185,7 @@ def failing_run(tmp_path_factory):
     finally:
         mp.undo()
         registry.unregister(flaky_policy.NAME)
-        sys.modules.pop("flaky_policy", None)
+        sys.modules.pop(flaky_policy.__name__, None)
     return run, out / "f"
 
 
@@ -228,8 +233,8 @@ def test_ray_missing_is_one_line_and_exit_2(tmp_path, monkeypatch):
                  "--executor", "ray")
     assert run.exit_code == 2
     assert run.stderr.strip().splitlines() == [
-        "explore-bench: error: --executor ray needs Ray, which is not installed here: pip install -e '.[ray]' "
-        "(ray==2.60.1)"]
+        "explore-bench: error: --executor ray needs Ray, which is not installed here: pip install "
+        "'explore-bench[ray]' (from a checkout: pip install -e '.[ray]'; ray==2.60.1)"]
     assert not (tmp_path / "r").exists()
 
 
@@ -316,7 +321,7 @@ def test_ray_cluster_at_an_address_with_a_failing_trial(tmp_path, monkeypatch):
         serial = invoke(*args, "--out", str(tmp_path / "ref"), "--name", "serial", "--executor", "serial")
     finally:
         registry.unregister(flaky_policy.NAME)
-        sys.modules.pop("flaky_policy", None)
+        sys.modules.pop(flaky_policy.__name__, None)
     assert serial.exit_code == 1, serial.stderr
     port = _free_port()
     ray_exe = Path(sys.executable).parent / "ray"

@@ -102,7 +102,7 @@ def _tree(path: Path) -> dict[str, tuple[int, int]]:
     (["{run}", "--screenshot", "{empty}/shot.jpg"], "--screenshot must name a .png file, got {empty}/shot.jpg"),
     (["{run}", "--web-port", "0"], "--web-port must be at least 1, got 0"),
     (["{run}", "--grpc-port", "x"], "--grpc-port must be an integer, got 'x'"),
-    (["{run}", "--web-port", "70000"], "--web-port 70000 is not a free port on 127.0.0.1"),
+    (["{run}", "--web-port", "70000"], "--web-port must be at most 65535, got 70000"),
     (["{run}", "--web-port", "{busy}"], "--web-port {busy} is not a free port on 127.0.0.1"),
 ])
 def test_view_bad_input_is_one_line_and_exit_2(base_run, tmp_path, args, message):

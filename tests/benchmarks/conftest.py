@@ -13,8 +13,8 @@ from typing import Callable
 
 import pytest
 
-import bench_states
-from bench_calibration import calibration_workload
+from tests.benchmarks import bench_states
+from tests.benchmarks.bench_calibration import calibration_workload
 from explore.episode import warmup
 
 

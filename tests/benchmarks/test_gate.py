@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-import gate
+from tests.benchmarks import gate
 
 
 def result(*benches, timer=gate.TIMER):

@@ -4,7 +4,7 @@ independent of the state it was taken from. Plain tests: they run in the normal 
 
 import numpy as np
 
-from bench_states import drive, nearest, seeded_random, snapshot
+from tests.benchmarks.bench_states import drive, nearest, seeded_random, snapshot
 from explore.config import make_config
 from explore.episode import TrialSeeds, start_trial
 from explore.graph import build_graph

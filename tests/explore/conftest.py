@@ -7,17 +7,8 @@ import pytest
 
 from explore.config import make_config
 from explore.episode import TrialSeeds, start_trial
-from explore.planner import plan
 
-
-def advance(state, n_decisions: int) -> None:
-    """Drive a trial state by nearest-frontier decisions (no policy object needed)."""
-    for _ in range(n_decisions):
-        cands = state.candidates()
-        if len(cands) == 0 or state.done_reason():
-            return
-        for u in plan(state.cfg, state.slam.pose, cands.positions[0]):
-            state.step(u, "policy", 0)
+from tests.explore.helpers import advance
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L, X
 
-from conftest import advance
+from tests.explore.helpers import advance
 from explore.config import make_config
 from explore.em import (between_jacobian_prev, bearing_range_jacobians, em_rewards, labels, normalise,
                         predicted_measurements)

@@ -34,7 +34,7 @@ def test_fast_marginals_match_gtsam_mid_trial(mid_trial_state):
 
 @pytest.mark.parametrize("profile,size,trial", [("lab", 40, 1), ("paper", 60, 2)])
 def test_fast_marginals_match_gtsam_other_worlds(profile, size, trial):
-    from conftest import advance
+    from tests.explore.helpers import advance
 
     state, _, _ = start_trial(make_config(profile, size), TrialSeeds(11, size, trial))
     advance(state, 8)

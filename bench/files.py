@@ -1,0 +1,126 @@
+"""The one atomic-write rule of the harness, checksums, and the versions we record.
+
+Every file the harness writes (tables, part files, manifests, recordings, weights, reports, dataset
+maps) goes through ``atomic_path``: the content is written to a temporary name in the same folder
+(``.<name>.<pid>.<random>.tmp``), flushed and fsynced, renamed over the target, and the folder is
+fsynced, so a crash or a full disk never leaves a half-written file under the real name. A failed
+write removes its temporary file; a writer killed before it could do so leaves one, which the next
+owner of the folder deletes (``remove_temporaries``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+#: Packages whose versions every manifest, weight card and dataset records.
+VERSION_PACKAGES = ("explore-bench", "gtsam", "rerun-sdk", "numpy", "scipy", "numba", "torch", "pyarrow",
+                    "typer", "rich")
+TEMP_SUFFIX = ".tmp"
+
+
+def temp_path(path: Path) -> Path:
+    """A fresh temporary name beside ``path`` (same folder, so the rename is atomic)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}{TEMP_SUFFIX}")
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make a rename or a new file in ``folder`` durable."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:  # a platform without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """Yield a temporary path to write ``path``'s content to; on success it is fsynced and renamed
+    into place (then the folder is fsynced); on any error it is removed and the error propagates."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        yield tmp
+        fsync_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+def atomic_write_text(path: Path | str, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_json(path: Path | str, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def atomic_write_table(path: Path | str, table: Any) -> None:
+    """A pyarrow table as a Parquet file."""
+    import pyarrow.parquet as pq
+
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
+def remove_temporaries(folder: Path) -> list[Path]:
+    """Delete the temporary files of writers that died before renaming them (only call this while
+    owning ``folder``, e.g. holding its lock). Returns what was removed."""
+    removed = []
+    for tmp in folder.rglob(f".*{TEMP_SUFFIX}"):
+        if tmp.is_file():
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
+def sha256_file(path: Path | str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def versions() -> dict[str, str]:
+    """Python, the platform and the versions of ``VERSION_PACKAGES``."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for p in VERSION_PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = "not installed"
+    return out

@@ -1,0 +1,139 @@
+"""The worker body, the same for every executor and for dataset generation: thread pinning,
+plugin loading, warm-up, signal handling of a worker process, and running one job.
+
+Thread pinning has this one home. ``THREAD_ENV`` must be in a process's environment before it
+imports numpy, numba or torch (BLAS and OpenMP read it once): executors put it in the environment
+of the workers they start (``thread_env``), and the command-line tools call ``pin_threads()``
+before their first heavy import. One BLAS thread per process is both faster here (small banded and
+dense solves: about 2.7x) and what makes every worker count comparable.
+
+A job is anything with a ``key`` (sortable, hashable: what results are keyed by), ``run()`` (in the
+worker, returns the result), ``failed(error, traceback)`` (the result when its worker died) and,
+for executors whose workers share no filesystem with the driver (Ray), ``run_detached()`` (returns
+the result and the bytes of the files it made, by path) and ``land(result, files)`` (on the
+driver: write those files, return the result). ``bench.trials.TrialJob`` and
+``bench.dataset.MapJob`` are the two kinds.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, Protocol
+
+#: Environment variables that pin one thread per worker (numpy/BLAS, OpenMP, numba, torch).
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+#: Comma-separated modules that every worker (and the CLI) imports first, e.g. to register policies.
+PLUGINS_ENV = "EXPLORE_BENCH_PLUGINS"
+
+
+class Job(Protocol):
+    key: Any
+
+    def run(self) -> Any: ...
+
+    def failed(self, error: str, traceback: str) -> Any: ...
+
+
+def pin_threads() -> None:
+    """Pin this process to one thread per library, where the user has not chosen otherwise. Call it
+    before numpy, numba or torch is imported (it also sets torch's count if torch is loaded)."""
+    for k, v in THREAD_ENV.items():
+        os.environ.setdefault(k, v)
+    import sys
+
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+@contextmanager
+def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
+    """Set ``env`` in os.environ for the duration of the block (so that processes started in it
+    inherit it before they import anything), then restore it."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def load_plugins() -> list[str]:
+    """Import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated), in order, and
+    return their names. A plugin registers its policies on import (``explore.registry.register``);
+    since every worker calls this before its first job, a plugin's policy exists in spawned workers
+    and on Ray nodes too (the module must be importable there). Raises ImportError."""
+    names = [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]
+    for name in names:
+        importlib.import_module(name)
+    return names
+
+
+def _die_with_parent() -> None:
+    """Linux: ask the kernel to SIGKILL this process when its parent dies, so a worker never outlives
+    a driver that was killed outright (SIGKILL leaves no chance to stop the pool)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+    except (OSError, AttributeError):  # not Linux: the driver's own clean-up has to do
+        pass
+
+
+def init_worker() -> None:
+    """Initialiser of a worker process: the driver alone handles SIGINT and SIGHUP (Ctrl-C in a
+    terminal reaches the whole process group) and stops its workers itself; the worker dies with
+    its parent, imports the plugins and loads the numba kernels before its first timed job."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    _die_with_parent()
+    warm()
+
+
+def warm() -> None:
+    """Import the plugins and load (or compile) the numba kernels."""
+    pin_threads()
+    from explore.episode import warmup
+
+    load_plugins()
+    warmup()
+
+
+def peak_rss_mb() -> float:
+    """The peak resident memory of this process so far, MiB (Linux reports ru_maxrss in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_job(job: Job) -> Any:
+    """The task a pool worker runs."""
+    return job.run()
+
+
+_DETACHED_WARM = False
+
+
+def run_detached(job: Any) -> tuple[Any, dict[str, bytes]]:
+    """The task a Ray worker runs: warm up once per worker process, then the job's detached run."""
+    global _DETACHED_WARM
+    if not _DETACHED_WARM:
+        warm()
+        _DETACHED_WARM = True
+    return job.run_detached()
