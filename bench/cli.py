@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
-import click
 import typer
 from rich.console import Console
 from typer.core import TyperGroup
@@ -36,13 +35,17 @@ class BenchGroup(TyperGroup):
              standalone_mode: bool = True, **extra: Any) -> Any:
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except click.ClickException as exc:  # usage errors of the command line itself
-            hint = ""
-            if isinstance(exc, click.UsageError) and exc.ctx is not None:
-                hint = f" (see {exc.ctx.command_path} --help)"
-            code = _report(exc.format_message() + hint, exc.exit_code)
-        except click.exceptions.Abort:
+        except typer.Abort:
             code = _report("aborted", 130)
+        except typer.TyperException as exc:  # usage errors of the command line itself (typer's click)
+            if type(exc).__name__ == "NoArgsIsHelpError":  # the help was printed: a usage error all the same
+                if standalone_mode:
+                    sys.exit(2)
+                return 2
+            ctx = getattr(exc, "ctx", None)
+            hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+            message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+            code = _report(message + hint, int(getattr(exc, "exit_code", 2)))
         except BenchError as exc:
             code = _report(str(exc), exc.exit_code)
         else:
@@ -53,7 +56,7 @@ class BenchGroup(TyperGroup):
 
 
 def _report(message: str, code: int) -> int:
-    click.echo(f"{PROG}: error: {' '.join(message.split())}", err=True)
+    typer.echo(f"{PROG}: error: {' '.join(message.split())}", err=True)
     return code
 
 

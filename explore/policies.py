@@ -8,16 +8,18 @@ same protocol; ``explore.registry`` maps names to factories.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from explore.config import Config
-from explore.frontiers import Candidates
-from explore.geometry import Grid
-from explore.robot import Simulator
-from explore.slam import Marginals, Slam
-from explore.virtual_map import VirtualMap
+
+if TYPE_CHECKING:  # the state's types; not imported at run time, so the registry loads no gtsam or numba
+    from explore.frontiers import Candidates
+    from explore.geometry import Grid
+    from explore.robot import Simulator
+    from explore.slam import Marginals, Slam
+    from explore.virtual_map import VirtualMap
 
 
 @dataclass(frozen=True)

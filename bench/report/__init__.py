@@ -1,0 +1,123 @@
+"""Reports over run folders: aggregated curves, paired statistics, the paper's figures.
+
+``build_report(run_dirs, out)`` reads ONLY the tables of one or more run folders (``steps.parquet``,
+``decisions.parquet``, ``trials.parquet`` and ``manifest.json``; never a ``.rrd``) and writes into
+``out``:
+
+* ``fig4abc_40m.{png,svg}``: average landmark uncertainty, maximum pose uncertainty and map entropy
+  against step (top row) and travel distance (bottom row) on 40 m maps, the mean over trials with a
+  95 % band, one line per policy (Fig. 4a-c of the paper); ``curves_<L>m.{png,svg}`` the same for
+  every other map size present;
+* ``fig4d_decision_time.{png,svg}``: mean decision time against map size per policy, log scale;
+* ``fig5_entropy_vs_distance.{png,svg}``: map entropy against distance on 60, 80 and 100 m maps;
+* ``fig6_uncertainty_by_size.{png,svg}``: final landmark and pose uncertainty by map size and policy;
+* ``summary.md``, ``summary.csv``, ``paired.csv``: per map size and policy the final metrics with
+  95 % confidence intervals, distance and steps to the explored target, decisions per trial,
+  decision time median and 90th percentile; and the paired differences of every policy against EM;
+* ``report.rrd``: the aggregated curves as Rerun scalar series (``rerun rrd verify`` passes).
+
+Statistics (the functions are public so that the tests can check them by hand):
+
+* A trial's curve is resampled onto a common axis by holding: the value at axis point g is the
+  trial's value at its last sample with x <= g (its first value before it starts, its last value
+  after it ends). See ``hold_resample``.
+* Bands and confidence intervals of means are Student-t intervals, mean +- t(0.975, n-1) s / sqrt(n).
+* Paired differences are policy minus EM, paired by (map size, trial index) - never by row order -
+  over the trials that finished for both; a trial missing or failed for either side is left out of
+  that pair and listed. The confidence interval of the mean difference is the percentile bootstrap
+  (10 000 resamples with a seeded ``numpy.random.Generator``); the p-value is the two-sided
+  Wilcoxon signed-rank test of ``scipy.stats.wilcoxon`` (zero differences dropped).
+
+Several run folders are merged when they describe the same worlds: same profile, root seed and
+(policy-independent) config per map size, so trial k of one run is the same world as trial k of the
+other. A (map size, trial, policy) finished in two of them is ambiguous and is refused.
+"""
+
+from __future__ import annotations
+
+from bench.report.aggregate import (
+    Curve,
+    SummaryRow,
+    axis_grid,
+    curve,
+    paired_all,
+    summarize,
+)
+from bench.report.build import ReportResult, build_report
+from bench.report.figures import (
+    fig_curves,
+    fig_decision_time,
+    fig_entropy_sizes,
+    fig_uncertainty_sizes,
+)
+from bench.report.load import ReportData, ReportError, Trace, load_runs, order_policies
+from bench.report.rrd import write_rrd
+from bench.report.spec import (
+    APPLICATION_ID,
+    COLORS,
+    CURVES,
+    FIG4D_SIZES,
+    FIG5_SIZES,
+    FINALS,
+    GRID_POINTS,
+    PAIRED,
+    POLICY_ORDER,
+    POLICY_SECTIONS,
+    REFERENCE,
+)
+from bench.report.stats import (
+    BOOT_SEED,
+    N_BOOT,
+    Paired,
+    band,
+    bootstrap_mean_ci,
+    first_crossing,
+    hold_resample,
+    paired_difference,
+    t_interval,
+    wilcoxon_p,
+)
+from bench.report.tables import write_tables
+
+__all__ = [
+    "APPLICATION_ID",
+    "BOOT_SEED",
+    "COLORS",
+    "CURVES",
+    "Curve",
+    "FIG4D_SIZES",
+    "FIG5_SIZES",
+    "FINALS",
+    "GRID_POINTS",
+    "N_BOOT",
+    "PAIRED",
+    "POLICY_ORDER",
+    "POLICY_SECTIONS",
+    "Paired",
+    "REFERENCE",
+    "ReportData",
+    "ReportError",
+    "ReportResult",
+    "SummaryRow",
+    "Trace",
+    "axis_grid",
+    "band",
+    "bootstrap_mean_ci",
+    "build_report",
+    "curve",
+    "fig_curves",
+    "fig_decision_time",
+    "fig_entropy_sizes",
+    "fig_uncertainty_sizes",
+    "first_crossing",
+    "hold_resample",
+    "load_runs",
+    "order_policies",
+    "paired_all",
+    "paired_difference",
+    "summarize",
+    "t_interval",
+    "wilcoxon_p",
+    "write_rrd",
+    "write_tables",
+]

@@ -1,0 +1,128 @@
+"""Aggregation: curves over trials, the per-size summary rows, the paired comparisons."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from bench.report.load import ReportData
+from bench.report.spec import FINALS, GRID_POINTS, PAIRED, REFERENCE
+from bench.report.stats import (
+    Paired,
+    band,
+    hold_resample,
+    paired_difference,
+    t_interval,
+)
+
+
+@dataclass
+class Curve:
+    """The aggregate of one metric over the trials of one (map size, policy) on one axis."""
+
+    axis: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    n: int
+
+
+
+def curve(data: ReportData, size: float, policy: str, metric: str, by: str, grid: np.ndarray) -> Curve | None:
+    """Mean and 95 % band of ``metric`` for (size, policy) against ``by`` ("step" or "distance"),
+    every trial resampled onto ``grid`` by holding (``hold_resample``)."""
+    keys = sorted(k for k in data.trials if k[0] == size and k[2] == policy)
+    if not keys:
+        return None
+    rows = []
+    for k in keys:
+        tr = data.traces[k]
+        x = tr.step if by == "step" else tr.distance
+        rows.append(hold_resample(x, tr.values[metric], grid))
+    mean, lo, hi = band(np.vstack(rows))
+    return Curve(grid, mean, lo, hi, len(keys))
+
+
+
+def axis_grid(data: ReportData, size: float, by: str, n: int = GRID_POINTS) -> np.ndarray:
+    """The common axis of one map size: steps 1..max (at most n integer points) or 0..max distance."""
+    traces = [data.traces[k] for k in data.trials if k[0] == size]
+    if by == "step":
+        last = max(float(t.step[-1]) for t in traces)
+        first = min(float(t.step[0]) for t in traces)
+        return np.unique(np.round(np.linspace(first, last, n)))
+    last = max(float(t.distance[-1]) for t in traces)
+    return np.linspace(0.0, last, n)
+
+
+
+@dataclass
+class SummaryRow:
+    map_size: float
+    policy: str
+    n_done: int
+    n_failed: int
+    reasons: dict[str, int]
+    reached: int                                  # trials that reached the explored target
+    stats: dict[str, tuple[float, float, float, int]]   # quantity -> t_interval
+    decision_median_s: float
+    decision_p90_s: float
+    n_decisions: int
+
+
+
+def summarize(data: ReportData) -> list[SummaryRow]:
+    rows = []
+    for size in data.sizes:
+        for pol in data.policies(size):
+            keys = sorted(k for k in data.trials if k[0] == size and k[2] == pol)
+            reasons: dict[str, int] = {}
+            for k in keys:
+                r = str(data.trials[k].get("reason"))
+                reasons[r] = reasons.get(r, 0) + 1
+            st = {q: t_interval(data.values(size, pol, q).values()) for q, _ in FINALS}
+            all_t = np.concatenate([data.decision_times[k] for k in keys]) if keys else np.zeros(0)
+            med = float(np.median(all_t)) if all_t.size else math.nan
+            p90 = float(np.quantile(all_t, 0.9)) if all_t.size else math.nan
+            n_failed = sum(1 for k in data.failed if k[0] == size and k[2] == pol)
+            reached = sum(1 for v in data.values(size, pol, "steps_to_target").values() if math.isfinite(v))
+            rows.append(SummaryRow(size, pol, len(keys), n_failed, reasons, reached, st, med, p90, int(all_t.size)))
+    return rows
+
+
+
+def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paired], list[str]]:
+    """Every policy against ``reference`` at every map size, for every quantity of PAIRED."""
+    out, notes = [], []
+    for size in data.sizes:
+        pols = data.policies(size)
+        if reference not in pols:
+            notes.append(f"{size:g} m: no {reference} trials, so no paired comparison there")
+            continue
+        for pol in pols:
+            if pol == reference:
+                continue
+            for q in PAIRED:
+                out.append(paired_difference(data.values(size, pol, q), data.values(size, reference, q),
+                                             map_size=size, policy=pol, reference_name=reference, quantity=q))
+            p = out[-len(PAIRED)]
+            if p.left_out:
+                notes.append(f"{size:g} m {pol} vs {reference}: trials {_ranges(p.left_out)} finished for only one "
+                             f"of them, left out of the pairs ({p.n} pairs)")
+    return out, notes
+
+
+
+def _ranges(ks: Sequence[int]) -> str:
+    ks = sorted(ks)
+    parts, i = [], 0
+    while i < len(ks):
+        j = i
+        while j + 1 < len(ks) and ks[j + 1] == ks[j] + 1:
+            j += 1
+        parts.append(str(ks[i]) if i == j else f"{ks[i]}-{ks[j]}")
+        i = j + 1
+    return ",".join(parts)

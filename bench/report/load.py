@@ -1,0 +1,224 @@
+"""Reading run folders for the report: validation, merging runs of the same worlds, the data model."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from bench.errors import UsageError
+from bench.report.spec import CURVES, POLICY_ORDER, POLICY_SECTIONS
+from bench.report.stats import first_crossing
+from bench.store import FORMAT
+from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA, TRIALS_SCHEMA
+
+
+class ReportError(UsageError):
+    """Bad input to the report: the message is one line for the user (the CLI exits with code 2)."""
+
+
+
+@dataclass
+class Trace:
+    """One finished trial's per-step series (sorted by step)."""
+
+    step: np.ndarray
+    distance: np.ndarray
+    explored: np.ndarray
+    values: dict[str, np.ndarray]
+
+
+
+@dataclass
+class ReportData:
+    runs: list[dict[str, Any]]                                   # per run: path, name, request, status, counts
+    trials: dict[tuple[float, int, str], dict[str, Any]]         # done trials by (size, trial, policy)
+    failed: dict[tuple[float, int, str], dict[str, Any]]         # failed trials (never done in any run)
+    traces: dict[tuple[float, int, str], Trace]
+    decision_times: dict[tuple[float, int, str], np.ndarray]     # per done trial, in decision order
+    targets: dict[float, float]                                  # explored target per map size
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def sizes(self) -> list[float]:
+        return sorted({k[0] for k in self.trials})
+
+    def policies(self, size: float | None = None) -> list[str]:
+        names = {k[2] for k in self.trials if size is None or k[0] == size}
+        return order_policies(names)
+
+    def values(self, size: float, policy: str, quantity: str) -> dict[int, float]:
+        """trial index -> value of one quantity for the done trials of (size, policy)."""
+        return {k[1]: _quantity(self, k, quantity) for k in self.trials if k[0] == size and k[2] == policy}
+
+
+
+def order_policies(names: Iterable[str]) -> list[str]:
+    names = set(names)
+    return [p for p in POLICY_ORDER if p in names] + sorted(names - set(POLICY_ORDER))
+
+
+
+def _quantity(data: ReportData, key: tuple[float, int, str], quantity: str) -> float:
+    row = data.trials[key]
+    if quantity in ("distance_to_target", "steps_to_target"):
+        tr = data.traces.get(key)
+        if tr is None:
+            return math.nan
+        i = first_crossing(tr.explored, data.targets[key[0]])
+        if i is None:
+            return math.nan
+        return float(tr.distance[i] if quantity == "distance_to_target" else tr.step[i])
+    if quantity == "decision_time_mean_s":
+        t = data.decision_times.get(key)
+        return float(t.mean()) if t is not None and t.size else math.nan
+    v = row.get(quantity)
+    return math.nan if v is None else float(v)
+
+
+
+def _check_run_dir(path: Path) -> dict[str, Any]:
+    """The manifest of a finished (or interrupted) run folder; ReportError naming what is wrong."""
+    if not path.exists():
+        raise ReportError(f"{path} does not exist")
+    if not path.is_dir():
+        raise ReportError(f"{path} is not a folder")
+    mpath = path / "manifest.json"
+    if not mpath.is_file():
+        raise ReportError(f"{path} is not an explore-bench run folder (no manifest.json)")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, ValueError) as exc:
+        raise ReportError(f"{mpath} cannot be read: {exc}".splitlines()[0]) from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        fmt = manifest.get("format") if isinstance(manifest, dict) else None
+        raise ReportError(f"{path} holds no explore-bench run of format {FORMAT} (format {fmt!r})")
+    for name in ("steps", "decisions", "trials"):
+        if not (path / f"{name}.parquet").is_file():
+            raise ReportError(f"{path} has no {name}.parquet (the run never finished a session; "
+                              "resume it with the same `explore-bench run` command first)")
+    return manifest
+
+
+
+def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.ndarray | list]:
+    try:
+        table = pq.read_table(path / f"{name}.parquet", columns=columns)
+    except Exception as exc:  # a corrupt or foreign Parquet file
+        raise ReportError(f"{path / (name + '.parquet')} cannot be read as a run table: "
+                          f"{type(exc).__name__}: {exc}".splitlines()[0]) from None
+    for c in columns:
+        if table.schema.field(c).type != schema.field(c).type:
+            raise ReportError(f"{path / (name + '.parquet')}: column {c} has type {table.schema.field(c).type}, "
+                              f"expected {schema.field(c).type}")
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
+
+
+
+def _world_identity(manifest: dict[str, Any], size_key: str) -> Any:
+    cfg = manifest.get("config", {}).get(size_key, {})
+    return {"profile": manifest.get("request", {}).get("profile"), "root_seed": manifest.get("root_seed"),
+            "config": {k: v for k, v in cfg.items() if k not in POLICY_SECTIONS}}
+
+
+
+def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
+    """Read and merge the tables of the run folders; ReportError (one line) for anything unusable."""
+    if not run_dirs:
+        raise ReportError("no run folder given")
+    paths = [Path(p) for p in run_dirs]
+    seen: set[Path] = set()
+    for p in paths:
+        rp = p.resolve()
+        if rp in seen:
+            raise ReportError(f"{p} is given twice")
+        seen.add(rp)
+    manifests = [(p, _check_run_dir(p)) for p in paths]
+
+    identities: dict[float, tuple[Path, Any]] = {}
+    trials: dict[tuple[float, int, str], dict[str, Any]] = {}
+    failed: dict[tuple[float, int, str], dict[str, Any]] = {}
+    traces: dict[tuple[float, int, str], Trace] = {}
+    times: dict[tuple[float, int, str], np.ndarray] = {}
+    targets: dict[float, float] = {}
+    runs: list[dict[str, Any]] = []
+    notes: list[str] = []
+    step_cols = ["map_size", "trial", "policy", "step", "distance", "explored"] + [c for c, _ in CURVES]
+    for path, man in manifests:
+        runs.append({"path": str(path), "name": man.get("name", path.name), "request": man.get("request", {}),
+                     "status": man.get("status"), "counts": man.get("counts", {}), "command": man.get("command")})
+        if man.get("status") != "done":
+            notes.append(f"run {path.name} has status {man.get('status')!r}: only its finished trials are used")
+        t = _read(path, "trials", TRIALS_SCHEMA, TRIALS_SCHEMA.names)
+        run_keys: list[tuple[float, int, str]] = []
+        for i in range(len(t["trial"])):
+            row = {c: _py(t[c][i]) for c in t}
+            key = (float(row["map_size"]), int(row["trial"]), str(row["policy"]))
+            size = key[0]
+            ident = _world_identity(man, f"{size:g}")
+            if size in identities and identities[size][1] != ident:
+                other = identities[size][0]
+                raise ReportError(f"{path} and {other} ran different {size:g} m worlds (profile, root seed or "
+                                  "config differ), so their trials cannot be paired; report them separately")
+            identities.setdefault(size, (path, ident))
+            cfg = man.get("config", {}).get(f"{size:g}", {})
+            targets.setdefault(size, float(cfg.get("termination", {}).get("explored_target", 0.85)))
+            row["run"] = path.name
+            if row["status"] == "done":
+                if key in trials:
+                    raise ReportError(f"{size:g} m trial {key[1]} of {key[2]} is finished in both "
+                                      f"{trials[key]['run']} and {path.name}; give only one of them")
+                trials[key] = row
+                failed.pop(key, None)
+                run_keys.append(key)
+            elif key not in trials:
+                failed[key] = row
+        if not run_keys:
+            continue
+        wanted = set(run_keys)
+        s = _read(path, "steps", STEPS_SCHEMA, step_cols)
+        for key, idx in _groups(s):
+            if key in wanted:
+                o = np.argsort(s["step"][idx], kind="stable")
+                ii = idx[o]
+                traces[key] = Trace(s["step"][ii].astype(float), s["distance"][ii].astype(float),
+                                    s["explored"][ii].astype(float),
+                                    {c: s[c][ii].astype(float) for c, _ in CURVES})
+        d = _read(path, "decisions", DECISIONS_SCHEMA, ["map_size", "trial", "policy", "decision", "decision_time_s"])
+        for key, idx in _groups(d):
+            if key in wanted:
+                o = np.argsort(d["decision"][idx], kind="stable")
+                times[key] = d["decision_time_s"][idx[o]].astype(float)
+        for key in run_keys:
+            if key not in traces:
+                raise ReportError(f"{path}: trial {key[0]:g} m/{key[1]}/{key[2]} is done in trials.parquet "
+                                  "but has no rows in steps.parquet")
+            times.setdefault(key, np.zeros(0))
+    if not trials:
+        raise ReportError("no finished trial in " + ", ".join(str(p) for p in paths))
+    for key, row in sorted(failed.items()):
+        notes.append(f"{key[0]:g} m trial {key[1]} {key[2]}: {row['status']} ({row.get('error') or 'no reason'}); "
+                     "left out")
+    return ReportData(runs, trials, failed, traces, times, targets, notes)
+
+
+
+def _py(v: Any) -> Any:
+    return v.item() if isinstance(v, np.generic) else v
+
+
+
+def _groups(cols: dict[str, np.ndarray]) -> list[tuple[tuple[float, int, str], np.ndarray]]:
+    """Row indices of every (map_size, trial, policy) group, whatever the row order."""
+    size = np.asarray(cols["map_size"], dtype=float)
+    trial = np.asarray(cols["trial"], dtype=np.int64)
+    pol = np.asarray(cols["policy"], dtype=object)
+    groups: dict[tuple[float, int, str], list[int]] = {}
+    for i, key in enumerate(zip(size.tolist(), trial.tolist(), pol.tolist())):
+        groups.setdefault(key, []).append(i)
+    return [(k, np.asarray(v, dtype=np.int64)) for k, v in sorted(groups.items())]

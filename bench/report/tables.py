@@ -1,0 +1,107 @@
+"""summary.md, summary.csv and paired.csv."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+from bench.files import atomic_path, atomic_write_text
+from bench.report.aggregate import SummaryRow, _ranges
+from bench.report.load import ReportData
+from bench.report.spec import FINALS, REFERENCE
+from bench.report.stats import BOOT_SEED, N_BOOT, Paired
+
+
+def _f(v: float, digits: int = 4) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}g}"
+
+
+
+def _ci(st: tuple[float, float, float, int], digits: int = 4) -> str:
+    m, lo, hi, n = st
+    if n == 0:
+        return "–"
+    if not math.isfinite(lo):
+        return _f(m, digits)
+    return f"{_f(m, digits)} [{_f(lo, digits)}, {_f(hi, digits)}]"
+
+
+
+def _p(p: float) -> str:
+    if not math.isfinite(p):
+        return "–"
+    return f"{p:.2g}" if p >= 1e-3 else f"{p:.1e}"
+
+
+
+def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], notes: list[str],
+                 out: Path, figures: list[Path], rrd: bool = False) -> list[Path]:
+    label = dict(FINALS)
+    with atomic_path(out / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["map_size", "policy", "quantity", "n", "mean", "ci95_low", "ci95_high"])
+        for r in rows:
+            for q, _ in FINALS:
+                m, lo, hi, n = r.stats[q]
+                w.writerow([f"{r.map_size:g}", r.policy, q, n, _c(m), _c(lo), _c(hi)])
+            for q, v, n in (("trials_done", r.n_done, r.n_done), ("trials_failed", r.n_failed, r.n_failed),
+                            ("reached_target", r.reached, r.n_done),
+                            ("decision_time_median_s", r.decision_median_s, r.n_decisions),
+                            ("decision_time_p90_s", r.decision_p90_s, r.n_decisions)):
+                w.writerow([f"{r.map_size:g}", r.policy, q, n, _c(v), "", ""])
+    with atomic_path(out / "paired.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["map_size", "policy", "reference", "quantity", "n_pairs", "mean_difference", "bootstrap_ci95_low",
+                    "bootstrap_ci95_high", "wilcoxon_p", "left_out_trials"])
+        for p in pairs:
+            w.writerow([f"{p.map_size:g}", p.policy, p.reference, p.quantity, p.n, _c(p.mean), _c(p.ci_low),
+                        _c(p.ci_high), _c(p.p_wilcoxon), " ".join(str(k) for k in p.left_out)])
+
+    md = ["# explore-bench report", ""]
+    md.append("Runs (tables only):")
+    md.append("")
+    for r in data.runs:
+        req = r["request"]
+        md.append(f"- `{r['name']}`: status {r['status']}, {req.get('trials')} trials × policies "
+                  f"{','.join(req.get('policies', []))} × map sizes {','.join(f'{s:g}' for s in req.get('map_sizes', []))}"
+                  f" m, profile {req.get('profile')}, seed {req.get('seed')}; trials {r['counts']}")
+    md += ["", "Means over the finished trials with Student-t 95 % confidence intervals in brackets. "
+           "*to target*: the first step at which the explored fraction exceeds the target "
+           f"({', '.join(f'{s:g} m: {t:g}' for s, t in sorted(data.targets.items()))}), over the trials that reached it. "
+           "Decision time: median and 90th percentile over every decision of the policy at that size.", ""]
+    cols = ["final_landmark_uncertainty", "final_max_pose_uncertainty", "final_map_entropy", "final_landmark_error",
+            "distance", "steps", "distance_to_target", "steps_to_target", "decisions"]
+    for size in data.sizes:
+        md += [f"## {size:g} m maps", ""]
+        md.append("| policy | trials | " + " | ".join(label[c] for c in cols) +
+                  " | reached target | decision time median / p90 (ms) | end reasons |")
+        md.append("|" + "---|" * (len(cols) + 5))
+        for r in [r for r in rows if r.map_size == size]:
+            reasons = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
+            failed = f" (+{r.n_failed} failed)" if r.n_failed else ""
+            md.append(f"| {r.policy} | {r.n_done}{failed} | " + " | ".join(_ci(r.stats[c]) for c in cols) +
+                      f" | {r.reached}/{r.n_done} | {_f(1e3 * r.decision_median_s, 3)} / "
+                      f"{_f(1e3 * r.decision_p90_s, 3)} | {reasons} |")
+        mine = [p for p in pairs if p.map_size == size]
+        if mine:
+            md += ["", f"Paired differences against {REFERENCE} (policy − {REFERENCE}, same trial index): mean, "
+                   f"percentile-bootstrap 95 % CI ({N_BOOT} resamples, seed {BOOT_SEED}), Wilcoxon signed-rank p.", ""]
+            md.append("| policy | quantity | pairs | mean difference [95 % CI] | Wilcoxon p | left out |")
+            md.append("|---|---|---|---|---|---|")
+            for p in mine:
+                md.append(f"| {p.policy} | {label[p.quantity]} | {p.n} | {_f(p.mean)} "
+                          f"[{_f(p.ci_low)}, {_f(p.ci_high)}] | {_p(p.p_wilcoxon)} | "
+                          f"{_ranges(p.left_out) if p.left_out else '–'} |")
+        md.append("")
+    if notes:
+        md += ["## Notes (missing data)", ""] + [f"- {n}" for n in notes] + [""]
+    md += ["## Files", ""] + [f"- [{p.name}]({p.name})" for p in figures] + \
+          ["- [summary.csv](summary.csv), [paired.csv](paired.csv)" + (", report.rrd" if rrd else ""), ""]
+    atomic_write_text(out / "summary.md", "\n".join(md))
+    return [out / "summary.md", out / "summary.csv", out / "paired.csv"]
+
+
+
+def _c(v: float) -> str:
+    return "" if v is None or not math.isfinite(v) else repr(float(v))
