@@ -32,18 +32,16 @@ from __future__ import annotations
 import concurrent.futures as cf
 import importlib
 import importlib.util
-import multiprocessing as mp
 import os
 import re
 import socket
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any, Protocol
 
 from bench.errors import ExecutorUnavailable, one_line
-from bench.worker import PLUGINS_ENV, THREAD_ENV, Job, init_worker, run_detached, run_job, thread_env, warm
+from bench.worker import PLUGINS_ENV, THREAD_ENV, Job, init_worker, run_detached, run_job, thread_env, warm, worker_context
 
 EventCallback = Callable[[str, Any, Any], None]
 
@@ -106,9 +104,8 @@ def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
     """Stop a process pool now: cancel what has not started, terminate the workers (SIGTERM, then
     SIGKILL after ``timeout_s``) and reap them, so that no worker outlives the run or writes into
     its folder after the lock is released."""
-    procs = list(getattr(pool, "_processes", {}).values())  # CPython's pool keeps them there
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # CPython's pool keeps them there
+    for p in procs:  # first, so that none is left half-started when the pool's queues close
         if p.is_alive():
             p.terminate()
     deadline = time.monotonic() + timeout_s
@@ -117,6 +114,7 @@ def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
         if p.is_alive():
             p.kill()
             p.join(1.0)
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 class LocalExecutor:
@@ -134,7 +132,7 @@ class LocalExecutor:
         pass
 
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
-        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(),
                                       max_tasks_per_child=self.max_tasks_per_child, initializer=init_worker)
 
     def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:

@@ -387,8 +387,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
 def _disk_error(plan: RunPlan, exc: OSError) -> Exception:
     if not is_disk_full(exc):
         return UsageError(f"{plan.path} cannot be written: {exc.strerror or exc}")
-    return DiskFull(f"no space left on the device of {plan.path} ({exc.strerror or exc}); finished trials are "
-                    f"kept: free some space and resume with: {plan.command()}")
+    return DiskFull(f"no space left on the device of {plan.path}; finished trials are kept: free some space "
+                    f"and resume with: {plan.command()}")
 
 
 def _finalize_quietly(folder: RunFolder, status: str) -> None:

@@ -358,6 +358,8 @@ class RunFolder:
         entries = sorted(self.manifest.trials, key=lambda e: (e.map_size, e.trial, e.policy))
         parts: dict[str, list[pa.Table]] = {t: [] for t in PART_TABLES}
         for e in entries:
+            if e.status == "running":  # in flight when the run stopped: it runs again on resume
+                e.reset()
             if e.status != "done":
                 continue
             try:

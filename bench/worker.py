@@ -18,6 +18,7 @@ driver: write those files, return the result). ``bench.trials.TrialJob`` and
 from __future__ import annotations
 
 import importlib
+import multiprocessing as mp
 import os
 import signal
 from collections.abc import Iterator
@@ -96,12 +97,41 @@ def _die_with_parent() -> None:
         pass
 
 
+#: Signals the driver alone handles: Ctrl-C in a terminal (and a hang-up) reach the whole process
+#: group, and the driver stops its workers itself.
+DRIVER_SIGNALS = frozenset({signal.SIGINT, signal.SIGHUP})
+
+
+class _QuietSpawnProcess(mp.get_context("spawn").Process):  # type: ignore[name-defined,misc]
+    """A spawned process that starts with SIGINT and SIGHUP blocked (the signal mask survives exec),
+    so that a Ctrl-C while it is still importing cannot kill it with a traceback; ``init_worker``
+    then ignores and unblocks them."""
+
+    def start(self) -> None:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, DRIVER_SIGNALS)
+        try:
+            super().start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+class _WorkerContext(type(mp.get_context("spawn"))):  # type: ignore[misc]
+    Process = _QuietSpawnProcess
+
+
+def worker_context() -> mp.context.BaseContext:
+    """The multiprocessing context of every process pool of the harness (spawn: fresh interpreters
+    that inherit ``THREAD_ENV``; started with the driver's signals blocked)."""
+    return _WorkerContext()
+
+
 def init_worker() -> None:
-    """Initialiser of a worker process: the driver alone handles SIGINT and SIGHUP (Ctrl-C in a
-    terminal reaches the whole process group) and stops its workers itself; the worker dies with
-    its parent, imports the plugins and loads the numba kernels before its first timed job."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    """Initialiser of a worker process: SIGINT and SIGHUP are the driver's (ignored here); the worker
+    dies with its parent, imports the plugins and loads the numba kernels before its first timed
+    job."""
+    for s in DRIVER_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, DRIVER_SIGNALS)
     _die_with_parent()
     warm()
 

@@ -41,12 +41,42 @@ def _assert_usage_error(run, *needles: str) -> None:
     (["--workers", "0"], ["--workers must be at least 1"]),
     (["--executor", "cluster"], ["--executor must be one of serial, local"]),
     (["--name", "../escape"], ["--name must be 1-100 letters"]),
+    (["--name", "x" * 101], ["--name must be 1-100 letters"]),
+    (["--name", ".hidden"], ["--name must be 1-100 letters"]),
+    (["--seed", str(2**63)], [f"--seed must be at most {2**63 - 1}"]),
+    (["--trials", "100001"], ["--trials must be at most 100000"]),
+    (["--workers", "100000"], ["--workers 100000 is more than 4 per core"]),
+    (["--map-sizes", "40,40.0000001"], ["--map-sizes 40.0 and 40.0000001 are too close", "the folder 40m"]),
+    (["--map-sizes", "40,40.0004"], ["too close", "a seed tree"]),
+    (["--map-sizes", "5000"], ["--map-sizes must be at most 1000 m"]),
+    (["--bogus"], ["No such option: --bogus", "explore-bench run --help"]),
+    (["--trials"], ["--trials", "requires an argument"]),
 ])
 def test_bad_option(tmp_path, args, needles):
     out = tmp_path / "out"
     run = invoke("run", "--trials", "1", "--out", str(out), *args)
     _assert_usage_error(run, *needles)
     assert not out.exists() or not any(out.iterdir()), "a bad request wrote something"
+
+
+def test_usage_errors_of_every_command_are_one_line(tmp_path):
+    for args, needle in ((["nope"], "No such command 'nope'"), (["report"], "Missing argument"),
+                         (["compare", str(tmp_path)], "Missing argument"),
+                         (["view", str(tmp_path)], "holds no recordings"),
+                         (["dataset", str(tmp_path / "d"), "--maps", "0"], "--maps must be at least 1"),
+                         (["dataset", str(tmp_path / "d"), "--seed", str(2**63)], "--seed must be at most"),
+                         (["train", str(tmp_path)], "is not a dataset folder"),
+                         (["policies", "extra"], "unexpected extra argument")):
+        run = invoke(*args)
+        _assert_usage_error(run, needle)
+
+
+def test_two_automatic_names_in_the_same_second_never_collide(tmp_path):
+    from bench.runner import reserve_default_name
+
+    names = [reserve_default_name(tmp_path) for _ in range(3)]
+    assert len(set(names)) == 3 and all((tmp_path / n).is_dir() for n in names)
+    assert names[1] == names[0] + "-2" or names[1].rsplit("-", 1)[0] != names[0].rsplit("-", 1)[0]
 
 
 def test_unwritable_out(tmp_path):
