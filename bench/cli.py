@@ -22,7 +22,7 @@ import typer
 from rich.console import Console
 from typer.core import TyperGroup
 
-from bench.errors import BenchError, UsageError
+from bench.errors import BenchError
 
 PROG = "explore-bench"
 
@@ -205,18 +205,34 @@ def dataset(
     profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
     seed: str = typer.Option("0", "--seed", help="Root seed of the training domain (never an evaluation seed)."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes (default: cores)."),
+    executor: Optional[str] = typer.Option(None, "--executor",
+                                           help="serial, local or ray (default: serial for one worker, else local)."),
+    address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
+                                          help="Ray cluster for --executor ray (default: start a local Ray)."),
 ) -> None:
     """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.dataset import DatasetSpec, generate
-    from bench.executors import available_cores
+    from bench.executors import EXECUTORS, RAY_MISSING, available_cores, check_address, ray_available
     from bench.parse import parse_int, parse_seed
     from explore.config import PROFILES, make_config
 
     n_maps = parse_int(maps, "--maps", 1, 1_000_000)
     root = parse_seed(seed)
     n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
+    if executor is not None and executor not in EXECUTORS:
+        _fail(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if address is not None and executor != "ray":
+        _fail(f"--address is for --executor ray, not {executor or 'the default'}")
+    if executor == "ray":
+        if not ray_available():
+            _fail(RAY_MISSING)
+        if address is not None:
+            try:
+                check_address(address)
+            except ValueError as exc:
+                _fail(str(exc))
     if profile not in PROFILES:
         _fail(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     try:
@@ -233,13 +249,18 @@ def dataset(
             progress.update(task, completed=done, decisions=decisions)
 
         try:
-            summary = generate(out, n_maps, DatasetSpec(profile, map_size, root), n_workers, prog)
+            summary = generate(out, n_maps, DatasetSpec(profile, map_size, root), n_workers, prog, executor,
+                               address)
         except ValueError as exc:
             _fail(str(exc))
         except OSError as exc:
             _fail(f"cannot write {out}: {exc.strerror or exc}")
     typer.echo(f"dataset folder: {out} ({summary['generated']} maps generated now, "
                f"{summary['decisions_generated']} decisions)")
+    for index, error in summary["failed"]:
+        typer.echo(f"failed: map {index}: {error}", err=True)
+    if summary["failed"]:
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -3,19 +3,18 @@
 Training maps use the TRAIN seed domain (``explore.episode.TRAIN``), so they never share a seed
 tree with evaluation trials. A folder holds ``dataset.json`` (profile, map size, root seed, versions)
 and ``map_00000.npz`` ...; generation is parallel and resumable (a map whose file exists is not
-redone; files are written to a temporary name and renamed).
+redone; files are written through ``bench.files``). Each map is a ``MapJob`` of ``bench.worker``, so
+it runs on any executor of ``bench.executors`` (serial, the local process pool, Ray).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import platform
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
-from multiprocessing import get_context
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -57,10 +56,10 @@ def write_samples(path: Path, samples: list[Sample]) -> None:
         n_landmarks=np.array([x.n_landmarks for x in g], np.int32),
         n_poses=np.array([x.n_poses for x in g], np.int32),
     )
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    from bench.files import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)
-    os.replace(tmp, path)
 
 
 def read_samples(path: Path) -> list[Sample]:
@@ -82,28 +81,65 @@ def map_path(folder: Path, index: int) -> Path:
     return folder / f"map_{index:05d}.npz"
 
 
-def _generate_one(spec: DatasetSpec, index: int, folder: str) -> tuple[int, int, str]:
-    from explore.episode import TRAIN, TrialSeeds, run_episode
-    from explore.gcn import TeacherPolicy
-
-    cfg = make_config(spec.profile, spec.map_size)
-    seeds = TrialSeeds(spec.seed, spec.map_size, index, TRAIN)
-    teacher = TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
-    summary = run_episode(cfg, seeds, teacher)
-    write_samples(map_path(Path(folder), index), teacher.samples)
-    return index, len(teacher.samples), summary.reason
+@dataclass(frozen=True)
+class MapResult:
+    index: int
+    decisions: int = 0
+    reason: str | None = None
+    error: str | None = None
+    traceback: str | None = None
 
 
-def _init_worker() -> None:
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    os.environ["OMP_NUM_THREADS"] = "1"
+@dataclass(frozen=True)
+class MapJob:
+    """One training map: run the EM teacher on it and write its samples (a job of bench.worker)."""
+
+    spec: DatasetSpec
+    index: int
+    folder: str
+
+    @property
+    def key(self) -> int:
+        return self.index
+
+    def run(self) -> MapResult:
+        from explore.episode import TRAIN, TrialSeeds, run_episode
+        from explore.gcn import TeacherPolicy
+
+        cfg = make_config(self.spec.profile, self.spec.map_size)
+        seeds = TrialSeeds(self.spec.seed, self.spec.map_size, self.index, TRAIN)
+        teacher = TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
+        summary = run_episode(cfg, seeds, teacher)
+        write_samples(map_path(Path(self.folder), self.index), teacher.samples)
+        return MapResult(self.index, len(teacher.samples), summary.reason)
+
+    def failed(self, error: str, tb: str) -> MapResult:
+        return MapResult(self.index, error=error, traceback=tb)
+
+    def run_detached(self) -> tuple[MapResult, dict[str, bytes]]:
+        with tempfile.TemporaryDirectory(prefix="explore-bench-") as tmp:
+            result = replace(self, folder=tmp).run()
+            name = map_path(Path(tmp), self.index).name
+            return result, {name: (Path(tmp) / name).read_bytes()}
+
+    def land(self, result: MapResult, files: dict[str, bytes]) -> MapResult:
+        from bench.files import atomic_write_bytes
+
+        for name, data in files.items():
+            atomic_write_bytes(Path(self.folder) / name, data)
+        return result
 
 
 def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
-             progress: Callable[[int, int, int], None] | None = None) -> dict:
-    """Generate maps 0..maps-1 into folder (skipping those already there). Returns a summary.
+             progress: Callable[[int, int, int], None] | None = None, executor: str | None = None,
+             address: str | None = None) -> dict:
+    """Generate maps 0..maps-1 into folder (skipping those already there) on an executor of
+    bench.executors (default: serial for one worker, else the local process pool). Returns a
+    summary; a map whose teacher run raised is listed under "failed" (the others go on).
 
     A folder made for another spec is refused (ValueError) and left as it is."""
+    from bench.executors import make_executor
+
     folder.mkdir(parents=True, exist_ok=True)
     meta_path = folder / "dataset.json"
     meta = spec.to_json()
@@ -112,30 +148,35 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
         if {k: old.get(k) for k in meta} != meta:
             raise ValueError(f"{folder} holds a dataset for another spec ({old}); use another folder")
     else:
-        meta_path.write_text(json.dumps({**meta, "python": platform.python_version()}, indent=2))
+        from bench.files import atomic_write_json
+
+        atomic_write_json(meta_path, {**meta, "python": platform.python_version()})
     todo = [i for i in range(maps) if not map_path(folder, i).exists()]
     done = maps - len(todo)
     if progress:
         progress(done, maps, 0)
-    decisions = 0
-    if workers <= 1:
-        for i in todo:
-            _, n, _ = _generate_one(spec, i, str(folder))
-            decisions += n
-            done += 1
-            if progress:
-                progress(done, maps, decisions)
-    else:
-        ctx = get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, max_tasks_per_child=50) as ex:
-            futs = [ex.submit(_generate_one, spec, i, str(folder)) for i in todo]
-            for fut in as_completed(futs):
-                _, n, _ = fut.result()
-                decisions += n
-                done += 1
-                if progress:
-                    progress(done, maps, decisions)
-    return {"maps": maps, "generated": len(todo), "decisions_generated": decisions}
+    counts = {"done": done, "decisions": 0}
+    failed: list[MapResult] = []
+
+    def event(kind: str, index: int, result: MapResult | None) -> None:
+        if kind != "done" or result is None:
+            return
+        if result.error is not None:
+            failed.append(result)
+        else:
+            counts["done"] += 1
+            counts["decisions"] += result.decisions
+        if progress:
+            progress(counts["done"], maps, counts["decisions"])
+
+    name = executor or ("serial" if workers <= 1 else "local")
+    pool = make_executor(name, workers, address)
+    try:
+        pool.run([MapJob(spec, i, str(folder)) for i in todo], event)
+    finally:
+        pool.close()
+    return {"maps": maps, "generated": len(todo) - len(failed), "decisions_generated": counts["decisions"],
+            "failed": [(r.index, r.error) for r in sorted(failed, key=lambda r: r.index)]}
 
 
 def load_dataset(folder: Path) -> tuple[dict, list[list[Sample]]]:

@@ -10,10 +10,9 @@ policy's ``decide`` alone, fast belief path) over the decisions of seeded trials
 
 from __future__ import annotations
 
-import os
+from bench.worker import pin_threads
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+pin_threads()  # before numpy is imported
 
 import argparse  # noqa: E402
 import time  # noqa: E402

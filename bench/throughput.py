@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from bench.worker import pin_threads
 
 
 def _load() -> list[str]:
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials < 1 or not order or min(order) < 1:
         print("bench.throughput: error: --trials and every --order entry must be at least 1", file=sys.stderr)
         return 2
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    pin_threads()
     out = args.out or Path(tempfile.mkdtemp(prefix="explore-throughput-"))
     runs = [(f"local{w}-{i}", "local", w) for i, w in enumerate(order)]
     if args.ray:

@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-import pyarrow.parquet as pq
 
-from bench.errors import UsageError
+from bench.errors import RunConflict, UsageError
 from bench.report.spec import CURVES, POLICY_ORDER, POLICY_SECTIONS
 from bench.report.stats import first_crossing
-from bench.store import FORMAT
-from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA, TRIALS_SCHEMA
+from bench.store import Manifest, read_manifest, read_table
+from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA
 
 
 class ReportError(UsageError):
@@ -82,33 +80,30 @@ def _quantity(data: ReportData, key: tuple[float, int, str], quantity: str) -> f
 
 
 
-def _check_run_dir(path: Path) -> dict[str, Any]:
+def _check_run_dir(path: Path) -> Manifest:
     """The manifest of a finished (or interrupted) run folder; ReportError naming what is wrong."""
     if not path.exists():
         raise ReportError(f"{path} does not exist")
     if not path.is_dir():
         raise ReportError(f"{path} is not a folder")
-    mpath = path / "manifest.json"
-    if not mpath.is_file():
+    if not (path / "manifest.json").is_file():
         raise ReportError(f"{path} is not an explore-bench run folder (no manifest.json)")
     try:
-        manifest = json.loads(mpath.read_text())
-    except (OSError, ValueError) as exc:
-        raise ReportError(f"{mpath} cannot be read: {exc}".splitlines()[0]) from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        fmt = manifest.get("format") if isinstance(manifest, dict) else None
-        raise ReportError(f"{path} holds no explore-bench run of format {FORMAT} (format {fmt!r})")
-    for name in ("steps", "decisions", "trials"):
+        manifest = read_manifest(path)
+    except RunConflict as exc:
+        raise ReportError(str(exc)) from None
+    if manifest is None:
+        raise ReportError(f"{path} is not an explore-bench run folder (no manifest.json)")
+    for name in TABLES:
         if not (path / f"{name}.parquet").is_file():
             raise ReportError(f"{path} has no {name}.parquet (the run never finished a session; "
                               "resume it with the same `explore-bench run` command first)")
     return manifest
 
 
-
 def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.ndarray | list]:
     try:
-        table = pq.read_table(path / f"{name}.parquet", columns=columns)
+        table = read_table(path, name, columns)
     except Exception as exc:  # a corrupt or foreign Parquet file
         raise ReportError(f"{path / (name + '.parquet')} cannot be read as a run table: "
                           f"{type(exc).__name__}: {exc}".splitlines()[0]) from None
@@ -120,9 +115,9 @@ def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.nda
 
 
 
-def _world_identity(manifest: dict[str, Any], size_key: str) -> Any:
-    cfg = manifest.get("config", {}).get(size_key, {})
-    return {"profile": manifest.get("request", {}).get("profile"), "root_seed": manifest.get("root_seed"),
+def _world_identity(manifest: Manifest, size_key: str) -> Any:
+    cfg = manifest.config.get(size_key, {})
+    return {"profile": manifest.request.get("profile"), "root_seed": manifest.root_seed,
             "config": {k: v for k, v in cfg.items() if k not in POLICY_SECTIONS}}
 
 
@@ -150,10 +145,10 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
     notes: list[str] = []
     step_cols = ["map_size", "trial", "policy", "step", "distance", "explored"] + [c for c, _ in CURVES]
     for path, man in manifests:
-        runs.append({"path": str(path), "name": man.get("name", path.name), "request": man.get("request", {}),
-                     "status": man.get("status"), "counts": man.get("counts", {}), "command": man.get("command")})
-        if man.get("status") != "done":
-            notes.append(f"run {path.name} has status {man.get('status')!r}: only its finished trials are used")
+        runs.append({"path": str(path), "name": man.name or path.name, "request": man.request,
+                     "status": man.status, "counts": man.counts(), "command": man.command})
+        if man.status != "done":
+            notes.append(f"run {path.name} has status {man.status!r}: only its finished trials are used")
         t = _read(path, "trials", TRIALS_SCHEMA, TRIALS_SCHEMA.names)
         run_keys: list[tuple[float, int, str]] = []
         for i in range(len(t["trial"])):
@@ -166,7 +161,7 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
                 raise ReportError(f"{path} and {other} ran different {size:g} m worlds (profile, root seed or "
                                   "config differ), so their trials cannot be paired; report them separately")
             identities.setdefault(size, (path, ident))
-            cfg = man.get("config", {}).get(f"{size:g}", {})
+            cfg = man.config.get(f"{size:g}", {})
             targets.setdefault(size, float(cfg.get("termination", {}).get("explored_target", 0.85)))
             row["run"] = path.name
             if row["status"] == "done":

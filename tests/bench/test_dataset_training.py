@@ -16,8 +16,21 @@ from explore.gcn import TeacherPolicy, TrainConfig, load_weights
 def tiny_dataset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ds")
     summary = generate(folder, 3, DatasetSpec(seed=5), workers=1)
-    assert summary == {"maps": 3, "generated": 3, "decisions_generated": summary["decisions_generated"]}
+    assert summary == {"maps": 3, "generated": 3, "decisions_generated": summary["decisions_generated"],
+                       "failed": []}
     return folder
+
+
+def test_datasets_run_on_the_shared_executors_with_the_same_maps(tiny_dataset, tmp_path):
+    """The local process pool (the executor of `run`) writes the same map files as the serial run."""
+    summary = generate(tmp_path, 2, DatasetSpec(seed=5), workers=2, executor="local")
+    assert summary["generated"] == 2 and summary["failed"] == []
+    for i in range(2):
+        a, b = read_samples(map_path(tiny_dataset, i)), read_samples(map_path(tmp_path, i))
+        assert len(a) == len(b) > 0
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x.graph.features, y.graph.features)
+            np.testing.assert_array_equal(x.rewards, y.rewards)
 
 
 def test_files_round_trip_the_teacher_samples(tiny_dataset):

@@ -283,7 +283,7 @@ def test_runs_that_cannot_be_paired_are_refused(tmp_path, tiny_runs):
     reseeded = tmp_path / "reseeded"
     shutil.copytree(run40, reseeded)
     m = json.loads((reseeded / "manifest.json").read_text())
-    m["root_seed"] = 7
+    m["root_seed"] = m["request"]["seed"] = 7
     (reseeded / "manifest.json").write_text(json.dumps(m))
     assert "cannot be paired" in _bad(str(run40), str(reseeded), "--out", str(tmp_path / "r1"))
     # the same trials twice: ambiguous
