@@ -63,8 +63,18 @@ def write_samples(path: Path, samples: list[Sample]) -> None:
 
 
 def read_samples(path: Path) -> list[Sample]:
-    with np.load(path) as z:
-        a = {k: z[k] for k in z.files}
+    """The samples of one map file; ValueError (one line) for a file that is not one (truncated,
+    corrupt, another format)."""
+    import zipfile
+
+    try:
+        with np.load(path) as z:
+            a = {k: z[k] for k in z.files}
+        missing = [k for k in MAP_ARRAYS if k not in a]
+        if missing:
+            raise ValueError(f"no array {missing[0]!r}")
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path} cannot be read as a dataset map: {exc}".splitlines()[0]) from None
     out = []
     for d in range(a["n_poses"].size):
         n0, n1 = a["node_offsets"][d:d + 2]
@@ -75,6 +85,11 @@ def read_samples(path: Path) -> list[Sample]:
                              int(a["n_poses"][d]))
         out.append(Sample(g, a["rewards"][f0:f1], a["labels"][f0:f1]))
     return out
+
+
+#: The arrays of a map file.
+MAP_ARRAYS = ("node_offsets", "edge_offsets", "frontier_offsets", "features", "edges", "weights", "frontier_nodes",
+              "rewards", "labels", "n_landmarks", "n_poses")
 
 
 def map_path(folder: Path, index: int) -> Path:

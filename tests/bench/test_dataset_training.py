@@ -21,6 +21,23 @@ def tiny_dataset(tmp_path_factory):
     return folder
 
 
+def test_a_truncated_map_file_is_one_line_and_exit_2(tiny_dataset, tmp_path):
+    import shutil
+
+    from tests.bench.harness_helpers import invoke
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_dataset, bad)
+    f = map_path(bad, 1)
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    run = invoke("train", str(bad), "--out", str(tmp_path / "w.pt"), "--rounds", "1", "--epochs", "1")
+    assert run.exit_code == 2, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert lines[-1].startswith(f"explore-bench: error: {f} cannot be read as a dataset map: ")
+    assert "Traceback" not in run.stderr
+    assert not (tmp_path / "w.pt").exists()
+
+
 def test_datasets_run_on_the_shared_executors_with_the_same_maps(tiny_dataset, tmp_path):
     """The local process pool (the executor of `run`) writes the same map files as the serial run."""
     summary = generate(tmp_path, 2, DatasetSpec(seed=5), workers=2, executor="local")
