@@ -69,8 +69,17 @@ def _fail(message: str, code: int = 2) -> None:
     raise BenchError(message, code)
 
 
-@app.callback()
-def main() -> None:
+def _version(value: bool) -> None:
+    if value:
+        from bench.files import project_version
+
+        typer.echo(f"{PROG} {project_version()}")
+        raise typer.Exit(0)
+
+
+@app.callback(context_settings={"help_option_names": ["-h", "--help"]})
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="Print the version and exit.")) -> None:
     """Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019)."""
 
 

@@ -115,9 +115,32 @@ def sha256_file(path: Path | str) -> str:
     return h.hexdigest()
 
 
+def project_version() -> str:
+    """explore-bench's version, with the git commit when run from a checkout ("0.1.0+g1a2b3c4",
+    "+dirty" when the checkout has changes)."""
+    import subprocess
+
+    try:
+        version = metadata.version("explore-bench")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    root = Path(__file__).resolve().parents[1]
+    if (root / ".git").exists():
+        try:
+            commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True, timeout=5).stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            commit, dirty = "", ""
+        if commit:
+            version += f"+g{commit}" + (".dirty" if dirty else "")
+    return version
+
+
 def versions() -> dict[str, str]:
     """Python, the platform and the versions of ``VERSION_PACKAGES``."""
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {"python": platform.python_version(), "platform": platform.platform(), "project": project_version()}
     for p in VERSION_PACKAGES:
         try:
             out[p] = metadata.version(p)

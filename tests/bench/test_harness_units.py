@@ -88,3 +88,13 @@ def test_atomic_write_table_leaves_no_temporary(tmp_path):
     atomic_write_table(target, pa.Table.from_pylist([], schema=DECISIONS_SCHEMA))
     assert pq.read_table(target).schema == DECISIONS_SCHEMA
     assert [p.name for p in target.parent.iterdir()] == ["t.parquet"]
+
+
+def test_version_and_short_help():
+    from tests.bench.harness_helpers import invoke
+
+    run = invoke("--version")
+    assert run.exit_code == 0 and run.stdout.startswith("explore-bench 0.1.0"), run.stdout
+    for args in (["-h"], ["run", "-h"], ["report", "-h"]):
+        run = invoke(*args)
+        assert run.exit_code == 0 and "Usage: explore-bench" in run.stdout, (args, run.stderr)
