@@ -41,7 +41,17 @@ from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 from bench.errors import ExecutorUnavailable, one_line
-from bench.worker import PLUGINS_ENV, THREAD_ENV, Job, init_worker, run_detached, run_job, thread_env, warm, worker_context
+from bench.worker import (
+    PLUGINS_ENV,
+    THREAD_ENV,
+    Job,
+    init_worker,
+    run_detached,
+    run_job,
+    thread_env,
+    warm,
+    worker_context,
+)
 
 EventCallback = Callable[[str, Any, Any], None]
 

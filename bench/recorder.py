@@ -42,7 +42,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from bench.files import atomic_path, sha256_file
-
 from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 from explore.metrics import StepMetrics
 

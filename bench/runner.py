@@ -18,27 +18,32 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable
-
-import pyarrow.parquet as pq
+from typing import Any
 
 import numpy as np
 
-from explore.config import PROFILES, Config, make_config
-from explore.registry import make_policy, policy_names
-
-from bench.errors import DiskFull, ExecutorUnavailable, Interrupted, UsageError, is_disk_full
-from bench.executors import EXECUTORS, RAY_MISSING, Executor, available_cores, check_address, make_executor, ray_available
+from bench.errors import DiskFull, Interrupted, UsageError, is_disk_full
+from bench.executors import (
+    EXECUTORS,
+    RAY_MISSING,
+    Executor,
+    available_cores,
+    check_address,
+    make_executor,
+    ray_available,
+)
 from bench.files import versions
-from bench.parse import MAX_SEED, check_name, parse_int, parse_list, parse_seed
+from bench.parse import check_name, parse_int, parse_list, parse_seed
 from bench.store import RunFolder, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
 from bench.worker import load_plugins
+from explore.config import PROFILES, Config, make_config
+from explore.registry import make_policy, policy_names
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
@@ -127,7 +132,7 @@ def policy_problem(name: str, configs: dict[float, Config]) -> str | None:
     """Why the policy cannot be built for these configs (missing or unusable weights, ...), or None.
     Building a policy is cheap; doing it here turns a bad weight file into bad input (exit 2)
     instead of a run in which every trial of that policy fails."""
-    for size, cfg in configs.items():
+    for cfg in configs.values():
         try:
             make_policy(name, cfg, np.random.default_rng(0))
         except Exception as exc:  # any construction failure is reported the same way
@@ -411,7 +416,7 @@ def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
         done = [t for t in mine if t["status"] == "done"]
         times = [d["decision_time_s"] for d in decisions if d["policy"] == policy and d["map_size"] == size]
 
-        def mean(key: str) -> float:
+        def mean(key: str, done: list[dict[str, Any]] = done) -> float:
             vals = [t[key] for t in done if t[key] is not None]
             return sum(vals) / len(vals) if vals else float("nan")
 

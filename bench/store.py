@@ -29,7 +29,7 @@ import io
 import json
 import os
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,7 @@ RUN_STATUSES = ("running", "done", "failed", "interrupted", "disk full")
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _json_roundtrip(obj: Any) -> Any:
@@ -80,11 +80,11 @@ class TrialEntry:
               "rrd_sha256", "error", "traceback")
 
     @classmethod
-    def of(cls, spec: TrialSpec) -> "TrialEntry":
+    def of(cls, spec: TrialSpec) -> TrialEntry:
         return cls(spec.label, spec.map_size, spec.trial, spec.policy, spec.rrd_relpath)
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "TrialEntry":
+    def from_json(cls, d: dict[str, Any]) -> TrialEntry:
         for k in ("key", "map_size", "trial", "policy", "status"):
             if k not in d:
                 raise ValueError(f"a trial entry has no {k!r}")
@@ -154,7 +154,7 @@ class Manifest:
         return {"request": self.request, "config": self.config}
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "Manifest":
+    def from_json(cls, d: dict[str, Any]) -> Manifest:
         if d.get("format") != FORMAT:
             raise ValueError(f"a run of another format ({d.get('format')!r}, this is {FORMAT})")
         for k in ("name", "request", "config", "trials"):
@@ -246,7 +246,7 @@ class RunFolder:
 
     @classmethod
     def open(cls, path: Path, *, name: str, request: dict[str, Any], configs: dict[str, Any],
-             specs: list[TrialSpec], session: dict[str, Any]) -> "RunFolder":
+             specs: list[TrialSpec], session: dict[str, Any]) -> RunFolder:
         """Create the folder (or resume the same run in it), take its lock and write the manifest.
         A trial that is not done (pending, running when interrupted, failed), or whose files are
         missing or damaged, is set back to pending."""
@@ -260,7 +260,8 @@ class RunFolder:
         try:
             remove_temporaries(path)
             manifest.status = "running"
-            manifest.command, manifest.argv, manifest.versions = session["command"], session["argv"], session["versions"]
+            manifest.command, manifest.argv = session["command"], session["argv"]
+            manifest.versions = session["versions"]
             manifest.sessions.append({**session, "started": _now()})
             for e in manifest.trials:
                 if e.status == "done" and not folder._intact(e):

@@ -8,8 +8,8 @@ both), then optionally on a local Ray with 2 CPUs, each into a fresh run folder,
 JSON line per run (wall time of start + execute, trials per minute, the executor's start-up time,
 the steady rate between the first and the last finished trial, the summed trial wall time, the
 load average before and after, the workers' peak RSS) and the ratios of 1 and 2 workers (mean wall
-times; mean steady rates, which leave out each worker's start-up and warm-up). Timings are wall clock: on a shared machine, say
-what else ran.
+times; mean steady rates, which leave out each worker's start-up and warm-up). Timings are wall
+clock: on a shared machine, say what else ran.
 """
 
 from __future__ import annotations

@@ -27,15 +27,15 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 from urllib.parse import quote
 
 import numpy as np
 
-from bench.recorder import BLUE, GREEN, ORANGE
 from bench.errors import UsageError
+from bench.recorder import BLUE, GREEN, ORANGE
 
 #: rerun's own default ports (web page, gRPC proxy): used when free, so that a printed URL and an
 #: ``ssh -L`` forward stay the same from one session to the next.
@@ -352,7 +352,7 @@ class _Stop(Exception):
 
 def _wait_interruptible(proc: subprocess.Popen) -> int | None:
     """Wait for ``proc``; None when interrupted (Ctrl-C, SIGTERM, SIGHUP)."""
-    def raise_stop(signum, frame):  # noqa: ARG001
+    def raise_stop(signum, frame):
         raise _Stop()
 
     old = {s: signal.signal(s, raise_stop) for s in (signal.SIGTERM, signal.SIGHUP)}

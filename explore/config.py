@@ -185,7 +185,7 @@ class Config:
     def __post_init__(self) -> None:
         validate(self)
 
-    def with_map_size(self, map_size: float) -> "Config":
+    def with_map_size(self, map_size: float) -> Config:
         return dataclasses.replace(self, world=dataclasses.replace(self.world, map_size=float(map_size)))
 
     def to_dict(self) -> dict[str, Any]:

@@ -39,7 +39,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from explore.config import Config
-from explore.geometry import Grid, bearing_range, compose
+from explore.geometry import Grid, compose
 from explore.planner import path_cost, plan
 from explore.policies import Decision, DecisionState
 from explore.robot import Measurements, Simulator

@@ -25,8 +25,14 @@ import numpy as np
 from explore.config import Config
 from explore.frontiers import Candidates, candidates
 from explore.geometry import Grid
-from explore.metrics import (StepMetrics, landmark_error, landmark_uncertainty, map_entropy_binary,
-                             map_entropy_lab, max_pose_uncertainty)
+from explore.metrics import (
+    StepMetrics,
+    landmark_error,
+    landmark_uncertainty,
+    map_entropy_binary,
+    map_entropy_lab,
+    max_pose_uncertainty,
+)
 from explore.planner import plan
 from explore.policies import Decision, DecisionState, Policy
 from explore.registry import make_policy

@@ -49,7 +49,7 @@ class Grid:
     resolution: float
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "Grid":
+    def from_config(cls, cfg: Config) -> Grid:
         return cls(cfg.world.map_size, cfg.world.border, cfg.map.resolution)
 
     @property

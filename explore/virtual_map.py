@@ -125,13 +125,12 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
             hl00 = g0 * ct - g1 * st
             hl01 = g0 * st + g1 * ct
             hl10, hl11 = dx / r, dy / r
-            # M = R + H_x S H_x^T
+            # M = R + H_x S H_x^T (H_x[1, 2] = 0: the range does not depend on the heading)
             t00 = hx00 * S[0, 0] + hx01 * S[1, 0] + hx02 * S[2, 0]
             t01 = hx00 * S[0, 1] + hx01 * S[1, 1] + hx02 * S[2, 1]
             t02 = hx00 * S[0, 2] + hx01 * S[1, 2] + hx02 * S[2, 2]
             t10 = hx10 * S[0, 0] + hx11 * S[1, 0]
             t11 = hx10 * S[0, 1] + hx11 * S[1, 1]
-            t12 = hx10 * S[0, 2] + hx11 * S[1, 2]
             m00 = var_b + t00 * hx00 + t01 * hx01 + t02 * hx02
             m01 = t00 * hx10 + t01 * hx11
             m11 = var_r + t10 * hx10 + t11 * hx11

@@ -63,12 +63,14 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
     md.append("")
     for r in data.runs:
         req = r["request"]
+        sizes = ",".join(f"{s:g}" for s in req.get("map_sizes", []))
         md.append(f"- `{r['name']}`: status {r['status']}, {req.get('trials')} trials × policies "
-                  f"{','.join(req.get('policies', []))} × map sizes {','.join(f'{s:g}' for s in req.get('map_sizes', []))}"
+                  f"{','.join(req.get('policies', []))} × map sizes {sizes}"
                   f" m, profile {req.get('profile')}, seed {req.get('seed')}; trials {r['counts']}")
     md += ["", "Means over the finished trials with Student-t 95 % confidence intervals in brackets. "
            "*to target*: the first step at which the explored fraction exceeds the target "
-           f"({', '.join(f'{s:g} m: {t:g}' for s, t in sorted(data.targets.items()))}), over the trials that reached it. "
+           f"({', '.join(f'{s:g} m: {t:g}' for s, t in sorted(data.targets.items()))}), "
+           "over the trials that reached it. "
            "Decision time: median and 90th percentile over every decision of the policy at that size.", ""]
     cols = ["final_landmark_uncertainty", "final_max_pose_uncertainty", "final_map_entropy", "final_landmark_error",
             "distance", "steps", "distance_to_target", "steps_to_target", "decisions"]

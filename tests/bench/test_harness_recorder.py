@@ -10,11 +10,19 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
+from bench.recorder import (
+    APPLICATION_ID,
+    METRICS,
+    VIRIDIS,
+    Recorder,
+    _Thinned,
+    ellipse_strips,
+    score_colors,
+    strips_array,
+)
+from bench.trials import TrialSpec
 from explore.config import make_config
 from explore.episode import run_trial
-
-from bench.recorder import APPLICATION_ID, METRICS, VIRIDIS, Recorder, _Thinned, ellipse_strips, score_colors, strips_array
-from bench.trials import TrialSpec
 from tests.bench.harness_helpers import verify_rrd
 
 SPECS = [(t, p) for t in (0, 1) for p in ("nearest", "random")]
@@ -84,9 +92,10 @@ def test_identity_properties_and_blueprint(base_run):
     trials = {(r["trial"], r["policy"]): r for r in pq.read_table(base_run.path / "trials.parquet").to_pylist()}
     assert props["/__properties/summary"]["steps"] == [trials[(1, "random")]["steps"]]
     entities = {c.entity_path for c in reader.stream().to_chunks()}
-    for e in ("/world/landmarks/true", "/world/landmarks/estimate", "/world/landmarks/covariance", "/world/robot/estimate",
-              "/world/robot/true", "/world/trajectory/estimate", "/world/trajectory/true", "/world/virtual_map/occupancy",
-              "/world/virtual_map/uncertainty", "/world/frontiers", "/world/goal", "/log", "/decisions/time_s"):
+    for e in ("/world/landmarks/true", "/world/landmarks/estimate", "/world/landmarks/covariance",
+              "/world/robot/estimate", "/world/robot/true", "/world/trajectory/estimate", "/world/trajectory/true",
+              "/world/virtual_map/occupancy", "/world/virtual_map/uncertainty", "/world/frontiers", "/world/goal",
+              "/log", "/decisions/time_s"):
         assert e in entities, e
 
 

@@ -14,12 +14,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from explore.policies import NearestFrontier
-from explore.registry import _REGISTRY
-
 from bench.determinism import compare_runs
 from bench.store import read_tables
 from bench.tables import WALL_CLOCK_COLUMNS
+from explore.policies import NearestFrontier
+from explore.registry import _REGISTRY
 from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
 
 STEP_COLUMNS = ["map_size", "trial", "policy", "step", "distance", "explored", "map_entropy", "map_entropy_true",

@@ -10,13 +10,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from explore.config import make_config
-
 from bench.executors import LocalExecutor, SerialExecutor
-from bench.worker import THREAD_ENV, thread_env
 from bench.files import atomic_write_table
 from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA
 from bench.trials import RunRequest, TrialJob, TrialSpec, size_label
+from bench.worker import THREAD_ENV, thread_env
+from explore.config import make_config
 
 
 def test_specs_sorted_deduplicated_and_paired():
@@ -28,7 +27,7 @@ def test_specs_sorted_deduplicated_and_paired():
     # pairing: the policies of one (map size, trial) share every seed stream but their own
     a, b = (s for s in specs if s.map_size == 40.0 and s.trial == 1)
     assert a.seeds() == b.seeds()
-    draws = lambda spec: [g.integers(1 << 62) for g in spec.seeds().streams(0)]  # noqa: E731
+    draws = lambda spec: [g.integers(1 << 62) for g in spec.seeds().streams(0)]
     assert draws(a) == draws(b)
     other = next(s for s in specs if s.map_size == 40.0 and s.trial == 0)
     assert draws(other) != draws(a)

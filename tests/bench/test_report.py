@@ -160,7 +160,8 @@ def test_report_over_real_runs_writes_every_figure_and_the_summary(tiny_runs, tm
             assert float(got[0]["mean"]) == pytest.approx(want, rel=1e-12)
         dec = pq.read_table(run40 / "decisions.parquet").to_pylist()
         times = np.array([d["decision_time_s"] for d in dec if d["policy"] == pol])
-        med = [r for r in rows if r["policy"] == pol and r["map_size"] == "40" and r["quantity"] == "decision_time_median_s"]
+        med = [r for r in rows
+               if r["policy"] == pol and r["map_size"] == "40" and r["quantity"] == "decision_time_median_s"]
         assert float(med[0]["mean"]) == pytest.approx(float(np.median(times)), rel=1e-12)
     assert any(r["map_size"] == "60" and r["policy"] == "nearest" for r in rows)
 

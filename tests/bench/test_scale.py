@@ -22,17 +22,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from explore import registry
-
-from bench.executors import ray_available
-from bench.worker import PLUGINS_ENV
 from bench.determinism import check_determinism, compare_runs, table_bytes
 from bench.errors import UsageError
+from bench.executors import ray_available
 from bench.store import read_tables
 from bench.tables import TABLES
-from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
-
+from bench.worker import PLUGINS_ENV
+from explore import registry
 from tests.bench import flaky_policy
+from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]

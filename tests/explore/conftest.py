@@ -7,7 +7,6 @@ import pytest
 
 from explore.config import make_config
 from explore.episode import TrialSeeds, start_trial
-
 from tests.explore.helpers import advance
 
 

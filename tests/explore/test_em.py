@@ -5,12 +5,18 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L, X
 
-from tests.explore.helpers import advance
 from explore.config import make_config
-from explore.em import (between_jacobian_prev, bearing_range_jacobians, em_rewards, labels, normalise,
-                        predicted_measurements)
+from explore.em import (
+    bearing_range_jacobians,
+    between_jacobian_prev,
+    em_rewards,
+    labels,
+    normalise,
+    predicted_measurements,
+)
 from explore.episode import TrialSeeds, run_trial, start_trial
 from explore.policies import DecisionState
+from tests.explore.helpers import advance
 
 
 def decision_state(state):

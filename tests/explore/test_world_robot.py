@@ -47,7 +47,7 @@ def test_sensor_limits_and_ids():
     cfg = make_config("paper", 40)
     w = make_world(cfg, np.random.default_rng(3), np.random.default_rng(3))
     sim = Simulator(cfg, w, np.random.default_rng(0), np.random.default_rng(1))
-    for k in range(30):
+    for _ in range(30):
         sim.move(np.array([1.5, 0.0, 0.4]))
         m = sim.sense()
         d = np.hypot(*(w.landmarks[m.ids] - sim.pose[:2]).T)
