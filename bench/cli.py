@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Optional
 
@@ -31,10 +32,11 @@ class BenchGroup(TyperGroup):
     """The command group whose ``main`` turns every BenchError and every usage error of the
     command line into one line on stderr and its exit code."""
 
-    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
-             standalone_mode: bool = True, **extra: Any) -> Any:
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, windows_expand_args: bool = True, **extra: Any) -> Any:
         try:
-            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False,
+                              windows_expand_args=windows_expand_args, **extra)
         except typer.Abort:
             code = _report("aborted", 130)
         except typer.TyperException as exc:  # usage errors of the command line itself (typer's click)
@@ -142,7 +144,7 @@ def run(
                 if result is not None and result.status != "done":
                     state["failed"] += 1
                 progress.advance(task)
-            progress.update(task, **state)
+            progress.update(task, running=state["running"], failed=state["failed"])
 
         try:
             outcome = execute(plan, on_event=on_event, on_plan=on_plan, executor=pool)
@@ -362,7 +364,8 @@ def view(
     web_port: Optional[str] = typer.Option(None, "--web-port", metavar="P",
                                            help="Web viewer page port (default: 9090 if free, else any)."),
     grpc_port: Optional[str] = typer.Option(None, "--grpc-port", metavar="Q",
-                                            help="Port the recordings are served on (default: 9876 if free, else any)."),
+                                            help="Port the recordings are served on "
+                                                 "(default: 9876 if free, else any)."),
     screenshot: Optional[Path] = typer.Option(None, "--screenshot", metavar="PNG",
                                               help="Instead: serve, screenshot the viewer in headless "
                                                    "Chromium (see .ci/install-viewer), write PNG, stop."),
@@ -389,7 +392,7 @@ def view(
             shot = viewer.screenshot(list(sel.files), screenshot)
         except RuntimeError as exc:
             typer.echo(f"explore-bench: {exc}", err=True)
-            raise typer.Exit(1)
+            raise typer.Exit(1) from None
         typer.echo(f"screenshot: {screenshot} ({shot.seconds:.0f} s until the viewer showed the recording)")
         return
     code = viewer.open_recordings(list(sel.files), web=web, web_port=ports["--web-port"],
@@ -408,7 +411,7 @@ def timing(ctx: typer.Context) -> None:
     try:
         timing_main(list(ctx.args))
     except SystemExit as exc:  # argparse: --help or bad arguments
-        raise typer.Exit(2 if exc.code not in (0, None) else 0)
+        raise typer.Exit(2 if exc.code not in (0, None) else 0) from None
 
 
 @app.command("policies")

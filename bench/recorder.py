@@ -250,8 +250,8 @@ class Recorder:
         self.traj_true = _Thinned(budget_points)
         self.lm_ellipses = _Thinned(budget_points)
         self.true_xy: list[np.ndarray] = []
-        self.occ: list[tuple[int, np.ndarray]] = []
-        self.unc: list[tuple[int, np.ndarray]] = []
+        self.occ: list[tuple[int, bytes]] = []  # the grid as uint8 bytes, logged only when it changes
+        self.unc: list[tuple[int, bytes]] = []
         # per-decision buffers
         self.decisions: list[dict[str, Any]] = []
         self._inv_prior = 0.5
@@ -468,12 +468,12 @@ class Recorder:
                          columns=rr.LineStrips2D.columns(strips=strips_array([true_xy[:r[1] + off] for r in rows])))
         n = self.start.grid.n if self.start is not None else int(round(math.sqrt(len(self.occ[0][1]))))
         if self.occ:
-            occ = np.frombuffer(b"".join(o for _, o in self.occ), np.uint8)
+            occ = np.frombuffer(b"".join([o for _, o in self.occ]), np.uint8)
             rec.send_columns("world/virtual_map/occupancy",
                              indexes=[rr.TimeColumn("step", sequence=[s for s, _ in self.occ])],
                              columns=rr.Image.columns(buffer=occ.reshape(len(self.occ), n * n)))
         if self.unc:
-            rgb = VIRIDIS[np.frombuffer(b"".join(u for _, u in self.unc), np.uint8).reshape(len(self.unc), n * n)]
+            rgb = VIRIDIS[np.frombuffer(b"".join([u for _, u in self.unc]), np.uint8).reshape(len(self.unc), n * n)]
             rec.send_columns("world/virtual_map/uncertainty",
                              indexes=[rr.TimeColumn("step", sequence=[s for s, _ in self.unc])],
                              columns=rr.Image.columns(buffer=rgb.reshape(len(self.unc), -1)))

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -178,7 +178,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     if workers is not None:
         cap = None if executor == "ray" else MAX_WORKERS_PER_CORE * available_cores()
         n_workers: int | None = parse_int(workers, "--workers", 1)
-        if cap is not None and n_workers > cap:
+        if cap is not None and n_workers is not None and n_workers > cap:
             raise UsageError(f"--workers {n_workers} is more than {MAX_WORKERS_PER_CORE} per core "
                              f"({available_cores()} cores here, at most {cap})")
     else:  # Ray: as many trials in flight as the cluster has CPUs
@@ -198,7 +198,8 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     try:
         configs = {float(s): make_config(profile, float(s)) for s in sorted(set(sizes))}
         if em_mode is not None:
-            configs = {s: replace(c, em=replace(c.em, mode=em_mode)) for s, c in configs.items()}
+            mode: Literal["belief", "oracle"] = "oracle" if em_mode == "oracle" else "belief"
+            configs = {s: replace(c, em=replace(c.em, mode=mode)) for s, c in configs.items()}
         if weights is not None:
             wpath = str(Path(weights).resolve())
             configs = {s: replace(c, graph=replace(c.graph, weights=wpath)) for s, c in configs.items()}

@@ -161,7 +161,7 @@ def select(run_dir: Path | str, map_size: str | float | None = None, trial: str 
 def has_display(env: dict[str, str] | None = None, platform: str | None = None) -> bool:
     """Whether a native window can be opened: always on macOS and Windows; on Linux and other
     Unixes only with an X11 (``DISPLAY``) or Wayland (``WAYLAND_DISPLAY``) display."""
-    env = os.environ if env is None else env
+    env = dict(os.environ) if env is None else env
     platform = sys.platform if platform is None else platform
     if platform == "darwin" or platform.startswith("win"):
         return True

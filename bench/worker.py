@@ -39,7 +39,8 @@ PLUGINS_ENV = "EXPLORE_BENCH_PLUGINS"
 
 
 class Job(Protocol):
-    key: Any
+    @property
+    def key(self) -> Any: ...
 
     def run(self) -> Any: ...
 
@@ -102,7 +103,7 @@ def _die_with_parent() -> None:
 DRIVER_SIGNALS = frozenset({signal.SIGINT, signal.SIGHUP})
 
 
-class _QuietSpawnProcess(mp.get_context("spawn").Process):  # type: ignore[name-defined,misc]
+class _QuietSpawnProcess(mp.get_context("spawn").Process):  # type: ignore[misc]
     """A spawned process that starts with SIGINT and SIGHUP blocked (the signal mask survives exec),
     so that a Ctrl-C while it is still importing cannot kill it with a traceback; ``init_worker``
     then ignores and unblocks them."""

@@ -241,7 +241,7 @@ def start_trial(cfg: Config, seeds: TrialSeeds) -> tuple[TrialState, int, list[S
         world_rng, start_rng, motion_rng, sensor_rng = seeds.streams(attempt)
         world = make_world(cfg, world_rng, start_rng)
         state = TrialState(cfg, grid, world, Simulator(cfg, world, motion_rng, sensor_rng))
-        records = [state.step(u, "scan", -1) for u in cfg.motion.initial_scan]
+        records = [state.step(np.asarray(u, dtype=float), "scan", -1) for u in cfg.motion.initial_scan]
         if state.slam.n_landmarks > 0:
             return state, attempt, records
     raise DegenerateWorld(

@@ -56,7 +56,8 @@ def candidates(cfg: Config, grid: Grid, prob: np.ndarray, robot_xy: np.ndarray,
     centres = grid.centres[cells]
     points = np.concatenate([np.asarray(robot_xy, dtype=float).reshape(1, 2), landmarks.reshape(-1, 2)])
     nearest = cells[_nearest(points, centres)]
-    chosen, index_of = [], {}
+    chosen: list[int] = []
+    index_of: dict[int, int] = {}
     for c in nearest.tolist():
         if c not in index_of:
             index_of[c] = len(chosen)

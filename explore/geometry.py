@@ -33,7 +33,7 @@ def compose(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
 def bearing_range(pose: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free bearing (wrapped to [-pi, pi)) and range from pose (3,) to points (N, 2)."""
     d = points - pose[:2]
-    return wrap(np.arctan2(d[:, 1], d[:, 0]) - pose[2]), np.hypot(d[:, 0], d[:, 1])
+    return np.asarray(wrap(np.arctan2(d[:, 1], d[:, 0]) - pose[2])), np.hypot(d[:, 0], d[:, 1])
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,8 @@ def fig_curves(data: ReportData, size: float, out: Path, stem: str, title: str) 
                 ax = axes[r, c]
                 for pol in pols:
                     cv = curve(data, size, pol, metric, by, grid)
+                    if cv is None:
+                        continue
                     ax.plot(cv.axis, cv.mean, color=_color(pol), label=f"{pol} (n={cv.n})", lw=1.6)
                     ax.fill_between(cv.axis, cv.low, cv.high, color=_color(pol), alpha=0.18, lw=0)
                 ax.set_xlabel("step" if by == "step" else "travel distance (m)")
@@ -140,6 +142,8 @@ def fig_entropy_sizes(data: ReportData, out: Path) -> tuple[list[Path], list[str
         grid = axis_grid(data, size, "distance")
         for pol in pols:
             cv = curve(data, size, pol, "map_entropy", "distance", grid)
+            if cv is None:
+                continue
             ax.plot(cv.axis, cv.mean, color=_color(pol), label=f"{pol} (n={cv.n})", lw=1.6)
             ax.fill_between(cv.axis, cv.low, cv.high, color=_color(pol), alpha=0.18, lw=0)
         ax.set_title(f"{size:g} m × {size:g} m")

@@ -102,7 +102,7 @@ def _check_run_dir(path: Path) -> Manifest:
     return manifest
 
 
-def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.ndarray | list]:
+def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.ndarray]:
     try:
         table = read_table(path, name, columns)
     except Exception as exc:  # a corrupt or foreign Parquet file

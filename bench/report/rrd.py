@@ -41,6 +41,8 @@ def _write(rr, data: ReportData, names: str, rec_id: str, tmp: Path) -> None:
                 for metric, _ in CURVES:
                     for pol in data.policies(size):
                         cv = curve(data, size, pol, metric, by, grid)
+                        if cv is None:
+                            continue
                         base = f"curves/{size:g}m/{metric}/by_{by}/{pol}"
                         for part, vals in (("mean", cv.mean), ("low", cv.low), ("high", cv.high)):
                             rec.send_columns(f"{base}/{part}", indexes=[rr.TimeColumn(timeline, sequence=seq)],

@@ -67,7 +67,7 @@ def band(matrix: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarra
 
 
 
-def bootstrap_mean_ci(d: Sequence[float], n_boot: int = N_BOOT, seed: int = BOOT_SEED,
+def bootstrap_mean_ci(d: Sequence[float] | np.ndarray, n_boot: int = N_BOOT, seed: int = BOOT_SEED,
                       level: float = 0.95) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean of ``d``: ``n_boot`` resamples of len(d) indices
     drawn with ``numpy.random.default_rng(seed).integers(0, n, size=(n_boot, n))``; the bounds are
@@ -84,7 +84,7 @@ def bootstrap_mean_ci(d: Sequence[float], n_boot: int = N_BOOT, seed: int = BOOT
 
 
 
-def wilcoxon_p(d: Sequence[float]) -> float:
+def wilcoxon_p(d: Sequence[float] | np.ndarray) -> float:
     """Two-sided Wilcoxon signed-rank p-value of the paired differences ``d`` (scipy's default:
     zero differences dropped, exact distribution for small samples without ties). NaN when no
     non-zero difference is left."""

@@ -61,12 +61,12 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
     md = ["# explore-bench report", ""]
     md.append("Runs (tables only):")
     md.append("")
-    for r in data.runs:
-        req = r["request"]
+    for run in data.runs:
+        req = run["request"]
         sizes = ",".join(f"{s:g}" for s in req.get("map_sizes", []))
-        md.append(f"- `{r['name']}`: status {r['status']}, {req.get('trials')} trials × policies "
+        md.append(f"- `{run['name']}`: status {run['status']}, {req.get('trials')} trials × policies "
                   f"{','.join(req.get('policies', []))} × map sizes {sizes}"
-                  f" m, profile {req.get('profile')}, seed {req.get('seed')}; trials {r['counts']}")
+                  f" m, profile {req.get('profile')}, seed {req.get('seed')}; trials {run['counts']}")
     md += ["", "Means over the finished trials with Student-t 95 % confidence intervals in brackets. "
            "*to target*: the first step at which the explored fraction exceeds the target "
            f"({', '.join(f'{s:g} m: {t:g}' for s, t in sorted(data.targets.items()))}), "
