@@ -21,12 +21,15 @@ Statistics (the functions are public so that the tests can check them by hand):
 * A trial's curve is resampled onto a common axis by holding: the value at axis point g is the
   trial's value at its last sample with x <= g (its first value before it starts, its last value
   after it ends). See ``hold_resample``.
-* Bands and confidence intervals of means are Student-t intervals, mean +- t(0.975, n-1) s / sqrt(n).
+* Bands and confidence intervals of means are Student-t intervals, mean +- t(0.975, n-1) s / sqrt(n),
+  clipped to the range of the quantity (``spec.RANGES``).
 * Paired differences are policy minus EM, paired by (map size, trial index) - never by row order -
   over the trials that finished for both; a trial missing or failed for either side is left out of
-  that pair and listed. The confidence interval of the mean difference is the percentile bootstrap
-  (10 000 resamples with a seeded ``numpy.random.Generator``); the p-value is the two-sided
-  Wilcoxon signed-rank test of ``scipy.stats.wilcoxon`` (zero differences dropped).
+  that pair and listed. The interval of the mean difference is the paired t interval; the p-values
+  are the paired t-test and the two-sided Wilcoxon signed-rank test (``scipy.stats.wilcoxon``, zero
+  differences dropped), each raw and Holm-adjusted across every comparison of the report. Fewer
+  than 10 pairs: a warning in summary.md and on the terminal. Per-trial quantities (mean decision
+  time) are reduced per trial, then over trials. See ``bench.report.stats``.
 
 Several run folders are merged when they describe the same worlds: same profile, root seed and
 (policy-independent) config per map size, so trial k of one run is the same world as trial k of the
@@ -35,21 +38,9 @@ other. A (map size, trial, policy) finished in two of them is ambiguous and is r
 
 from __future__ import annotations
 
-from bench.report.aggregate import (
-    Curve,
-    SummaryRow,
-    axis_grid,
-    curve,
-    paired_all,
-    summarize,
-)
+from bench.report.aggregate import Curve, SummaryRow, axis_grid, curve, paired_all, summarize
 from bench.report.build import ReportResult, build_report
-from bench.report.figures import (
-    fig_curves,
-    fig_decision_time,
-    fig_entropy_sizes,
-    fig_uncertainty_sizes,
-)
+from bench.report.figures import fig_curves, fig_decision_time, fig_entropy_sizes, fig_uncertainty_sizes
 from bench.report.load import ReportData, ReportError, Trace, load_runs, order_policies
 from bench.report.rrd import write_rrd
 from bench.report.spec import (
@@ -63,61 +54,31 @@ from bench.report.spec import (
     PAIRED,
     POLICY_ORDER,
     POLICY_SECTIONS,
+    RANGES,
     REFERENCE,
+    color,
 )
 from bench.report.stats import (
-    BOOT_SEED,
-    N_BOOT,
+    FEW_PAIRS,
+    LEVEL,
     Paired,
+    adjust,
     band,
-    bootstrap_mean_ci,
     first_crossing,
     hold_resample,
+    holm,
     paired_difference,
+    paired_t,
     t_interval,
     wilcoxon_p,
 )
 from bench.report.tables import write_tables
 
 __all__ = [
-    "APPLICATION_ID",
-    "BOOT_SEED",
-    "COLORS",
-    "CURVES",
-    "Curve",
-    "FIG4D_SIZES",
-    "FIG5_SIZES",
-    "FINALS",
-    "GRID_POINTS",
-    "N_BOOT",
-    "PAIRED",
-    "POLICY_ORDER",
-    "POLICY_SECTIONS",
-    "Paired",
-    "REFERENCE",
-    "ReportData",
-    "ReportError",
-    "ReportResult",
-    "SummaryRow",
-    "Trace",
-    "axis_grid",
-    "band",
-    "bootstrap_mean_ci",
-    "build_report",
-    "curve",
-    "fig_curves",
-    "fig_decision_time",
-    "fig_entropy_sizes",
-    "fig_uncertainty_sizes",
-    "first_crossing",
-    "hold_resample",
-    "load_runs",
-    "order_policies",
-    "paired_all",
-    "paired_difference",
-    "summarize",
-    "t_interval",
-    "wilcoxon_p",
-    "write_rrd",
-    "write_tables",
+    "APPLICATION_ID", "COLORS", "CURVES", "FEW_PAIRS", "FIG4D_SIZES", "FIG5_SIZES", "FINALS", "GRID_POINTS", "LEVEL",
+    "PAIRED", "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE", "Curve", "Paired", "ReportData",
+    "ReportError", "ReportResult", "SummaryRow", "Trace", "adjust", "axis_grid", "band", "build_report", "color",
+    "curve", "fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_uncertainty_sizes", "first_crossing",
+    "hold_resample", "holm", "load_runs", "order_policies", "paired_all", "paired_difference", "paired_t",
+    "summarize", "t_interval", "wilcoxon_p", "write_rrd", "write_tables",
 ]

@@ -9,9 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.report.load import ReportData
-from bench.report.spec import FINALS, GRID_POINTS, PAIRED, REFERENCE
+from bench.report.spec import FINALS, GRID_POINTS, PAIRED, RANGES, REFERENCE
 from bench.report.stats import (
+    FEW_PAIRS,
+    UNBOUNDED,
     Paired,
+    adjust,
     band,
     hold_resample,
     paired_difference,
@@ -30,7 +33,6 @@ class Curve:
     n: int
 
 
-
 def curve(data: ReportData, size: float, policy: str, metric: str, by: str, grid: np.ndarray) -> Curve | None:
     """Mean and 95 % band of ``metric`` for (size, policy) against ``by`` ("step" or "distance"),
     every trial resampled onto ``grid`` by holding (``hold_resample``)."""
@@ -42,9 +44,8 @@ def curve(data: ReportData, size: float, policy: str, metric: str, by: str, grid
         tr = data.traces[k]
         x = tr.step if by == "step" else tr.distance
         rows.append(hold_resample(x, tr.values[metric], grid))
-    mean, lo, hi = band(np.vstack(rows))
+    mean, lo, hi = band(np.vstack(rows), bounds=RANGES.get(metric, UNBOUNDED))
     return Curve(grid, mean, lo, hi, len(keys))
-
 
 
 def axis_grid(data: ReportData, size: float, by: str, n: int = GRID_POINTS) -> np.ndarray:
@@ -56,7 +57,6 @@ def axis_grid(data: ReportData, size: float, by: str, n: int = GRID_POINTS) -> n
         return np.unique(np.round(np.linspace(first, last, n)))
     last = max(float(t.distance[-1]) for t in traces)
     return np.linspace(0.0, last, n)
-
 
 
 @dataclass
@@ -73,7 +73,6 @@ class SummaryRow:
     n_decisions: int
 
 
-
 def summarize(data: ReportData) -> list[SummaryRow]:
     rows = []
     for size in data.sizes:
@@ -83,7 +82,7 @@ def summarize(data: ReportData) -> list[SummaryRow]:
             for k in keys:
                 r = str(data.trials[k].get("reason"))
                 reasons[r] = reasons.get(r, 0) + 1
-            st = {q: t_interval(data.values(size, pol, q).values()) for q, _ in FINALS}
+            st = {q: t_interval(data.values(size, pol, q).values(), bounds=RANGES.get(q, UNBOUNDED)) for q, _ in FINALS}
             all_t = np.concatenate([data.decision_times[k] for k in keys]) if keys else np.zeros(0)
             med = float(np.median(all_t)) if all_t.size else math.nan
             p90 = float(np.quantile(all_t, 0.9)) if all_t.size else math.nan
@@ -93,9 +92,10 @@ def summarize(data: ReportData) -> list[SummaryRow]:
     return rows
 
 
-
 def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paired], list[str]]:
-    """Every policy against ``reference`` at every map size, for every quantity of PAIRED."""
+    """Every policy against ``reference`` at every map size, for every quantity of PAIRED, with the
+    p-values Holm-adjusted across all of these comparisons; notes for left-out trials and for
+    comparisons on fewer than FEW_PAIRS pairs."""
     out, notes = [], []
     for size in data.sizes:
         pols = data.policies(size)
@@ -112,8 +112,11 @@ def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paire
             if p.left_out:
                 notes.append(f"{size:g} m {pol} vs {reference}: trials {_ranges(p.left_out)} finished for only one "
                              f"of them, left out of the pairs ({p.n} pairs)")
-    return out, notes
-
+    few = sorted({(p.map_size, p.n) for p in out if p.n < FEW_PAIRS})
+    if few:
+        where = ", ".join(f"{s:g} m ({n} pairs)" for s, n in few)
+        notes.append(f"fewer than {FEW_PAIRS} pairs at {where}: intervals and p-values there are rough")
+    return adjust(out), notes
 
 
 def _ranges(ks: Sequence[int]) -> str:

@@ -10,7 +10,7 @@ import numpy as np
 from bench.files import atomic_path
 from bench.report.aggregate import axis_grid, curve
 from bench.report.load import ReportData
-from bench.report.spec import COLORS, CURVES, FIG4D_SIZES, FIG5_SIZES, POLICY_ORDER
+from bench.report.spec import CURVES, FIG4D_SIZES, FIG5_SIZES, POLICY_ORDER, RANGES, color
 from bench.report.stats import t_interval
 
 
@@ -25,7 +25,6 @@ def _plt():
     return plt
 
 
-
 def _save(fig, out: Path, stem: str) -> list[Path]:
     paths = [out / f"{stem}.png", out / f"{stem}.svg"]
     with atomic_path(paths[0]) as tmp:
@@ -36,22 +35,18 @@ def _save(fig, out: Path, stem: str) -> list[Path]:
     return paths
 
 
-
 def _missing_text(ax, text: str) -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=10, color="0.4", wrap=True)
     ax.set_xticks([])
     ax.set_yticks([])
 
 
-
-def _color(policy: str) -> str | None:
-    return COLORS.get(policy)
-
+def _color(policy: str) -> str:
+    return color(policy)
 
 
 def _counts(data: ReportData, size: float) -> str:
     return ", ".join(f"{p} n={sum(1 for k in data.trials if k[0] == size and k[2] == p)}" for p in data.policies(size))
-
 
 
 def fig_curves(data: ReportData, size: float, out: Path, stem: str, title: str) -> tuple[list[Path], list[str]]:
@@ -86,7 +81,6 @@ def fig_curves(data: ReportData, size: float, out: Path, stem: str, title: str) 
     return _save(fig, out, stem), notes
 
 
-
 def fig_decision_time(data: ReportData, out: Path) -> tuple[list[Path], list[str]]:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
@@ -96,12 +90,11 @@ def fig_decision_time(data: ReportData, out: Path) -> tuple[list[Path], list[str
     for pol in data.policies():
         xs, ms, los, his = [], [], [], []
         for size in sizes:
-            keys = [k for k in data.trials if k[0] == size and k[2] == pol]
-            t = np.concatenate([data.decision_times[k] for k in keys]) if keys else np.zeros(0)
-            t = t[t > 0]
-            if not t.size:
+            # one value per trial (its mean decision time), then the interval over trials
+            per_trial = [v for v in data.values(size, pol, "decision_time_mean_s").values() if v > 0]
+            if not per_trial:
                 continue
-            m, lo, hi, _ = t_interval(t)
+            m, lo, hi, _ = t_interval(per_trial, bounds=RANGES["decision_time_mean_s"])
             xs.append(size)
             ms.append(m)
             los.append(m - lo if math.isfinite(lo) else 0.0)
@@ -125,9 +118,8 @@ def fig_decision_time(data: ReportData, out: Path) -> tuple[list[Path], list[str
     ax.set_xlabel("map side (m)")
     ax.set_ylabel("mean decision time (s), log scale")
     ax.grid(alpha=0.3, which="both")
-    ax.set_title("Decision time vs map size (mean, 95 % CI over decisions)")
+    ax.set_title("Decision time vs map size (mean of the trials' mean, 95 % t interval over trials)")
     return _save(fig, out, "fig4d_decision_time"), notes
-
 
 
 def fig_entropy_sizes(data: ReportData, out: Path) -> tuple[list[Path], list[str]]:
@@ -159,7 +151,6 @@ def fig_entropy_sizes(data: ReportData, out: Path) -> tuple[list[Path], list[str
         notes.append(f"fig5: no trials at {', '.join(absent)} m")
     fig.suptitle("Map entropy vs travel distance (mean and 95 % band over trials)")
     return _save(fig, out, "fig5_entropy_vs_distance"), notes
-
 
 
 def fig_uncertainty_sizes(data: ReportData, out: Path) -> tuple[list[Path], list[str]]:

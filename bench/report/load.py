@@ -21,7 +21,6 @@ class ReportError(UsageError):
     """Bad input to the report: the message is one line for the user (the CLI exits with code 2)."""
 
 
-
 @dataclass
 class Trace:
     """One finished trial's per-step series (sorted by step)."""
@@ -30,7 +29,6 @@ class Trace:
     distance: np.ndarray
     explored: np.ndarray
     values: dict[str, np.ndarray]
-
 
 
 @dataclass
@@ -56,11 +54,9 @@ class ReportData:
         return {k[1]: _quantity(self, k, quantity) for k in self.trials if k[0] == size and k[2] == policy}
 
 
-
 def order_policies(names: Iterable[str]) -> list[str]:
     names = set(names)
     return [p for p in POLICY_ORDER if p in names] + sorted(names - set(POLICY_ORDER))
-
 
 
 def _quantity(data: ReportData, key: tuple[float, int, str], quantity: str) -> float:
@@ -78,7 +74,6 @@ def _quantity(data: ReportData, key: tuple[float, int, str], quantity: str) -> f
         return float(t.mean()) if t is not None and t.size else math.nan
     v = row.get(quantity)
     return math.nan if v is None else float(v)
-
 
 
 def _check_run_dir(path: Path) -> Manifest:
@@ -115,12 +110,10 @@ def _read(path: Path, name: str, schema, columns: list[str]) -> dict[str, np.nda
     return {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
 
 
-
 def _world_identity(manifest: Manifest, size_key: str) -> Any:
     cfg = manifest.config.get(size_key, {})
     return {"profile": manifest.request.get("profile"), "root_seed": manifest.root_seed,
             "config": {k: v for k, v in cfg.items() if k not in POLICY_SECTIONS}}
-
 
 
 def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
@@ -203,10 +196,8 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
     return ReportData(runs, trials, failed, traces, times, targets, notes)
 
 
-
 def _py(v: Any) -> Any:
     return v.item() if isinstance(v, np.generic) else v
-
 
 
 def _groups(cols: dict[str, np.ndarray]) -> list[tuple[tuple[float, int, str], np.ndarray]]:

@@ -1,4 +1,17 @@
-"""Statistics of the report: intervals, paired differences, tests (pure functions on arrays)."""
+"""Statistics of the report: intervals, paired differences, tests (pure functions on arrays).
+
+One coherent choice for every interval and test (docs/design.md, "Reports"):
+
+* Means: the Student-t interval, mean +- t(0.975, n-1) s / sqrt(n), clipped to the range the
+  quantity can take (an uncertainty never below 0, the explored fraction in [0, 1]).
+* Paired differences (policy minus reference, paired by trial index): the paired t interval of the
+  mean difference, the paired t-test p-value and the Wilcoxon signed-rank p-value; both p-values
+  also Holm-adjusted across all the comparisons of one report (``holm``). A percentile bootstrap
+  under-covers at the small n of large maps (about 76 % at n = 3 and 86 % at n = 6 for normal
+  differences): the t interval holds its 95 % (tests/bench/test_report_stats.py simulates both).
+* Per-trial quantities (a trial's mean decision time) are reduced per trial first, then over trials.
+* Fewer than ``FEW_PAIRS`` pairs: the report warns that intervals and tests are rough.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +23,13 @@ import numpy as np
 
 from bench.report.spec import REFERENCE
 
-N_BOOT = 10_000
+#: Fewer pairs than this: intervals and p-values are rough, and the report says so.
+FEW_PAIRS = 10
 
-
-BOOT_SEED = 0
-
+#: The confidence level of every interval of the report.
+LEVEL = 0.95
+Bounds = tuple[float, float]
+UNBOUNDED: Bounds = (-math.inf, math.inf)
 
 
 def hold_resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -33,10 +48,10 @@ def hold_resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return y[np.clip(idx, 0, x.size - 1)]
 
 
-
-def t_interval(values: Iterable[float], level: float = 0.95) -> tuple[float, float, float, int]:
-    """(mean, low, high, n) of the finite values: the Student-t interval of the mean. With one
-    value the bounds are NaN; with none, everything is NaN."""
+def t_interval(values: Iterable[float], level: float = LEVEL,
+               bounds: Bounds = UNBOUNDED) -> tuple[float, float, float, int]:
+    """(mean, low, high, n) of the finite values: the Student-t interval of the mean, clipped to
+    ``bounds``. With one value the bounds are NaN; with none, everything is NaN."""
     from scipy import stats
 
     v = np.asarray([float(a) for a in values], dtype=float)
@@ -48,40 +63,57 @@ def t_interval(values: Iterable[float], level: float = 0.95) -> tuple[float, flo
     if n == 1:
         return (m, math.nan, math.nan, 1)
     half = float(stats.t.ppf(0.5 + level / 2, n - 1) * v.std(ddof=1) / math.sqrt(n))
-    return (m, m - half, m + half, n)
+    return (m, max(m - half, bounds[0]), min(m + half, bounds[1]), n)
 
 
-
-def band(matrix: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and Student-t band over axis 0 of an (n_trials, G) matrix: (mean, low, high), each (G,).
-    With one trial the band collapses onto the mean."""
+def band(matrix: np.ndarray, level: float = LEVEL,
+         bounds: Bounds = UNBOUNDED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and Student-t band over axis 0 of an (n_trials, G) matrix: (mean, low, high), each (G,),
+    the band clipped to ``bounds``; NaN entries (trials that have ended) are left out column by
+    column. With one trial in a column the band collapses onto the mean."""
     from scipy import stats
 
     a = np.asarray(matrix, dtype=float)
-    n = a.shape[0]
-    mean = a.mean(axis=0)
-    if n < 2:
-        return mean, mean.copy(), mean.copy()
-    half = stats.t.ppf(0.5 + level / 2, n - 1) * a.std(axis=0, ddof=1) / math.sqrt(n)
-    return mean, mean - half, mean + half
+    ok = np.isfinite(a)
+    n = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, np.where(ok, a, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+        dev = np.where(ok, a - mean, 0.0)
+        sd = np.sqrt((dev**2).sum(axis=0) / np.maximum(n - 1, 1))
+        half = np.where(n > 1, stats.t.ppf(0.5 + level / 2, np.maximum(n - 1, 1)) * sd / np.sqrt(np.maximum(n, 1)),
+                        0.0)
+    return mean, np.maximum(mean - half, bounds[0]), np.minimum(mean + half, bounds[1])
 
 
+def paired_t(d: Sequence[float] | np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
+    """(low, high, p) of the paired differences ``d``: the t interval of their mean and the
+    two-sided one-sample t-test of mean 0 (``scipy.stats.ttest_1samp``). NaN for fewer than 2
+    values; p is NaN when every difference is the same (no spread)."""
+    from scipy import stats
 
-def bootstrap_mean_ci(d: Sequence[float] | np.ndarray, n_boot: int = N_BOOT, seed: int = BOOT_SEED,
-                      level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``d``: ``n_boot`` resamples of len(d) indices
-    drawn with ``numpy.random.default_rng(seed).integers(0, n, size=(n_boot, n))``; the bounds are
-    the (1 - level)/2 and (1 + level)/2 quantiles (numpy's default linear rule) of the resampled
-    means. NaN bounds for fewer than 2 values."""
     v = np.asarray(d, dtype=float)
-    n = v.size
-    if n < 2:
-        return (math.nan, math.nan)
-    rng = np.random.default_rng(seed)
-    means = v[rng.integers(0, n, size=(n_boot, n))].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return (float(lo), float(hi))
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return (math.nan, math.nan, math.nan)
+    m = float(v.mean())
+    sd = float(v.std(ddof=1))
+    half = float(stats.t.ppf(0.5 + level / 2, v.size - 1) * sd / math.sqrt(v.size))
+    p = float(stats.ttest_1samp(v, 0.0).pvalue) if sd > 0 else math.nan
+    return (m - half, m + half, p)
 
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (NaN entries are not part of the family
+    and stay NaN): the k-th smallest of m becomes max over j <= k of min(1, (m - j + 1) p_(j))."""
+    idx = [i for i, p in enumerate(pvalues) if p is not None and math.isfinite(p)]
+    order = sorted(idx, key=lambda i: pvalues[i])
+    m = len(order)
+    out = [math.nan] * len(pvalues)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * float(pvalues[i])))
+        out[i] = running
+    return out
 
 
 def wilcoxon_p(d: Sequence[float] | np.ndarray) -> float:
@@ -97,7 +129,6 @@ def wilcoxon_p(d: Sequence[float] | np.ndarray) -> float:
     return float(stats.wilcoxon(v).pvalue)
 
 
-
 @dataclass(frozen=True)
 class Paired:
     """A paired comparison of one quantity: ``policy`` minus ``reference`` over common trials."""
@@ -110,19 +141,29 @@ class Paired:
     differences: tuple[float, ...]   # policy - reference, in the order of ``trials``
     left_out: tuple[int, ...]        # trial indices present for only one side (or NaN on one side)
     mean: float
-    ci_low: float
+    ci_low: float          # paired t interval of the mean difference
     ci_high: float
-    p_wilcoxon: float
+    p_t: float             # paired t-test, two-sided
+    p_wilcoxon: float      # Wilcoxon signed-rank, two-sided
+    p_t_holm: float = math.nan         # Holm-adjusted across the report's comparisons (``adjust``)
+    p_wilcoxon_holm: float = math.nan
 
     @property
     def n(self) -> int:
         return len(self.trials)
 
 
+def adjust(pairs: Sequence[Paired]) -> list[Paired]:
+    """The pairs with both p-values Holm-adjusted across all of them (one family per test)."""
+    from dataclasses import replace
+
+    t = holm([p.p_t for p in pairs])
+    w = holm([p.p_wilcoxon for p in pairs])
+    return [replace(p, p_t_holm=a, p_wilcoxon_holm=b) for p, a, b in zip(pairs, t, w)]
+
 
 def paired_difference(values: Mapping[int, float], reference: Mapping[int, float], *, map_size: float = math.nan,
-                      policy: str = "", reference_name: str = REFERENCE, quantity: str = "",
-                      n_boot: int = N_BOOT, seed: int = BOOT_SEED) -> Paired:
+                      policy: str = "", reference_name: str = REFERENCE, quantity: str = "") -> Paired:
     """Pair ``values`` (trial index -> value of the policy) with ``reference`` (trial index -> value
     of the reference policy) by trial index; a trial in only one of them, or NaN on either side,
     is left out and listed."""
@@ -134,11 +175,10 @@ def paired_difference(values: Mapping[int, float], reference: Mapping[int, float
     left_out = tuple(sorted((set(values) | set(reference)) - set(common)))
     d = np.asarray([float(values[k]) - float(reference[k]) for k in common], dtype=float)
     mean = float(d.mean()) if d.size else math.nan
-    lo, hi = bootstrap_mean_ci(d, n_boot=n_boot, seed=seed)
+    lo, hi, p_t = paired_t(d)
     p = wilcoxon_p(d) if d.size else math.nan
     return Paired(map_size, policy, reference_name, quantity, tuple(common), tuple(float(x) for x in d), left_out,
-                  mean, lo, hi, p)
-
+                  mean, lo, hi, p_t, p)
 
 
 def first_crossing(explored: np.ndarray, target: float) -> int | None:

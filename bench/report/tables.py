@@ -10,12 +10,11 @@ from bench.files import atomic_path, atomic_write_text
 from bench.report.aggregate import SummaryRow, _ranges
 from bench.report.load import ReportData
 from bench.report.spec import FINALS, REFERENCE
-from bench.report.stats import BOOT_SEED, N_BOOT, Paired
+from bench.report.stats import FEW_PAIRS, Paired
 
 
 def _f(v: float, digits: int = 4) -> str:
     return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}g}"
-
 
 
 def _ci(st: tuple[float, float, float, int], digits: int = 4) -> str:
@@ -27,12 +26,10 @@ def _ci(st: tuple[float, float, float, int], digits: int = 4) -> str:
     return f"{_f(m, digits)} [{_f(lo, digits)}, {_f(hi, digits)}]"
 
 
-
 def _p(p: float) -> str:
     if not math.isfinite(p):
         return "–"
     return f"{p:.2g}" if p >= 1e-3 else f"{p:.1e}"
-
 
 
 def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], notes: list[str],
@@ -52,11 +49,12 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
                 w.writerow([f"{r.map_size:g}", r.policy, q, n, _c(v), "", ""])
     with atomic_path(out / "paired.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["map_size", "policy", "reference", "quantity", "n_pairs", "mean_difference", "bootstrap_ci95_low",
-                    "bootstrap_ci95_high", "wilcoxon_p", "left_out_trials"])
+        w.writerow(["map_size", "policy", "reference", "quantity", "n_pairs", "mean_difference", "t_ci95_low",
+                    "t_ci95_high", "t_p", "t_p_holm", "wilcoxon_p", "wilcoxon_p_holm", "left_out_trials"])
         for p in pairs:
             w.writerow([f"{p.map_size:g}", p.policy, p.reference, p.quantity, p.n, _c(p.mean), _c(p.ci_low),
-                        _c(p.ci_high), _c(p.p_wilcoxon), " ".join(str(k) for k in p.left_out)])
+                        _c(p.ci_high), _c(p.p_t), _c(p.p_t_holm), _c(p.p_wilcoxon), _c(p.p_wilcoxon_holm),
+                        " ".join(str(k) for k in p.left_out)])
 
     md = ["# explore-bench report", ""]
     md.append("Runs (tables only):")
@@ -67,7 +65,8 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
         md.append(f"- `{run['name']}`: status {run['status']}, {req.get('trials')} trials × policies "
                   f"{','.join(req.get('policies', []))} × map sizes {sizes}"
                   f" m, profile {req.get('profile')}, seed {req.get('seed')}; trials {run['counts']}")
-    md += ["", "Means over the finished trials with Student-t 95 % confidence intervals in brackets. "
+    md += ["", "Means over the finished trials with Student-t 95 % confidence intervals in brackets (clipped to "
+           "the range a quantity can take). "
            "*to target*: the first step at which the explored fraction exceeds the target "
            f"({', '.join(f'{s:g} m: {t:g}' for s, t in sorted(data.targets.items()))}), "
            "over the trials that reached it. "
@@ -87,13 +86,19 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
                       f"{_f(1e3 * r.decision_p90_s, 3)} | {reasons} |")
         mine = [p for p in pairs if p.map_size == size]
         if mine:
-            md += ["", f"Paired differences against {REFERENCE} (policy − {REFERENCE}, same trial index): mean, "
-                   f"percentile-bootstrap 95 % CI ({N_BOOT} resamples, seed {BOOT_SEED}), Wilcoxon signed-rank p.", ""]
-            md.append("| policy | quantity | pairs | mean difference [95 % CI] | Wilcoxon p | left out |")
-            md.append("|---|---|---|---|---|---|")
+            md += ["", f"Paired differences against {REFERENCE} (policy − {REFERENCE}, same trial index): mean with "
+                   "the paired t 95 % interval; paired t-test and Wilcoxon signed-rank p-values, each also "
+                   f"Holm-adjusted across all {len(pairs)} comparisons of this report (adj.).", ""]
+            if any(p.n < FEW_PAIRS for p in mine):
+                md += [f"> **Warning:** fewer than {FEW_PAIRS} pairs here: the intervals and p-values are rough.",
+                       ""]
+            md.append("| policy | quantity | pairs | mean difference [95 % CI] | t p (adj.) | Wilcoxon p (adj.) "
+                      "| left out |")
+            md.append("|---|---|---|---|---|---|---|")
             for p in mine:
                 md.append(f"| {p.policy} | {label[p.quantity]} | {p.n} | {_f(p.mean)} "
-                          f"[{_f(p.ci_low)}, {_f(p.ci_high)}] | {_p(p.p_wilcoxon)} | "
+                          f"[{_f(p.ci_low)}, {_f(p.ci_high)}] | {_p(p.p_t)} ({_p(p.p_t_holm)}) | "
+                          f"{_p(p.p_wilcoxon)} ({_p(p.p_wilcoxon_holm)}) | "
                           f"{_ranges(p.left_out) if p.left_out else '–'} |")
         md.append("")
     if notes:
@@ -102,7 +107,6 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
           ["- [summary.csv](summary.csv), [paired.csv](paired.csv)" + (", report.rrd" if rrd else ""), ""]
     atomic_write_text(out / "summary.md", "\n".join(md))
     return [out / "summary.md", out / "summary.csv", out / "paired.csv"]
-
 
 
 def _c(v: float) -> str:

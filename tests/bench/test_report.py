@@ -56,21 +56,6 @@ def test_t_interval_and_band_by_hand():
     assert blo[0] == pytest.approx(2.5 - half, abs=1e-8) and bhi[1] == 0.0
 
 
-def test_bootstrap_ci_bounds_by_hand():
-    # d = [0, 0, 0, 6]: a resampled mean is 1.5 k with k ~ Binomial(4, 1/4):
-    # P(k=0) = 0.316, P(k<=2) = 0.949, P(k<=3) = 0.996, so the 2.5 % and 97.5 % quantiles are 0 and 4.5
-    assert R.bootstrap_mean_ci([0.0, 0.0, 0.0, 6.0]) == (0.0, 4.5)
-    # d = [1, 3]: resampled means 1, 2, 3 with probabilities 1/4, 1/2, 1/4
-    assert R.bootstrap_mean_ci([1.0, 3.0]) == (1.0, 3.0)
-    assert R.bootstrap_mean_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
-    assert all(math.isnan(v) for v in R.bootstrap_mean_ci([1.0]))
-    # the generator is seeded: the same call gives the same interval, another seed may not
-    d = [0.3, -1.2, 2.5, 0.7, 1.1, -0.4, 0.9]
-    assert R.bootstrap_mean_ci(d) == R.bootstrap_mean_ci(d)
-    lo, hi = R.bootstrap_mean_ci(d)
-    assert lo < float(np.mean(d)) < hi
-
-
 def _exact_wilcoxon_two_sided(d: list[float]) -> float:
     """Independent reference: enumerate all 2^n sign patterns of the ranks of |d| (no ties, no zeros)."""
     a = np.abs(np.asarray(d))
@@ -99,7 +84,9 @@ def test_paired_difference_pairs_by_trial_index_and_reports_the_left_out():
     p = R.paired_difference(values, reference, quantity="q")
     assert p.trials == (0, 1) and p.differences == (0.5, 1.0)
     assert p.left_out == (2, 3, 4)
-    assert p.mean == 0.75 and (p.ci_low, p.ci_high) == (0.5, 1.0)
+    half = 12.706204736174707 * math.sqrt(0.125) / math.sqrt(2)  # t(0.975, 1) s / sqrt(n), s of [0.5, 1]
+    assert p.mean == 0.75
+    assert p.ci_low == pytest.approx(0.75 - half, rel=1e-12) and p.ci_high == pytest.approx(0.75 + half, rel=1e-12)
 
 
 def test_first_crossing_is_strictly_above_the_target():
