@@ -329,6 +329,9 @@ def report(
     run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", help="Run folders (same seed and profile)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Report folder (default: <first RUN_DIR>/report)."),
     rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Also write the aggregated curves to report.rrd."),
+    figure_width: float = typer.Option(7.16, "--figure-width", metavar="INCHES",
+                                       help="Figure width (default: 7.16, an IEEE two-column text width)."),
+    font_size: float = typer.Option(8.0, "--font-size", metavar="PT", help="Base font size of the figures."),
 ) -> None:
     """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against EM."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -345,7 +348,8 @@ def report(
             progress.update(task, stage=name)
             progress.advance(task)
 
-        result = build_report(run_dirs, out, rrd=rrd, progress=stage)
+        result = build_report(run_dirs, out, rrd=rrd, progress=stage, figure_width=figure_width,
+                              font_size=font_size)
     for note in result.notes:
         err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")

@@ -27,15 +27,17 @@ class Curve:
     """The aggregate of one metric over the trials of one (map size, policy) on one axis."""
 
     axis: np.ndarray
-    mean: np.ndarray
+    mean: np.ndarray     # over the trials still running at each axis point (NaN once all ended)
     low: np.ndarray
     high: np.ndarray
-    n: int
+    n: int               # trials
+    running: np.ndarray  # (G,) trials still running at each axis point
 
 
 def curve(data: ReportData, size: float, policy: str, metric: str, by: str, grid: np.ndarray) -> Curve | None:
     """Mean and 95 % band of ``metric`` for (size, policy) against ``by`` ("step" or "distance"),
-    every trial resampled onto ``grid`` by holding (``hold_resample``)."""
+    every trial resampled onto ``grid`` by holding (``hold_resample``) until it ends; past its end
+    a trial no longer counts (``running``)."""
     keys = sorted(k for k in data.trials if k[0] == size and k[2] == policy)
     if not keys:
         return None
@@ -43,9 +45,10 @@ def curve(data: ReportData, size: float, policy: str, metric: str, by: str, grid
     for k in keys:
         tr = data.traces[k]
         x = tr.step if by == "step" else tr.distance
-        rows.append(hold_resample(x, tr.values[metric], grid))
-    mean, lo, hi = band(np.vstack(rows), bounds=RANGES.get(metric, UNBOUNDED))
-    return Curve(grid, mean, lo, hi, len(keys))
+        rows.append(hold_resample(x, tr.values[metric], grid, hold_after_end=False))
+    matrix = np.vstack(rows)
+    mean, lo, hi = band(matrix, bounds=RANGES.get(metric, UNBOUNDED))
+    return Curve(grid, mean, lo, hi, len(keys), np.isfinite(matrix).sum(axis=0))
 
 
 def axis_grid(data: ReportData, size: float, by: str, n: int = GRID_POINTS) -> np.ndarray:

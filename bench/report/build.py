@@ -8,13 +8,15 @@ from pathlib import Path
 
 from bench.report.aggregate import SummaryRow, paired_all, summarize
 from bench.report.figures import (
+    Style,
     fig_curves,
     fig_decision_time,
     fig_entropy_sizes,
     fig_uncertainty_sizes,
 )
-from bench.report.load import ReportData, ReportError, load_runs
+from bench.report.load import ReportData, ReportError, load_example, load_runs
 from bench.report.rrd import write_rrd
+from bench.report.spec import FIG5_SIZES
 from bench.report.stats import Paired
 from bench.report.tables import write_tables
 
@@ -29,9 +31,15 @@ class ReportResult:
 
 
 def build_report(run_dirs: Sequence[Path | str], out: Path | str | None = None, *, rrd: bool = True,
-                 progress: Callable[[str], None] | None = None) -> ReportResult:
+                 progress: Callable[[str], None] | None = None, figure_width: float = Style.width_in,
+                 font_size: float = Style.font_size) -> ReportResult:
     """Read the run folders (validated before anything is written) and write the report into
-    ``out`` (default: ``<first run folder>/report``)."""
+    ``out`` (default: ``<first run folder>/report``); figures ``figure_width`` inches wide with
+    ``font_size`` point text."""
+    try:
+        style = Style(float(figure_width), float(font_size))
+    except (TypeError, ValueError) as exc:
+        raise ReportError(str(exc)) from None
     data = load_runs(run_dirs)
     out = Path(out) if out is not None else Path(run_dirs[0]) / "report"
     if out.exists() and not out.is_dir():
@@ -41,31 +49,38 @@ def build_report(run_dirs: Sequence[Path | str], out: Path | str | None = None, 
     except OSError as exc:
         raise ReportError(f"--out {out} cannot be created: {exc.strerror or exc}") from None
     try:
-        return _build(data, out, rrd, progress or (lambda _s: None))
+        return _build(data, out, rrd, progress or (lambda _s: None), style)
     except OSError as exc:  # a full disk, a folder made read-only meanwhile
         raise ReportError(f"cannot write the report into {out}: {exc.strerror or exc} (files already there "
                           "are whole: each is written to a temporary name and renamed)") from None
 
 
-def _build(data: ReportData, out: Path, rrd: bool, step: Callable[[str], None]) -> ReportResult:
+def _build(data: ReportData, out: Path, rrd: bool, step: Callable[[str], None], style: Style) -> ReportResult:
     notes = list(data.notes)
     files: list[Path] = []
     figures: list[Path] = []
     step("figure 4a-c")
-    f, n = fig_curves(data, 40.0, out, "fig4abc_40m", "Fig. 4a-c: 40 m maps")
+    f, n = fig_curves(data, 40.0, out, "fig4abc_40m", "Fig. 4a-c, 40 m maps", style)
     figures += f
     notes += n
     for size in data.sizes:
         if size != 40.0:
             step(f"curves {size:g} m")
-            f, n = fig_curves(data, size, out, f"curves_{size:g}m", f"{size:g} m maps")
+            f, n = fig_curves(data, size, out, f"curves_{size:g}m", f"{size:g} m maps", style)
             figures += f
-    for name, fn in (("figure 4d", fig_decision_time), ("figure 5", fig_entropy_sizes),
-                     ("figure 6", fig_uncertainty_sizes)):
-        step(name)
-        f, n = fn(data, out)
-        figures += f
-        notes += n
+    step("figure 4d")
+    f, n = fig_decision_time(data, out, style)
+    figures += f
+    notes += n
+    step("figure 5")
+    examples = {s: ex for s in FIG5_SIZES if (ex := load_example(data, s)) is not None}
+    f, n = fig_entropy_sizes(data, out, examples, style)
+    figures += f
+    notes += n
+    step("figure 6")
+    f, n = fig_uncertainty_sizes(data, out, style)
+    figures += f
+    notes += n
     step("statistics")
     rows = summarize(data)
     pairs, n = paired_all(data)

@@ -209,3 +209,38 @@ def _groups(cols: dict[str, np.ndarray]) -> list[tuple[tuple[float, int, str], n
     for i, key in enumerate(zip(size.tolist(), trial.tolist(), pol.tolist())):
         groups.setdefault(key, []).append(i)
     return [(k, np.asarray(v, dtype=np.int64)) for k, v in sorted(groups.items())]
+
+
+@dataclass
+class Example:
+    """One trial's path for an example map (Fig. 5a, c, e): estimated and true positions per step."""
+
+    map_size: float
+    policy: str
+    trial: int
+    xy: np.ndarray       # (T, 2) estimated
+    true_xy: np.ndarray  # (T, 2)
+
+
+#: Whose trial shows an example map: the learned policies first, as in the paper (GCN).
+EXAMPLE_PREFERENCE = ("gcn", "gnn", "em", "nearest", "random")
+
+
+def load_example(data: ReportData, size: float) -> Example | None:
+    """The lowest finished trial of the preferred policy at ``size``, read from its run's steps."""
+    pols = data.policies(size)
+    if not pols:
+        return None
+    policy = next((p for p in EXAMPLE_PREFERENCE if p in pols), pols[0])
+    trial = min(k[1] for k in data.trials if k[0] == size and k[2] == policy)
+    run = data.trials[(size, trial, policy)]["run"]
+    path = next(Path(r["path"]) for r in data.runs if Path(r["path"]).name == run)
+    import pyarrow.compute as pc
+
+    table = read_table(path, "steps", ["map_size", "trial", "policy", "step", "x", "y", "true_x", "true_y"])
+    mask = pc.and_(pc.and_(pc.equal(table["map_size"], size), pc.equal(table["trial"], trial)),
+                   pc.equal(table["policy"], policy))
+    t = table.filter(mask).sort_by("step")
+    col = {c: t.column(c).to_numpy() for c in ("x", "y", "true_x", "true_y")}
+    return Example(size, policy, trial, np.column_stack([col["x"], col["y"]]),
+                   np.column_stack([col["true_x"], col["true_y"]]))

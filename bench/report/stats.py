@@ -32,20 +32,25 @@ Bounds = tuple[float, float]
 UNBOUNDED: Bounds = (-math.inf, math.inf)
 
 
-def hold_resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def hold_resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray, hold_after_end: bool = True) -> np.ndarray:
     """Resample one trial onto ``grid`` by holding values.
 
     x: (T,) non-decreasing sample positions (steps or cumulative distance); y: (T,) values;
     grid: (G,). The value at g is y at the last i with x[i] <= g (ties: the last such sample),
-    y[0] for g < x[0] and y[-1] for g >= x[-1] (the trial's last value is held after it ends)."""
+    y[0] for g < x[0]; for g > x[-1] (after the trial ended) y[-1], or NaN with
+    ``hold_after_end=False`` (the curves of the report: a trial counts only while it runs)."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     if x.ndim != 1 or x.shape != y.shape or x.size == 0:
         raise ValueError("x and y must be non-empty 1-D arrays of the same length")
     if np.any(np.diff(x) < 0):
         raise ValueError("x must be non-decreasing")
-    idx = np.searchsorted(x, np.asarray(grid, dtype=float), side="right") - 1
-    return y[np.clip(idx, 0, x.size - 1)]
+    g = np.asarray(grid, dtype=float)
+    idx = np.searchsorted(x, g, side="right") - 1
+    out = y[np.clip(idx, 0, x.size - 1)]
+    if not hold_after_end:
+        out = np.where(g > x[-1], np.nan, out)
+    return out
 
 
 def t_interval(values: Iterable[float], level: float = LEVEL,

@@ -122,14 +122,21 @@ def _csv(path: Path) -> list[dict[str, str]]:
 def test_report_over_real_runs_writes_every_figure_and_the_summary(tiny_runs, tmp_path):
     run40, run60 = tiny_runs
     out = tmp_path / "rep"
-    res = CliRunner().invoke(app, ["report", str(run40), str(run60), "--out", str(out)])
+    res = CliRunner().invoke(app, ["report", str(run40), str(run60), "--out", str(out), "--figure-width", "3.5",
+                                   "--font-size", "7"])
     assert res.exit_code == 0, res.stderr
     assert f"report folder: {out}" in res.stdout
     for stem in FIGURES:
-        for ext in ("png", "svg"):
+        for ext in ("pdf", "png", "svg"):
             f = out / f"{stem}.{ext}"
             assert f.is_file() and f.stat().st_size > 5000, f
     assert (out / "fig4abc_40m.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "fig4abc_40m.pdf").read_bytes()[:5] == b"%PDF-"
+    from PIL import Image
+
+    with Image.open(out / "fig4abc_40m.png") as im:  # 3.5 in at 300 dpi
+        assert abs(im.size[0] - 3.5 * 300) <= 2, im.size
+    assert "fewer than 10 pairs at 40 m (2 pairs)" in res.stderr
     assert b"<svg" in (out / "fig6_uncertainty_by_size.svg").read_bytes()[:2000]
     # what is missing is said, not a crash: no gcn anywhere, 60 m has only nearest, no 80/100 m
     assert "no 40 m trials of gcn" in res.stderr
@@ -287,3 +294,12 @@ def test_runs_that_cannot_be_paired_are_refused(tmp_path, tiny_runs):
                                                      pc.cast(pc.replace_substring(t.column("status"), "done",
                                                                                   "failed"), pa.string())))
     assert "no finished trial" in _bad(str(dead), "--out", str(tmp_path / "r4"))
+
+
+def test_bad_figure_sizes_are_one_line(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    assert "--figure-width must be in [1, 40] inches" in _bad(str(run40), "--figure-width", "0",
+                                                               "--out", str(tmp_path / "r"))
+    assert "--font-size" in _bad(str(run40), "--font-size", "100", "--out", str(tmp_path / "r"))
+    assert "Invalid value for '--font-size'" in _bad(str(run40), "--font-size", "x", "--out", str(tmp_path / "r"))
+    assert not (tmp_path / "r").exists()
