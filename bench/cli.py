@@ -108,12 +108,13 @@ def run(
                                           help="EM forward simulation: belief or oracle (default: the profile's)."),
     weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
                                            help="GCN weights (default: the ones shipped for the profile)."),
+    progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
+                                            help="Without a terminal: print a progress line this often."),
+    json_out: bool = typer.Option(False, "--json", help="Print the final summary as JSON on stdout."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+    from bench.progress import RunProgress
     from bench.runner import execute, plan_run, release, start_executor
-    from bench.trials import TrialResult, TrialSpec
 
     plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
                     out=out, name=name, workers=workers, executor=executor, record=record,
@@ -123,40 +124,29 @@ def run(
     err = Console(stderr=True)
     for note in plan.notes:
         err.print(note, soft_wrap=True, markup=False, highlight=False)
-    columns = (TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("done · running {task.fields[running]} · failed {task.fields[failed]}"),
-               TimeElapsedColumn())
-    state = {"running": 0, "failed": 0}
-    with Progress(*columns, console=err, transient=False) as progress:
-        task = progress.add_task("trials", total=None, running=0, failed=0)
-
-        def on_plan(total: int, already: int) -> None:
-            progress.update(task, total=total, completed=already)
-            if already:
-                err.print(f"resuming {plan.path}: {already} of {total} trials already done", soft_wrap=True,
-                          markup=False, highlight=False)
-
-        def on_event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
-            if kind == "start":
-                state["running"] += 1
-            else:
-                state["running"] -= 1
-                if result is not None and result.status != "done":
-                    state["failed"] += 1
-                progress.advance(task)
-            progress.update(task, running=state["running"], failed=state["failed"])
-
+    with RunProgress(err, interval_s=progress_interval, where=str(plan.path)) as progress:
         try:
-            outcome = execute(plan, on_event=on_event, on_plan=on_plan, executor=pool)
+            outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
         finally:
             release(plan)
     for key in outcome.redone:
         err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
                   highlight=False)
-    _print_summary(plan.path)
     for r in outcome.failed:
         typer.echo(f"failed: {r.spec.label}: {r.error}", err=True)
-    typer.echo(f"run folder: {plan.path}")
+    if json_out:
+        import json
+
+        from bench.runner import policy_summary
+
+        rows = [{k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in r.items()}
+                for r in policy_summary(plan.path)]
+        typer.echo(json.dumps({"run_folder": str(plan.path), "status": outcome.status,
+                               "failed": [{"trial": r.spec.label, "error": r.error} for r in outcome.failed],
+                               "summary": rows}, indent=2, allow_nan=False))
+    else:
+        _print_summary(plan.path)
+        typer.echo(f"run folder: {plan.path}")
     if outcome.failed:
         raise typer.Exit(1)
 
@@ -416,6 +406,34 @@ def timing(ctx: typer.Context) -> None:
         timing_main(list(ctx.args))
     except SystemExit as exc:  # argparse: --help or bad arguments
         raise typer.Exit(2 if exc.code not in (0, None) else 0) from None
+
+
+@app.command("status")
+def run_status(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder.")) -> None:
+    """The state of a run folder (done, running, failed, left), read without touching it."""
+    from bench.store import in_use, read_manifest
+
+    m = read_manifest(run_dir)
+    if m is None:
+        _fail(f"{run_dir} is not an explore-bench run folder (no manifest.json)")
+        return
+    busy = in_use(run_dir)
+    counts = m.counts()
+    typer.echo(f"run folder: {run_dir} ({m.name}), status {m.status}"
+               + (", in use by a running explore-bench process" if busy else "") + f", updated {m.updated}")
+    typer.echo("trials: " + ", ".join(f"{counts.get(s, 0)} {s}" for s in ("done", "running", "failed", "pending")))
+    by: dict[tuple[float, str], dict[str, int]] = {}
+    for e in m.trials:
+        c = by.setdefault((e.map_size, e.policy), {})
+        c[e.status] = c.get(e.status, 0) + 1
+    for (size, pol), c in sorted(by.items()):
+        typer.echo(f"  {size:g} m {pol}: " + ", ".join(f"{c[s]} {s}" for s in ("done", "running", "failed", "pending")
+                                                    if c.get(s)))
+    for e in m.trials:
+        if e.status == "failed":
+            typer.echo(f"failed: {e.key}: {e.error}")
+    if m.status != "done" and not busy:
+        typer.echo(f"resume with: {m.command}")
 
 
 @app.command("policies")

@@ -48,6 +48,7 @@ from bench.worker import (
     init_worker,
     run_detached,
     run_job,
+    set_progress,
     thread_env,
     warm,
     worker_context,
@@ -103,11 +104,39 @@ class SerialExecutor:
         results: dict[Any, Any] = {}
         if jobs:
             warm()
-        for job in jobs:
-            on_event("start", job.key, None)
-            results[job.key] = run_job(job)
-            on_event("done", job.key, results[job.key])
+        set_progress(_Direct(on_event))
+        try:
+            for job in jobs:
+                on_event("start", job.key, None)
+                results[job.key] = run_job(job)
+                on_event("done", job.key, results[job.key])
+        finally:
+            set_progress(None)
         return results
+
+
+class _Direct:
+    """The progress channel of the serial executor: straight to the driver's callback."""
+
+    def __init__(self, on_event: EventCallback) -> None:
+        self.on_event = on_event
+
+    def put(self, item: tuple[Any, int]) -> None:
+        self.on_event("progress", item[0], item[1])
+        self.on_event("tick", None, None)
+
+
+def _drain(queue: Any, on_event: EventCallback) -> None:
+    """Forward the progress the workers reported, then a tick (for displays that print on a clock)."""
+    import queue as q
+
+    while True:
+        try:
+            key, step = queue.get_nowait()
+        except (q.Empty, OSError, ValueError):
+            break
+        on_event("progress", key, step)
+    on_event("tick", None, None)
 
 
 def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
@@ -134,6 +163,7 @@ class LocalExecutor:
         self.workers = max(1, workers or available_cores())
         self.max_tasks_per_child = max_tasks_per_child
         self.info: dict[str, Any] = {}
+        self._progress: Any = None
 
     def start(self) -> None:
         pass
@@ -143,7 +173,8 @@ class LocalExecutor:
 
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(),
-                                      max_tasks_per_child=self.max_tasks_per_child, initializer=init_worker)
+                                      max_tasks_per_child=self.max_tasks_per_child, initializer=init_worker,
+                                      initargs=(self._progress,))
 
     def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
         on_event = on_event or _noop
@@ -153,6 +184,7 @@ class LocalExecutor:
         queue = list(jobs)
         queue.reverse()
         workers = min(self.workers, len(jobs))
+        self._progress = worker_context().Queue()
         with thread_env():
             pool = self._pool(workers)
             try:
@@ -174,7 +206,8 @@ class LocalExecutor:
 
                 submit()
                 while in_flight:
-                    done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+                    done, _ = cf.wait(in_flight, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+                    _drain(self._progress, on_event)
                     for fut in sorted(done, key=lambda f: in_flight[f].key):
                         job = in_flight.pop(fut)
                         try:
@@ -187,6 +220,9 @@ class LocalExecutor:
             except BaseException:  # a signal, a full disk, Ctrl-C: no worker may outlive this
                 stop_pool(pool)
                 raise
+            finally:
+                self._progress.close()
+                self._progress.cancel_join_thread()
             pool.shutdown(wait=True)
         return results
 
@@ -335,7 +371,8 @@ class RayExecutor:
                     job = queue.pop()
                     in_flight[self._task.remote(job)] = job
                     on_event("start", job.key, None)
-                ready, _ = ray.wait(list(in_flight), num_returns=1)
+                ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=0.5)
+                on_event("tick", None, None)
                 for ref in ready:
                     job = in_flight.pop(ref)
                     try:

@@ -382,6 +382,22 @@ class RunFolder:
         self.write_manifest()
 
 
+def in_use(run_dir: Path | str) -> bool:
+    """Whether a process holds the run folder's lock (checked with a shared lock taken and released
+    at once; nothing is written)."""
+    lock = Path(run_dir) / ".lock"
+    if not lock.is_file():
+        return False
+    fd = os.open(lock, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)  # closing releases a lock we got
+    return False
+
+
 def read_table(run_dir: Path | str, name: str, columns: list[str] | None = None) -> pa.Table:
     """One table of a run folder (``name``: steps, decisions or trials)."""
     return pq.read_table(Path(run_dir) / f"{name}.parquet", columns=columns)

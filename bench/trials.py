@@ -44,6 +44,9 @@ class TrialSpec:
         """Sort and lookup key inside one run: (map size, trial, policy)."""
         return (self.map_size, self.trial, self.policy)
 
+    def __lt__(self, other: TrialSpec) -> bool:  # specs sort by key (executors order results by job key)
+        return self.key < other.key
+
     @property
     def label(self) -> str:
         """Human key, also the relative folder of the trial: "40m/trial0/nearest"."""
@@ -111,6 +114,31 @@ class RunRequest:
             "policies": sorted(set(self.policies)),
             "seed": self.seed,
         }
+
+
+class StepReporter:
+    """Episode observer that reports the step of a running trial to the driver, at most once per
+    ``every_s`` seconds (``bench.worker.report_progress``)."""
+
+    def __init__(self, key: Any, every_s: float = 1.0) -> None:
+        self.key, self.every_s, self.last = key, every_s, -math.inf
+
+    def on_start(self, start: EpisodeStart) -> None:
+        pass
+
+    def on_step(self, record: StepRecord) -> None:
+        now = time.monotonic()
+        if now - self.last >= self.every_s:
+            from bench.worker import report_progress
+
+            self.last = now
+            report_progress(self.key, int(record.step))
+
+    def on_decision(self, record: DecisionRecord) -> None:
+        pass
+
+    def on_end(self, summary: EpisodeSummary) -> None:
+        pass
 
 
 class Tee:
@@ -215,7 +243,7 @@ def run_job(job: TrialJob) -> TrialResult:
     spec = job.spec
     rows = RowCollector({"map_size": spec.map_size, "trial": spec.trial, "policy": spec.policy})
     recorder = None
-    observers: list[Any] = [rows]
+    observers: list[Any] = [rows, StepReporter(spec)]
     rrd_path = Path(job.run_dir) / spec.rrd_relpath
     if job.record:
         recorder = Recorder(rrd_path, recording_id=spec.recording_id(job.run_name),

@@ -126,10 +126,34 @@ def worker_context() -> mp.context.BaseContext:
     return _WorkerContext()
 
 
-def init_worker() -> None:
+class ProgressChannel(Protocol):
+    def put(self, item: tuple[Any, int]) -> None: ...
+
+
+_PROGRESS: ProgressChannel | None = None
+
+
+def set_progress(channel: ProgressChannel | None) -> None:
+    """Where the jobs of this process report their progress ((job key, step) items): the queue a
+    pool worker was started with, or a direct callback in the driver for the serial executor."""
+    global _PROGRESS
+    _PROGRESS = channel
+
+
+def report_progress(key: Any, step: int) -> None:
+    """Tell the driver that job ``key`` is at ``step`` (best effort: never fails a job)."""
+    if _PROGRESS is not None:
+        try:
+            _PROGRESS.put((key, step))
+        except Exception:  # a closed queue at shutdown: progress is only for the display
+            pass
+
+
+def init_worker(progress: ProgressChannel | None = None) -> None:
     """Initialiser of a worker process: SIGINT and SIGHUP are the driver's (ignored here); the worker
-    dies with its parent, imports the plugins and loads the numba kernels before its first timed
-    job."""
+    dies with its parent, reports progress on ``progress``, imports the plugins and loads the numba
+    kernels before its first timed job."""
+    set_progress(progress)
     for s in DRIVER_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, DRIVER_SIGNALS)

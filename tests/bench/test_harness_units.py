@@ -69,7 +69,7 @@ def _jobs(tmp_path, n):
 def test_local_and_serial_executors_agree_and_key_by_spec(tmp_path):
     jobs = _jobs(tmp_path, 3)
     events = []
-    local = LocalExecutor(workers=2).run(jobs, lambda kind, spec, result: events.append((kind, spec.key)))
+    local = LocalExecutor(workers=2).run(jobs, lambda kind, spec, result: events.append((kind, spec and spec.key)))
     serial = SerialExecutor().run(jobs)
     assert set(local) == set(serial) == {j.spec for j in jobs}
     for spec in serial:
@@ -78,6 +78,10 @@ def test_local_and_serial_executors_agree_and_key_by_spec(tmp_path):
         assert local[spec].summary["steps"] == serial[spec].summary["steps"]
     assert sorted(k for kind, k in events if kind == "start") == sorted(j.spec.key for j in jobs)
     assert sorted(k for kind, k in events if kind == "done") == sorted(j.spec.key for j in jobs)
+    # every trial reported its first step from its worker (then at most once a second), and the
+    # driver ticked while it waited
+    assert {k for kind, k in events if kind == "progress"} == {j.spec.key for j in jobs}
+    assert ("tick", None) in events
     assert not list(tmp_path.rglob("*.rrd"))  # record=False writes no recording
 
 
