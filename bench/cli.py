@@ -177,10 +177,13 @@ def _print_summary(run_dir: Path) -> None:
 
 @app.command()
 def compare(run_a: Path = typer.Argument(..., help="A run folder."),
-            run_b: Path = typer.Argument(..., help="Another run folder.")) -> None:
+            run_b: Path = typer.Argument(..., help="Another run folder."),
+            rtol: float = typer.Option(0.0, "--rtol", min=0.0, help="Relative tolerance for floating-point values."),
+            atol: float = typer.Option(0.0, "--atol", min=0.0, help="Absolute tolerance for floating-point values.")
+            ) -> None:
     """Check that two runs have identical tables (every column except wall-clock times). Exit 0
     identical, 1 they differ, 2 a run cannot be read."""
-    from bench.determinism import compare_runs
+    from bench.determinism import compare_runs, version_differences
     from bench.store import has_tables
     from bench.tables import WALL_CLOCK_COLUMNS
 
@@ -188,14 +191,18 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
         if not has_tables(p):
             _fail(f"{p} holds no finished run tables")
     try:
-        diffs = compare_runs(run_a, run_b)
+        diffs = compare_runs(run_a, run_b, rtol=rtol, atol=atol)
     except (OSError, ValueError) as exc:  # pyarrow's errors derive from these
         _fail(f"cannot read the tables: {exc}")
+    versions = version_differences(run_a, run_b)
+    if versions:
+        typer.echo(f"note: the runs were made with other versions: {'; '.join(versions)}", err=True)
     if diffs:
         for d in diffs:
             typer.echo(d)
         raise typer.Exit(1)
-    typer.echo(f"identical tables (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
+    within = f" within rtol {rtol:g}, atol {atol:g}" if rtol or atol else ""
+    typer.echo(f"identical tables{within} (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
 
 
 @app.command()
@@ -406,6 +413,17 @@ def timing(ctx: typer.Context) -> None:
         timing_main(list(ctx.args))
     except SystemExit as exc:  # argparse: --help or bad arguments
         raise typer.Exit(2 if exc.code not in (0, None) else 0) from None
+
+
+@app.command()
+def export(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder."),
+           fmt: str = typer.Option("tum", "--format", help="Trajectory format: tum."),
+           out: Path = typer.Option(..., "--out", help="Folder to write the trajectories into.")) -> None:
+    """Estimated and true trajectories of every finished trial, for SLAM evaluation tools (evo)."""
+    from bench.export import export_run
+
+    files = export_run(run_dir, out, fmt)
+    typer.echo(f"wrote {len(files)} files under {out}")
 
 
 @app.command("status")

@@ -21,14 +21,17 @@ from bench.store import read_table, read_tables
 from bench.tables import TABLES, WALL_CLOCK_COLUMNS
 
 
-def compare_runs(a: Path | str, b: Path | str, ignore: Iterable[str] = WALL_CLOCK_COLUMNS) -> list[str]:
+def compare_runs(a: Path | str, b: Path | str, ignore: Iterable[str] = WALL_CLOCK_COLUMNS, *, rtol: float = 0.0,
+                 atol: float = 0.0) -> list[str]:
     """Compare the tables of two run folders and return the differences (an empty list means
     identical).
 
     Every column of ``steps``, ``decisions`` and ``trials`` is compared exactly (same schema, same
     rows in the same order, same values, NaN equal to NaN), except the wall-clock measurements in
     ``ignore`` (by default ``decision_time_s``, ``timings``, ``wall_time_s`` and ``record_time_s``),
-    which measure this machine's speed and cannot repeat between runs."""
+    which measure this machine's speed and cannot repeat between runs. With ``rtol`` or ``atol``,
+    floating-point values (and lists of them) count as equal when ``|x - y| <= atol + rtol |y|``
+    (across machines or library versions the last bits may differ)."""
     skip = set(ignore)
     ta, tb = read_tables(a), read_tables(b)
     diffs: list[str] = []
@@ -45,19 +48,31 @@ def compare_runs(a: Path | str, b: Path | str, ignore: Iterable[str] = WALL_CLOC
                 continue
             if not x.column(col).equals(y.column(col)):
                 cx, cy = x.column(col).to_pylist(), y.column(col).to_pylist()
-                bad = [i for i, (u, v) in enumerate(zip(cx, cy)) if not _same(u, v)]
+                bad = [i for i, (u, v) in enumerate(zip(cx, cy)) if not _same(u, v, rtol, atol)]
                 if bad:
                     diffs.append(f"{name}.{col}: {len(bad)} rows differ (first row {bad[0]}: {cx[bad[0]]!r} vs "
                                  f"{cy[bad[0]]!r})")
     return diffs
 
 
-def _same(u: Any, v: Any) -> bool:
-    if isinstance(u, float) and isinstance(v, float) and u != u and v != v:
-        return True
+def _same(u: Any, v: Any, rtol: float = 0.0, atol: float = 0.0) -> bool:
+    if isinstance(u, float) and isinstance(v, float):
+        if u != u and v != v:
+            return True
+        return u == v or abs(u - v) <= atol + rtol * abs(v)
     if isinstance(u, list) and isinstance(v, list):
-        return len(u) == len(v) and all(_same(p, q) for p, q in zip(u, v))
+        return len(u) == len(v) and all(_same(p, q, rtol, atol) for p, q in zip(u, v))
     return u == v
+
+
+def version_differences(a: Path | str, b: Path | str) -> list[str]:
+    """The packages (and project version) whose versions differ between the manifests of two runs."""
+    from bench.store import read_manifest
+
+    ma, mb = read_manifest(Path(a)), read_manifest(Path(b))
+    va, vb = (ma.versions if ma else {}), (mb.versions if mb else {})
+    return [f"{k} {va.get(k, '-')} vs {vb.get(k, '-')}" for k in sorted(set(va) | set(vb))
+            if va.get(k) != vb.get(k) and k != "platform"]
 
 
 #: The executors of the determinism check: (executor, workers).

@@ -38,7 +38,7 @@ import pyarrow.parquet as pq
 
 from bench.errors import RunConflict
 from bench.files import atomic_write_bytes, atomic_write_json, atomic_write_table, remove_temporaries, sha256_file
-from bench.tables import DECISIONS_SCHEMA, ORDER, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA
+from bench.tables import DECISIONS_SCHEMA, ORDER, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA, conform
 from bench.trials import TrialResult, TrialSpec
 
 FORMAT = "explore-bench-run/1"
@@ -364,7 +364,7 @@ class RunFolder:
             if e.status != "done":
                 continue
             try:
-                tables = {t: pq.read_table(self._part(e, t)) for t in PART_TABLES}
+                tables = {t: conform(pq.read_table(self._part(e, t)), TABLES[t]) for t in PART_TABLES}
             except (OSError, pa.ArrowException):
                 self.redone.append(e.key)
                 e.reset()
@@ -399,8 +399,13 @@ def in_use(run_dir: Path | str) -> bool:
 
 
 def read_table(run_dir: Path | str, name: str, columns: list[str] | None = None) -> pa.Table:
-    """One table of a run folder (``name``: steps, decisions or trials)."""
-    return pq.read_table(Path(run_dir) / f"{name}.parquet", columns=columns)
+    """One table of a run folder (``name``: steps, decisions or trials), in this version's schema
+    (``bench.tables.conform``: columns added since the folder was written are nulls)."""
+    path = Path(run_dir) / f"{name}.parquet"
+    present = set(pq.read_schema(path).names)
+    wanted = columns if columns is not None else TABLES[name].names
+    table = pq.read_table(path, columns=[c for c in wanted if c in present])
+    return conform(table, TABLES[name], list(wanted))
 
 
 def read_tables(run_dir: Path | str) -> dict[str, pa.Table]:

@@ -73,6 +73,16 @@ ORDER = {"steps": "step", "decisions": "decision", "trials": None}
 WALL_CLOCK_COLUMNS = frozenset({"decision_time_s", "timings", "wall_time_s", "record_time_s"})
 
 
+def conform(table: pa.Table, schema: pa.Schema, columns: list[str] | None = None) -> pa.Table:
+    """``table`` with the columns of ``schema`` (or just ``columns``), in its order: a column that a
+    table from an older version lacks (a metric added since) is filled with nulls, so old run folders
+    still report and resume."""
+    names = columns if columns is not None else schema.names
+    arrays = [table.column(n).cast(schema.field(n).type) if n in table.column_names
+              else pa.nulls(table.num_rows, schema.field(n).type) for n in names]
+    return pa.Table.from_arrays(arrays, schema=pa.schema([schema.field(n) for n in names]))
+
+
 def _plain(tp: type, value: Any) -> Any:
     return tp(value)
 

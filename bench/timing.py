@@ -18,14 +18,14 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
+import argparse
+import statistics
+import time
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from explore.config import make_config  # noqa: E402
-from explore.episode import NullObserver, StepRecord, run_trial  # noqa: E402
+from explore.config import make_config
+from explore.episode import NullObserver, StepRecord, run_trial
 
 
 class StepTimes(NullObserver):

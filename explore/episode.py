@@ -184,6 +184,7 @@ class TrialState:
         self.cfg, self.grid, self.world, self.sim = cfg, grid, world, sim
         self.slam = Slam(cfg, world.start, sim.sense())
         self.distance = 0.0
+        self._sq_error, self._n_error = 0.0, 0  # running sums of the trajectory error (ATE)
         self.marginals: Marginals | None = None
         self.vmap: VirtualMap | None = None
         self.last: StepRecord | None = None
@@ -205,6 +206,9 @@ class TrialState:
         vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks)
         t3 = time.perf_counter()
         self.marginals, self.vmap = marg, vmap
+        est, true = slam.pose, self.sim.pose
+        self._sq_error += (est[0] - true[0]) ** 2 + (est[1] - true[1]) ** 2
+        self._n_error += 1
         metrics = StepMetrics(
             distance=self.distance,
             explored=vmap.explored,
@@ -214,6 +218,7 @@ class TrialState:
             landmark_uncertainty=landmark_uncertainty(cfg, self.world.n_landmarks, marg.landmark_cov),
             max_pose_uncertainty=max_pose_uncertainty(marg.pose_cov),
             n_landmarks_mapped=slam.n_landmarks,
+            trajectory_error=math.sqrt(self._sq_error / self._n_error),
         )
         timing = StepTiming(t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3)
         self.last = StepRecord(self.steps, phase, decision, u, self.sim.pose.copy(), slam.poses, marg.pose_cov,

@@ -23,6 +23,7 @@ class StepMetrics:
     landmark_uncertainty: float
     max_pose_uncertainty: float
     n_landmarks_mapped: int
+    trajectory_error: float  # ATE: RMSE of the online position estimates so far (docs/metrics.md)
 
 
 def map_entropy_lab(grid: Grid, prob: np.ndarray) -> float:

@@ -255,3 +255,30 @@ def test_a_truncated_recording_fails_verification(tmp_path, base_run):
     cut.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
     with pytest.raises(RuntimeError, match="failed verification: no RRD footer"):
         check(cut)
+
+
+def test_a_run_folder_from_before_a_new_metric_still_resumes_and_reports(base_copy, tmp_path):
+    """Tables and part files written before `trajectory_error` existed: the column is read as
+    nulls, a redone trial's new rows merge with the old ones, and the report runs."""
+    import pyarrow.parquet as pq
+
+    for f in list(base_copy.rglob("*.parquet")):
+        t = pq.read_table(f)
+        for c in ("trajectory_error", "final_trajectory_error"):
+            if c in t.column_names:
+                t = t.drop_columns([c])
+        pq.write_table(t, f)
+    m = json.loads((base_copy / "manifest.json").read_text())
+    for e in m["trials"]:  # their checksums changed with the rewrite: keep them valid
+        e.pop("parts", None)
+    (base_copy / "manifest.json").write_text(json.dumps(m))
+    (base_copy / "parts" / "40m" / "trial1" / "nearest.steps.parquet").unlink()  # redone in the new format
+    run = _resume(base_copy)
+    assert run.exit_code == 0, run.stderr
+    assert "redone: 40m/trial1/nearest" in run.stderr
+    steps = pq.read_table(base_copy / "steps.parquet").to_pylist()
+    redone = [r["trajectory_error"] for r in steps if (r["trial"], r["policy"]) == (1, "nearest")]
+    old = [r["trajectory_error"] for r in steps if (r["trial"], r["policy"]) == (0, "nearest")]
+    assert all(v is not None for v in redone) and all(v is None for v in old)
+    rep = invoke("report", str(base_copy), "--out", str(tmp_path / "rep"), "--no-rrd")
+    assert rep.exit_code == 0, rep.stderr

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -228,3 +229,82 @@ def test_compare_and_policies_commands(base_run, base_copy, tmp_path):
     assert empty.exit_code == 2 and "holds no finished run tables" in empty.stderr
     listed = invoke("policies")
     assert listed.exit_code == 0 and {"nearest", "random"} <= set(listed.stdout.split())
+
+
+def test_the_trajectory_error_is_the_rmse_of_the_online_estimates(base_run):
+    """final_trajectory_error (and the last step's trajectory_error) against an independent RMSE of
+    steps.parquet's estimated vs true positions (no alignment): what evo_ape reports on the export."""
+    import math
+
+    steps = read_tables(base_run.path)["steps"].to_pylist()
+    trials = read_tables(base_run.path)["trials"].to_pylist()
+    for t in trials:
+        mine = [r for r in steps if (r["trial"], r["policy"]) == (t["trial"], t["policy"])]
+        sq = [(r["x"] - r["true_x"]) ** 2 + (r["y"] - r["true_y"]) ** 2 for r in mine]
+        want = math.sqrt(sum(sq) / len(sq))
+        assert t["final_trajectory_error"] == pytest.approx(want, rel=1e-9)
+        assert mine[-1]["trajectory_error"] == pytest.approx(want, rel=1e-9)
+        half = len(sq) // 2
+        assert mine[half - 1]["trajectory_error"] == pytest.approx(math.sqrt(sum(sq[:half]) / half), rel=1e-9)
+
+
+
+def _read_tum(path: Path) -> np.ndarray:
+    """An independent TUM reader: (N, 8) rows of timestamp tx ty tz qx qy qz qw (comments skipped)."""
+    rows = [[float(v) for v in line.split()] for line in path.read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
+    assert all(len(r) == 8 for r in rows)
+    return np.array(rows)
+
+
+def test_export_tum_gives_the_trajectory_whose_error_the_table_reports(base_run, tmp_path):
+    import math
+
+    from tests.bench.harness_helpers import invoke
+
+    out = tmp_path / "tum"
+    run = invoke("export", str(base_run.path), "--format", "tum", "--out", str(out))
+    assert run.exit_code == 0, run.stderr
+    trials = read_tables(base_run.path)["trials"].to_pylist()
+    assert run.stdout.strip() == f"wrote {2 * len(trials)} files under {out}"
+    for t in trials:
+        est = _read_tum(out / "40m" / f"trial{t['trial']}" / f"{t['policy']}.est.tum")
+        true = _read_tum(out / "40m" / f"trial{t['trial']}" / f"{t['policy']}.true.tum")
+        assert np.array_equal(est[:, 0], true[:, 0]) and est[0, 0] == 1 and np.all(np.diff(est[:, 0]) == 1)
+        assert np.all(est[:, 3] == 0) and np.allclose(np.linalg.norm(est[:, 4:], axis=1), 1.0)
+        rmse = math.sqrt(np.mean(np.sum((est[:, 1:3] - true[:, 1:3]) ** 2, axis=1)))
+        assert rmse == pytest.approx(t["final_trajectory_error"], rel=1e-6)
+        # the heading survives the quaternion: theta = 2 atan2(qz, qw)
+        steps = [r for r in read_tables(base_run.path)["steps"].to_pylist()
+                 if (r["trial"], r["policy"]) == (t["trial"], t["policy"])]
+        assert np.allclose(2 * np.arctan2(est[:, 6], est[:, 7]), [r["theta"] for r in steps], atol=1e-8)
+    bad = invoke("export", str(base_run.path), "--format", "kitti", "--out", str(tmp_path / "k"))
+    assert bad.exit_code == 2 and "--format must be one of tum" in bad.stderr and not (tmp_path / "k").exists()
+
+
+def test_compare_with_tolerances_and_version_notes(base_run, base_copy):
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tests.bench.harness_helpers import invoke
+
+    steps = pq.read_table(base_copy / "steps.parquet")
+    d = steps.column("map_entropy").to_numpy().copy()
+    d[3] *= 1 + 1e-9
+    pq.write_table(steps.set_column(steps.schema.get_field_index("map_entropy"), "map_entropy", pa.array(d)),
+                   base_copy / "steps.parquet")
+    m = json.loads((base_copy / "manifest.json").read_text())
+    m["versions"]["numpy"] = "0.0.1"
+    (base_copy / "manifest.json").write_text(json.dumps(m))
+    exact = invoke("compare", str(base_run.path), str(base_copy))
+    assert exact.exit_code == 1 and "steps.map_entropy: 1 rows differ (first row 3" in exact.stdout
+    assert "note: the runs were made with other versions: numpy" in exact.stderr
+    close = invoke("compare", str(base_run.path), str(base_copy), "--rtol", "1e-6")
+    assert close.exit_code == 0 and "identical tables within rtol 1e-06, atol 0" in close.stdout
+    unreadable = base_copy.parent / "broken"
+    shutil.copytree(base_copy, unreadable)
+    (unreadable / "trials.parquet").write_bytes(b"not parquet")
+    bad = invoke("compare", str(base_run.path), str(unreadable))
+    assert bad.exit_code == 2 and bad.stderr.startswith("explore-bench: error: cannot read the tables")
