@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Sequence
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, Optional
 
@@ -26,6 +27,24 @@ from typer.core import TyperGroup
 from bench.errors import BenchError
 
 PROG = "explore-bench"
+
+
+class Profile(StrEnum):
+    """The constants profiles of explore.config (kept equal by a test)."""
+
+    paper = "paper"
+    lab = "lab"
+
+
+class ExecutorName(StrEnum):
+    serial = "serial"
+    local = "local"
+    ray = "ray"
+
+
+class EMMode(StrEnum):
+    belief = "belief"
+    oracle = "oracle"
 
 
 class BenchGroup(TyperGroup):
@@ -62,7 +81,7 @@ def _report(message: str, code: int) -> int:
     return code
 
 
-app = typer.Typer(name=PROG, cls=BenchGroup, add_completion=False, no_args_is_help=True,
+app = typer.Typer(name=PROG, cls=BenchGroup, add_completion=True, no_args_is_help=True,
                   pretty_exceptions_enable=False,
                   help="Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019).")
 
@@ -87,25 +106,26 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 
 @app.command()
 def run(
-    trials: str = typer.Option("2", "--trials", metavar="N", help="Trials (seeded worlds) per map size, N >= 1."),
+    trials: int = typer.Option(2, "--trials", min=1, max=100_000, help="Trials (seeded worlds) per map size."),
     policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
                                            help="Comma-separated policies (default: every registered policy)."),
     map_sizes: str = typer.Option("40", "--map-sizes", metavar="L1,L2", help="Comma-separated map sides, metres."),
-    profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
-    seed: str = typer.Option("0", "--seed", metavar="S", help="Root seed (>= 0) of the whole run."),
+    profile: Profile = typer.Option(Profile.paper, "--profile", help="Constants profile (explore/config.py)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1, help="Root seed of the whole run."),
     out: Path = typer.Option(Path("recordings"), "--out", help="Folder that holds run folders."),
     name: Optional[str] = typer.Option(None, "--name", help="Run folder name (default: run-<timestamp>). "
                                        "An existing folder of the same request is resumed."),
-    workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
+    workers: Optional[int] = typer.Option(None, "--workers", min=1,
                                           help="Worker processes (default: number of cores; with ray, every CPU "
                                           "of the cluster)."),
-    executor: str = typer.Option("local", "--executor",
-                                 help="local (process pool), serial (this process) or ray (needs the ray extra)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, "--executor",
+                                          help="local (process pool), serial (this process) or ray (the ray "
+                                               "extra)."),
     address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
                                           help="Ray cluster for --executor ray (default: start a local Ray)."),
     record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
-    em_mode: Optional[str] = typer.Option(None, "--em-mode",
-                                          help="EM forward simulation: belief or oracle (default: the profile's)."),
+    em_mode: Optional[EMMode] = typer.Option(None, "--em-mode",
+                                             help="EM forward simulation (default: the profile's)."),
     weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
                                            help="GCN weights (default: the ones shipped for the profile)."),
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
@@ -116,9 +136,9 @@ def run(
     from bench.progress import RunProgress
     from bench.runner import execute, plan_run, release, start_executor
 
-    plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile, seed=seed,
-                    out=out, name=name, workers=workers, executor=executor, record=record,
-                    em_mode=em_mode, weights=weights, address=address)
+    plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile.value, seed=seed,
+                    out=out, name=name, workers=workers, executor=executor.value, record=record,
+                    em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address)
     # a local Ray, or the connection to the cluster at --address, before anything is written
     pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     err = Console(stderr=True)

@@ -29,22 +29,22 @@ def _assert_usage_error(run, *needles: str) -> None:
 @pytest.mark.parametrize("args, needles", [
     (["--policies", "nearest,telepathy"], ["unknown policy 'telepathy'", "nearest", "random"]),
     (["--policies", "nearest,,random"], ["--policies"]),
-    (["--profile", "fancy"], ["unknown profile 'fancy'", "paper", "lab"]),
-    (["--trials", "0"], ["--trials must be at least 1, got 0"]),
-    (["--trials", "-3"], ["--trials must be at least 1, got -3"]),
-    (["--trials", "two"], ["--trials must be an integer"]),
+    (["--profile", "fancy"], ["Invalid value for '--profile'", "'fancy' is not one of 'paper', 'lab'"]),
+    (["--trials", "0"], ["Invalid value for '--trials'", "greater than or equal to 1"]),
+    (["--trials", "-3"], ["Invalid value for '--trials'", "greater than or equal to 1"]),
+    (["--trials", "two"], ["Invalid value for '--trials'", "valid integer"]),
     (["--map-sizes", "40,0"], ["--map-sizes must be positive, got 0"]),
     (["--map-sizes", "-40"], ["--map-sizes must be positive, got -40"]),
     (["--map-sizes", "forty"], ["--map-sizes must be numbers"]),
     (["--map-sizes", "nan"], ["--map-sizes must be positive"]),
-    (["--seed", "-1"], ["--seed must be at least 0"]),
-    (["--workers", "0"], ["--workers must be at least 1"]),
-    (["--executor", "cluster"], ["--executor must be one of serial, local"]),
+    (["--seed", "-1"], ["Invalid value for '--seed'", "greater than or equal to 0"]),
+    (["--workers", "0"], ["Invalid value for '--workers'", "greater than or equal to 1"]),
+    (["--executor", "cluster"], ["Invalid value for '--executor'", "'serial', 'local', 'ray'"]),
     (["--name", "../escape"], ["--name must be 1-100 letters"]),
     (["--name", "x" * 101], ["--name must be 1-100 letters"]),
     (["--name", ".hidden"], ["--name must be 1-100 letters"]),
-    (["--seed", str(2**63)], [f"--seed must be at most {2**63 - 1}"]),
-    (["--trials", "100001"], ["--trials must be at most 100000"]),
+    (["--seed", str(2**63)], ["Invalid value for '--seed'", f"less than or equal to {2**63 - 1}"]),
+    (["--trials", "100001"], ["Invalid value for '--trials'", "less than or equal to 100000"]),
     (["--workers", "100000"], ["--workers 100000 is more than 4 per core"]),
     (["--map-sizes", "40,40.0000001"], ["--map-sizes 40.0 and 40.0000001 are too close", "the folder 40m"]),
     (["--map-sizes", "40,40.0004"], ["too close", "a seed tree"]),
@@ -57,6 +57,16 @@ def test_bad_option(tmp_path, args, needles):
     run = invoke("run", "--trials", "1", "--out", str(out), *args)
     _assert_usage_error(run, *needles)
     assert not out.exists() or not any(out.iterdir()), "a bad request wrote something"
+
+
+def test_the_profile_choices_are_the_profiles_of_the_config():
+    from bench.cli import EMMode, ExecutorName, Profile
+    from bench.executors import EXECUTORS
+    from explore.config import PROFILES
+
+    assert [p.value for p in Profile] == list(PROFILES)
+    assert [e.value for e in ExecutorName] == list(EXECUTORS)
+    assert [m.value for m in EMMode] == ["belief", "oracle"]
 
 
 def test_usage_errors_of_every_command_are_one_line(tmp_path):
