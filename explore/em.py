@@ -25,8 +25,10 @@ Belief mode has two implementations that must agree (tests, and ``bench.em_check
   decision, from the step's own factorisation), each candidate solves a small dense system over
   S + the new poses, and every old pose's marginal moves by
   K_p (Sigma'_SS - Sigma_SS) K_p^T, K_p = G_p Sigma_SS^-1 (exact for the linearised system).
-  The new factors are linearised at the current estimate and the noise-free predicted poses, where
-  their residuals are zero.
+  The new factors are linearised where the marginals are (docs/metrics.md): at iSAM2's
+  linearisation point of x_last and the landmarks, and at the noise-free poses predicted from
+  there, where the odometry residuals are zero. Which landmarks are in range, and where the
+  predicted map's poses lie, comes from the current estimate.
 """
 
 from __future__ import annotations
@@ -135,6 +137,14 @@ def bearing_range_jacobians(pose: np.ndarray, point: np.ndarray) -> tuple[np.nda
     return hx, hl
 
 
+def linearization_pose_and_landmarks(slam) -> tuple[np.ndarray, np.ndarray]:
+    """iSAM2's linearisation point of the last pose (3,) and of the landmarks (M, 2), id order."""
+    lp = slam.linearization_point()
+    last = lp.atPose2(X(slam.n_poses - 1))
+    return (np.array([last.x(), last.y(), last.theta()]),
+            gtsam.utilities.extractPoint2(lp).reshape(-1, 2))
+
+
 class _BeliefContext:
     """Per-decision quantities shared by every candidate of the fast belief path."""
 
@@ -142,6 +152,7 @@ class _BeliefContext:
         self.cfg, self.grid, self.slam = state.cfg, state.grid, state.slam
         self.pose_cov = state.marginals.pose_cov
         self.G, self.sss = state.marginals.last_pose_and_landmark_columns()
+        self.lin_pose, self.lin_landmarks = linearization_pose_and_landmarks(self.slam)
         m, s = self.cfg.motion, self.cfg.sensor
         self.w_odom = 1.0 / np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta])
         self.w_meas = 1.0 / np.array([s.sigma_bearing, s.sigma_range])
@@ -149,6 +160,7 @@ class _BeliefContext:
     def predicted_map(self, commands: np.ndarray) -> VirtualMap:
         cfg, slam = self.cfg, self.slam
         new = predict_poses(slam.pose, commands)
+        new_lin = predict_poses(self.lin_pose, commands)
         kk, jj, _, _ = predicted_measurements(cfg, new, slam.landmarks)
         touched = np.unique(jj)
         s_cols = np.concatenate([[0, 1, 2], np.stack([3 + 2 * touched, 4 + 2 * touched], 1).ravel()]).astype(int)
@@ -161,7 +173,7 @@ class _BeliefContext:
             J[3 * k:3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] = np.diag(self.w_odom)
         row = 3 * n_k
         for k, j in zip(kk.tolist(), jj.tolist()):
-            hx, hl = bearing_range_jacobians(new[k], slam.landmarks[j])
+            hx, hl = bearing_range_jacobians(new_lin[k], self.lin_landmarks[j])
             J[row:row + 2, n_s + 3 * k:n_s + 3 * k + 3] = hx * self.w_meas[:, None]
             J[row:row + 2, rank[j]:rank[j] + 2] = hl * self.w_meas[:, None]
             row += 2
@@ -185,10 +197,11 @@ def _belief_map_exact(state: DecisionState, commands: np.ndarray, relinearise: b
     marginal with ``gtsam.Marginals``, rebuild the whole virtual map.
 
     Belief mode asserts that the estimate does not move (the new residuals are zero), so by default
-    the marginals are taken at the current estimate plus the planned poses. ``relinearise=True``
-    takes them at iSAM2's updated estimate instead, which also moves the poses a little (iSAM2's
-    current estimate is not exactly its linearisation point); that variant measures how much the
-    linearisation point matters, it is not what the fast path computes."""
+    the marginals are taken at iSAM2's linearisation point plus the planned poses predicted from
+    it, where the step's marginals are. ``relinearise=True`` takes them at the linearisation point
+    of the iSAM2 copy after its updates instead (iSAM2 may relinearise, and new poses start from the
+    estimate); that variant measures how much the linearisation point matters, it is not what the
+    fast path computes."""
     cfg, base = state.cfg, state.slam
     slam = base.copy()
     new = predict_poses(base.pose, commands)
@@ -200,8 +213,9 @@ def _belief_map_exact(state: DecisionState, commands: np.ndarray, relinearise: b
     if relinearise:
         marg = slam.exact_marginals()
         return build_virtual_map(cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
-    values = gtsam.Values(base.estimate())
-    for k, p in enumerate(new):
+    values = gtsam.Values(base.linearization_point())
+    lin_pose, _ = linearization_pose_and_landmarks(base)
+    for k, p in enumerate(predict_poses(lin_pose, commands)):
         values.insert(X(base.n_poses + k), gtsam.Pose2(*p))
     marg = exact_marginals(slam.graph(), values, ids, base.n_poses + len(new))
     poses = np.concatenate([base.poses, new])

@@ -1,6 +1,13 @@
 """GTSAM iSAM2 SLAM with every pose's and landmark's marginal after every step (ALGORITHM.md §2).
 
-Fast path for the marginals (``fast_marginals``). The factor graph is a chain of poses (prior on
+The marginals are those of the linear system at iSAM2's linearisation point
+(``isam.getLinearizationPoint()``), what iSAM2's own ``marginalCovariance`` and the authors'
+FastMarginals compute (docs/metrics.md says why). By default ``Slam.marginals`` updates them
+incrementally from one step to the next (``explore.incremental``: exact low-rank updates through
+the variables the new factors touch) and recomputes them from scratch with ``fast_marginals`` in a
+step where iSAM2 relinearised any variable. ``Slam(..., incremental=False)`` recomputes every step.
+
+Scratch path for the marginals (``fast_marginals``). The factor graph is a chain of poses (prior on
 x0, odometry between consecutive poses) plus pose-landmark bearing-range factors, so the
 information matrix, ordered landmarks first, is
 
@@ -14,7 +21,8 @@ and B sparse. With W = A^-1 B and the landmark Schur complement S = C - B^T W (2
 The diagonal blocks of A^-1 come from a banded Cholesky factor by the Takahashi recursion
 (selected inversion, O(P)); W from a banded solve. Everything is exact: the test suite checks every
 block against ``gtsam.Marginals`` on the same graph at the same linearisation point. The Jacobians
-are gtsam's own (``linearize`` + ``sparseJacobian_``), so there is no second model to keep in step.
+are gtsam's own (``linearize`` + ``sparseJacobian_``), so there is no second model to keep in step;
+the incremental path linearises the few new factors of a step with gtsam too.
 """
 
 from __future__ import annotations
@@ -30,7 +38,13 @@ from gtsam.symbol_shorthand import L, X
 
 from explore.config import Config
 from explore.geometry import compose
+from explore.incremental import IncrementalState
 from explore.robot import Measurements
+
+#: The incremental state is rebuilt from scratch after this many incremental steps in a row, even
+#: when iSAM2 relinearised nothing, so that round-off cannot accumulate without bound (the drift
+#: measured over long runs without a refresh is in docs/performance.md).
+REFRESH_STEPS = 200
 
 
 class SlamError(RuntimeError):
@@ -49,21 +63,36 @@ class _Factorisation:
 
 
 @dataclass(frozen=True)
+class _IncrementalView:
+    """The incremental state at one version, with the column indices of [x_last, landmarks in id
+    order]."""
+
+    state: IncrementalState
+    version: int
+    cols: np.ndarray
+
+
+@dataclass(frozen=True)
 class Marginals:
     """pose_cov (P, 3, 3) body-frame pose marginals; landmark_cov (M, 2, 2) in landmark-id order."""
 
     pose_cov: np.ndarray
     landmark_cov: np.ndarray
-    factorisation: _Factorisation | None = None
+    factorisation: _Factorisation | _IncrementalView | None = None
 
     def last_pose_and_landmark_columns(self) -> tuple[np.ndarray, np.ndarray]:
-        """Columns of the joint covariance for S = (x_last, l_1 .. l_M).
+        """Columns of the joint covariance for S = (x_last, l_1 .. l_M), landmarks in id order.
 
-        Returns G (3P, 3 + 2M), the covariance of every pose with S, and Sigma_SS (3 + 2M, 3 + 2M).
-        Needs the fast path's factorisation."""
+        Returns G (3P, 3 + 2M), the covariance of every pose with S, and Sigma_SS (3 + 2M, 3 + 2M)
+        (new arrays). Needs the fast path's factorisation or the incremental state of this step."""
         f = self.factorisation
         if f is None:
             raise ValueError("these marginals were not computed by fast_marginals")
+        if isinstance(f, _IncrementalView):
+            if f.state.version != f.version:
+                raise ValueError("these marginals are stale: their SLAM has stepped since (take the columns "
+                                 "before stepping, or from a Slam.copy())")
+            return f.state.G[:, f.cols], f.state.H[np.ix_(f.cols, f.cols)]
         npd = f.ub.shape[1]
         e_last = np.zeros((npd, 3))
         e_last[npd - 3:, :] = np.eye(3)
@@ -159,6 +188,11 @@ def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_la
     return Marginals(pose_cov, lm_cov, _Factorisation(ub, W, T, sll))
 
 
+def _state_from_scratch(m: Marginals, landmark_ids: np.ndarray) -> IncrementalState:
+    G, H = m.last_pose_and_landmark_columns()
+    return IncrementalState(m.pose_cov, G, H, [int(j) for j in landmark_ids])
+
+
 def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
                     n_poses: int) -> Marginals:
     """The slow reference: one ``gtsam.Marginals`` and a ``marginalCovariance`` per key."""
@@ -169,15 +203,39 @@ def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, lan
     return Marginals(pose, lm)
 
 
+@dataclass(frozen=True)
+class _Pending:
+    """One step's new factors (odometry first, then one bearing-range factor per measurement), the
+    ids of the landmarks they map for the first time, and whether iSAM2 may have relinearised
+    (it reports relinearised variables on every relinearisation check, also when none moved)."""
+
+    factors: gtsam.NonlinearFactorGraph
+    new_ids: frozenset
+    flagged: bool
+
+
 class Slam:
     """iSAM2 over poses x_0..x_{P-1} and the landmarks seen so far (known data association).
 
     Keeps plain arrays of what it was given (odometry, measurement factors) beside gtsam, for the
     exploration graph and for forward simulation.
+
+    Marginal bookkeeping: after an update the step is pending; ``marginals()`` applies it to the
+    incremental state (or recomputes), and so does the next ``step`` if nobody asked, so that the
+    state is the same whichever steps the caller took marginals at.
     """
 
-    def __init__(self, cfg: Config, prior_pose: np.ndarray, first: Measurements) -> None:
+    def __init__(self, cfg: Config, prior_pose: np.ndarray, first: Measurements, incremental: bool = True) -> None:
         self.cfg = cfg
+        self.incremental = incremental
+        self._inc: IncrementalState | None = None
+        self._inc_owned = True
+        self._pending: _Pending | None = None
+        self.full_recomputes = 0
+        # iSAM2's linearisation point as last checked, and the variables inserted since (the values
+        # they were inserted with): to tell whether a step flagged for relinearisation changed it
+        self._lin_ref = (np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty((0, 2)))
+        self._unchecked: list[gtsam.Values] = []
         m, s = cfg.motion, cfg.sensor
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta]))
         self._meas_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s.sigma_bearing, s.sigma_range]))
@@ -227,8 +285,9 @@ class Slam:
             self.meas_range.append(r)
 
     def _update(self, graph, values, n_poses: int) -> None:
+        known = set(self.landmark_ids.tolist())
         try:
-            self.isam.update(graph, values)
+            result = self.isam.update(graph, values)
             est = self.isam.calculateEstimate()
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
             raise SlamError(
@@ -245,9 +304,14 @@ class Slam:
             )
         self.landmark_ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
         self._marginals = None
+        new_ids = frozenset(j for j in self.landmark_ids.tolist() if j not in known)
+        self._pending = _Pending(graph, new_ids, result.getVariablesRelinearized() > 0)
+        self._unchecked.append(values)
 
     def step(self, u: np.ndarray, meas: Measurements) -> None:
         """Add the odometry factor for command u (3,), the measurement factors, one iSAM2 update."""
+        if self._pending is not None:  # nobody took this step's marginals: keep the state in step
+            self._advance()
         i = self.n_poses
         u = np.asarray(u, dtype=float)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -263,9 +327,12 @@ class Slam:
         pickled or deep-copied). Arrays are shared: they are replaced on update, never mutated."""
         new = Slam.__new__(Slam)
         new.__dict__.update(self.__dict__)
+        # the incremental state is shared until either side changes it (copy on write)
+        self._inc_owned = new._inc_owned = False
         new.isam = gtsam.ISAM2(self.isam)
         new._estimate = gtsam.Values(self._estimate)
         new.odometry = list(self.odometry)
+        new._unchecked = list(self._unchecked)
         new.meas_pose, new.meas_landmark = list(self.meas_pose), list(self.meas_landmark)
         new.meas_bearing, new.meas_range = list(self.meas_bearing), list(self.meas_range)
         return new
@@ -276,20 +343,110 @@ class Slam:
     def estimate(self) -> gtsam.Values:
         return self._estimate
 
+    def linearization_point(self) -> gtsam.Values:
+        """iSAM2's linearisation point (a reference into iSAM2: copy it to keep it)."""
+        return self.isam.getLinearizationPoint()
+
     def marginals(self) -> Marginals:
-        """Every pose's and mapped landmark's marginal at the current estimate (cached per step)."""
+        """Every pose's and mapped landmark's marginal at iSAM2's linearisation point (cached per
+        step): incremental by default, from scratch where iSAM2 relinearised (module doc)."""
         if self._marginals is None:
             try:
-                self._marginals = fast_marginals(self.graph(), self._estimate, self.n_landmarks, self.n_poses)
+                self._advance()
             except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:
                 raise SlamError(
                     f"marginal recovery failed at pose {self.n_poses - 1} "
                     f"({self.n_poses} poses, {self.n_landmarks} landmarks): {exc}"
                 ) from exc
+            self._marginals = self._marginals_of_state()
         return self._marginals
 
+    def scratch_marginals(self) -> Marginals:
+        """The same marginals recomputed from scratch (``fast_marginals`` at the linearisation point)."""
+        return fast_marginals(self.graph(), self.linearization_point(), self.n_landmarks, self.n_poses)
+
     def exact_marginals(self) -> Marginals:
-        return exact_marginals(self.graph(), self._estimate, self.landmark_ids, self.n_poses)
+        """The slow reference: ``gtsam.Marginals`` at iSAM2's linearisation point."""
+        return exact_marginals(self.graph(), self.linearization_point(), self.landmark_ids, self.n_poses)
+
+    def _marginals_of_state(self) -> Marginals:
+        inc = self._inc
+        assert inc is not None
+        lm_cols = np.array([inc.column_of(int(j)) for j in self.landmark_ids], dtype=np.int64)
+        cols = np.concatenate([np.arange(3), np.stack([lm_cols, lm_cols + 1], 1).ravel()]).astype(np.int64)
+        H = inc.H
+        lm_cov = np.empty((lm_cols.size, 2, 2))
+        for a in range(2):
+            for b in range(2):
+                lm_cov[:, a, b] = H[lm_cols + a, lm_cols + b]
+        return Marginals(inc.D.copy(), lm_cov, _IncrementalView(inc, inc.version, cols))
+
+    def _linearization_point_moved(self) -> bool:
+        """Whether iSAM2's linearisation point differs from the one last checked plus the values
+        the variables inserted since came with; takes the current one as the new reference."""
+        lp = self.linearization_point()
+        poses = gtsam.utilities.extractPose2(lp).reshape(-1, 3)
+        lms = gtsam.utilities.extractPoint2(lp).reshape(-1, 2)  # key order = id order
+        ids = self.landmark_ids
+        ref_poses, ref_ids, ref_lms = self._lin_ref
+        moved = not (np.array_equal(poses[:ref_poses.shape[0]], ref_poses)
+                     and np.array_equal(lms[np.searchsorted(ids, ref_ids)], ref_lms))
+        for values in self._unchecked:
+            if moved:
+                break
+            for key in values.keys():
+                sym = gtsam.Symbol(key)
+                if chr(sym.chr()) == "x":
+                    p = values.atPose2(key)
+                    moved = not np.array_equal(poses[sym.index()], [p.x(), p.y(), p.theta()])
+                else:
+                    moved = not np.array_equal(lms[np.searchsorted(ids, sym.index())], values.atPoint2(key))
+                if moved:
+                    break
+        self._lin_ref = (poses, ids, lms)
+        self._unchecked = []
+        return moved
+
+    def _advance(self) -> None:
+        """Apply the pending step to the incremental state, or recompute it (module doc)."""
+        p = self._pending
+        if p is None:
+            return
+        self._pending = None
+        inc = self._inc
+        relinearised = p.flagged and self._linearization_point_moved()
+        if (inc is None or relinearised or not self.incremental or inc.steps_since_full >= REFRESH_STEPS
+                or inc.n_poses != self.n_poses - 1):
+            m = self.scratch_marginals()
+            self._inc, self._inc_owned = _state_from_scratch(m, self.landmark_ids), True
+            self.full_recomputes += 1
+            return
+        if not self._inc_owned:
+            self._inc, self._inc_owned = inc.copy(), True
+            inc = self._inc
+        lp = self.linearization_point()
+        factors = p.factors
+        jf = factors.at(0).linearize(lp)
+        A, _ = jf.jacobian()
+        inc.add_pose(A[:, 0:3], A[:, 3:6])
+        rows, lms = [], []
+        for k in range(1, factors.size()):
+            f = factors.at(k)
+            j = gtsam.Symbol(f.keys()[1]).index()
+            A, _ = f.linearize(lp).jacobian()
+            if j in p.new_ids:
+                inc.add_landmark(j, A[:, 0:3], A[:, 3:5])
+            else:
+                rows.append(A)
+                lms.append(j)
+        if rows:
+            s_cols = np.concatenate([np.arange(3)] + [inc.column_of(j) + np.arange(2) for j in lms])
+            At = np.zeros((2 * len(rows), s_cols.size))
+            for r, A in enumerate(rows):
+                At[2 * r:2 * r + 2, 0:3] = A[:, 0:3]
+                At[2 * r:2 * r + 2, 3 + 2 * r:5 + 2 * r] = A[:, 3:5]
+            inc.update(s_cols, At)
+        inc.steps_since_full += 1
 
     def measurement_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(pose index, landmark id, bearing, range) of every measurement factor, in order added."""

@@ -49,7 +49,7 @@ def test_joint_columns_match_gtsam(mid_trial_state):
     last = slam.n_poses - 1
     for k in [X(last)] + [L(int(j)) for j in slam.landmark_ids] + [X(0), X(last // 2)]:
         keys.append(k)
-    jm = gtsam.Marginals(slam.graph(), slam.estimate()).jointMarginalCovariance(keys).fullMatrix()
+    jm = gtsam.Marginals(slam.graph(), slam.linearization_point()).jointMarginalCovariance(keys).fullMatrix()
     n_s = 3 + 2 * slam.n_landmarks
     np.testing.assert_allclose(sss, jm[:n_s, :n_s], rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(G[0:3], jm[n_s:n_s + 3, :n_s], rtol=1e-6, atol=1e-12)

@@ -1,6 +1,6 @@
 """The fast marginal path against gtsam.Marginals on the same graph and linearisation point.
 
-Both solve the same linear system (gtsam's own Jacobians at calculateEstimate()), so they differ
+Both solve the same linear system (gtsam's own Jacobians at iSAM2's linearisation point), so they differ
 only by floating-point round-off; a relative tolerance of 1e-6 on every block (with an absolute
 floor of 1e-12) leaves room for conditioning (the x0 prior has sigma 1.7e-4 rad) and nothing else.
 """
@@ -52,14 +52,16 @@ def test_fast_marginals_match_without_landmarks():
 
 
 def test_marginals_are_in_the_body_frame_like_isam():
-    """A cross-check with iSAM2's own marginalCovariance: same frame, close values (iSAM2 uses its
-    linearisation point, not the final estimate, so only a loose tolerance holds)."""
+    """A cross-check with iSAM2's own marginalCovariance: same frame, same values (both are taken at
+    iSAM2's linearisation point)."""
     cfg = make_config("paper", 40)
     state, _, _ = start_trial(cfg, TrialSeeds(7, 40, 3))
     slam = state.slam
     fast = slam.marginals()
     last = slam.n_poses - 1
-    np.testing.assert_allclose(fast.pose_cov[last], slam.isam.marginalCovariance(X(last)), rtol=0.05, atol=1e-9)
+    np.testing.assert_allclose(fast.pose_cov[last], slam.isam.marginalCovariance(X(last)), rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(slam.scratch_marginals().pose_cov[last], slam.isam.marginalCovariance(X(last)),
+                               rtol=RTOL, atol=ATOL)
 
 
 def test_landmark_initialised_from_first_measurement():

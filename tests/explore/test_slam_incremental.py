@@ -1,0 +1,239 @@
+"""The incremental marginals (explore/incremental.py, the default of ``Slam.marginals``) against the
+exact references on real long trials: ``fast_marginals`` recomputed from scratch, and
+``gtsam.Marginals``, both on the same graph at iSAM2's linearisation point.
+
+Tolerance: rtol 1e-6 with an absolute floor of 1e-12 on every pose and landmark block, as for the
+scratch path (test_slam.py). Both sides solve the same linear system; the incremental side adds
+the round-off of up to REFRESH_STEPS exact low-rank updates. Measured on the 100 m random trial
+below (4900 poses, every 37th step): at most 5e-11 of a block's scale (|d Sigma_ab| /
+sqrt(Sigma_aa Sigma_bb)).
+
+The trials are random-frontier trials: the robot crosses its own path and re-observes old
+landmarks, which is where updates through many variables and iSAM2's relinearisation happen.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from explore.config import make_config
+from explore.episode import TrialSeeds, start_trial
+from explore.planner import plan
+from explore.policies import DecisionState, RandomFrontier
+from explore.robot import Measurements
+from explore.slam import REFRESH_STEPS, Slam, exact_marginals
+from explore.virtual_map import build_virtual_map
+
+RTOL, ATOL = 1e-6, 1e-12
+
+
+def assert_same(a, b) -> None:
+    assert a.pose_cov.shape == b.pose_cov.shape and a.landmark_cov.shape == b.landmark_cov.shape
+    np.testing.assert_allclose(a.pose_cov, b.pose_cov, rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(a.landmark_cov, b.landmark_cov, rtol=RTOL, atol=ATOL)
+
+
+def drive_random(cfg, seeds, max_poses: int, on_step) -> Slam:
+    """A random-frontier trial (the policy's own seeded stream) to ``max_poses`` poses, calling
+    ``on_step(slam)`` after every step. The virtual map (frontiers, termination) is rebuilt at
+    decisions only, with the step's marginals."""
+    state, _, _ = start_trial(cfg, seeds)
+    slam = state.slam
+    pol = RandomFrontier(cfg, seeds.policy_rng("random"))
+    while slam.n_poses < max_poses:
+        marg = slam.marginals()
+        state.vmap = build_virtual_map(cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+        if state.done_reason() is not None:
+            break
+        cands = state.candidates()
+        if len(cands) == 0:
+            break
+        d = pol.decide(DecisionState(cfg, state.grid, state.steps, slam, marg, state.vmap, cands, state.sim))
+        for u in plan(cfg, slam.pose, d.goal):
+            state.sim.move(u)
+            slam.step(u, state.sim.sense())
+            on_step(slam)
+            if slam.n_poses >= max_poses:
+                break
+    return slam
+
+
+def reobserved_now(slam: Slam) -> int:
+    """How many landmarks the last pose measured that earlier poses had measured."""
+    pose = np.asarray(slam.meas_pose)
+    lm = np.asarray(slam.meas_landmark)
+    last = slam.n_poses - 1
+    now, before = lm[pose == last], set(lm[pose < last].tolist())
+    return sum(1 for j in now.tolist() if j in before)
+
+
+class Checker:
+    """Compares the incremental marginals with the scratch path at every ``every``-th step and
+    counts what was checked."""
+
+    def __init__(self, every: int) -> None:
+        self.every = every
+        self.checked = self.reobs_steps = self.deep_steps = 0
+        self.fulls_seen = 0
+
+    def __call__(self, slam: Slam) -> None:
+        before = slam.full_recomputes
+        marg = slam.marginals()
+        incremental = slam.full_recomputes == before
+        if slam.n_poses % self.every:
+            return
+        assert_same(marg, slam.scratch_marginals())
+        G, H = marg.last_pose_and_landmark_columns()
+        G0, H0 = slam.scratch_marginals().last_pose_and_landmark_columns()
+        np.testing.assert_allclose(G, G0, rtol=RTOL, atol=ATOL * 1e3 * np.abs(G0).max())
+        np.testing.assert_allclose(H, H0, rtol=RTOL, atol=ATOL * 1e3 * np.abs(H0).max())
+        self.checked += 1
+        if incremental:
+            self.reobs_steps += reobserved_now(slam) > 0
+            self.deep_steps += slam._inc.steps_since_full >= 5
+        else:
+            self.fulls_seen += 1
+
+
+@pytest.mark.parametrize("profile,size,trial,max_poses,every", [("paper", 60, 1, 903, 3), ("lab", 60, 2, 703, 3)])
+def test_incremental_marginals_match_scratch_and_gtsam_on_long_trials(profile, size, trial, max_poses, every):
+    check = Checker(every)
+    slam = drive_random(make_config(profile, size), TrialSeeds(5, size, trial), max_poses, check)
+    assert slam.n_poses >= 0.6 * max_poses
+    # the checks covered incremental steps with re-observations, long incremental runs, and
+    # iSAM2's relinearisation (from-scratch steps); most steps were incremental
+    assert check.reobs_steps >= 20 and check.deep_steps >= 20 and check.fulls_seen >= 5, vars(check)
+    assert slam.full_recomputes < 0.3 * slam.n_poses
+    # every block against gtsam.Marginals at the end, after an incremental step
+    assert slam.marginals().factorisation.state.steps_since_full > 0
+    assert_same(slam.marginals(), slam.exact_marginals())
+
+
+def test_incremental_marginals_on_a_long_100m_trial():
+    """2000 poses of a 100 m random trial: the scratch path every 13th step, gtsam at the end."""
+    check = Checker(13)
+    slam = drive_random(make_config("paper", 100), TrialSeeds(0, 100, 0), 2003, check)
+    assert slam.n_poses == 2003 and slam.n_landmarks >= 20
+    assert check.reobs_steps >= 5 and check.deep_steps >= 30 and check.fulls_seen >= 3, vars(check)
+    last = slam.marginals()
+    ref = exact_marginals(slam.graph(), slam.linearization_point(), slam.landmark_ids, slam.n_poses)
+    assert_same(last, ref)
+
+
+def _sequence(n: int):
+    """A seeded sequence of (command, measurements) from a real 40 m trial."""
+    state, _, _ = start_trial(make_config("paper", 40), TrialSeeds(3, 40, 4))
+    out = []
+    pol = RandomFrontier(state.cfg, np.random.default_rng(1))
+    while len(out) < n:
+        marg = state.slam.marginals()
+        state.vmap = build_virtual_map(state.cfg, state.grid, state.slam.poses, marg.pose_cov, state.slam.landmarks)
+        cands = state.candidates()
+        d = pol.decide(DecisionState(state.cfg, state.grid, state.steps, state.slam, marg, state.vmap, cands,
+                                     state.sim))
+        for u in plan(state.cfg, state.slam.pose, d.goal):
+            state.sim.move(u)
+            m = state.sim.sense()
+            state.slam.step(u, m)
+            out.append((u, m))
+    return state.world.start, state.slam, out[:n]
+
+
+def _fresh(start, slam0, incremental: bool = True):
+    """A new Slam that starts like slam0 did (same prior, same first measurements)."""
+    pose = np.asarray(slam0.meas_pose)
+    first = Measurements(np.asarray(slam0.meas_landmark)[pose == 0], np.asarray(slam0.meas_bearing)[pose == 0],
+                         np.asarray(slam0.meas_range)[pose == 0])
+    return Slam(slam0.cfg, start, first, incremental=incremental)
+
+
+def test_same_marginals_whichever_steps_they_are_taken_at():
+    """The state is advanced by the next step when nobody asked for the marginals, so a caller that
+    asks at every step and one that asks at the end get the same numbers, bit for bit."""
+    start, ref, seq = _sequence(150)
+    every, end = _fresh(start, ref), _fresh(start, ref)
+    for k, (u, m) in enumerate(seq):
+        every.step(u, m)
+        every.marginals()
+        end.step(u, m)
+        if k % 37 == 0:
+            end.marginals()
+    a, b = every.marginals(), end.marginals()
+    np.testing.assert_array_equal(a.pose_cov, b.pose_cov)
+    np.testing.assert_array_equal(a.landmark_cov, b.landmark_cov)
+    for x, y in zip(a.last_pose_and_landmark_columns(), b.last_pose_and_landmark_columns()):
+        np.testing.assert_array_equal(x, y)
+    assert every.full_recomputes == end.full_recomputes < len(seq) // 3
+
+
+def test_scratch_mode_gives_the_same_marginals():
+    start, ref, seq = _sequence(120)
+    inc, scratch = _fresh(start, ref), _fresh(start, ref, incremental=False)
+    for u, m in seq:
+        inc.step(u, m)
+        scratch.step(u, m)
+        assert_same(inc.marginals(), scratch.marginals())
+    assert scratch.full_recomputes == len(seq) + 1
+    assert inc.full_recomputes < len(seq) // 3
+
+
+def test_copies_are_independent_and_stale_columns_are_refused():
+    start, ref, seq = _sequence(60)
+    a = _fresh(start, ref)
+    for u, m in seq[:40]:
+        a.step(u, m)
+    marg_a = a.marginals()
+    G_before, _ = marg_a.last_pose_and_landmark_columns()
+    b = a.copy()
+    for u, m in seq[40:]:
+        b.step(u, m)
+    # the copy moved on; the original's state and its marginals are untouched
+    np.testing.assert_array_equal(marg_a.last_pose_and_landmark_columns()[0], G_before)
+    assert_same(b.marginals(), b.scratch_marginals())
+    # the original moves on too: it copies the shared state first, so marg_a stays valid
+    nothing = Measurements(np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
+    a.step(np.array([1.0, 0.0, 0.0]), nothing)
+    marg_a2 = a.marginals()
+    assert_same(marg_a2, a.scratch_marginals())
+    np.testing.assert_array_equal(marg_a.last_pose_and_landmark_columns()[0], G_before)
+    # a state that is not shared is updated in place: older columns are refused, not silently wrong
+    a.step(np.array([1.0, 0.0, 0.0]), nothing)
+    a.marginals()
+    with pytest.raises(ValueError, match="stale"):
+        marg_a2.last_pose_and_landmark_columns()
+    assert_same(b.marginals(), b.scratch_marginals())
+
+
+def test_marginals_equal_isam2s_own():
+    """iSAM2's marginalCovariance reads its Bayes tree, the factorisation at its linearisation point:
+    the same marginals, to round-off, in the same (body) frame."""
+    state, _, _ = start_trial(make_config("paper", 40), TrialSeeds(7, 40, 3))
+    from conftest import advance
+
+    advance(state, 10)
+    slam = state.slam
+    while slam.marginals().factorisation.state.steps_since_full < 3:  # after incremental steps
+        state.step(np.array([1.0, 0.0, 0.2]), "policy", 0)
+    marg = slam.marginals()
+    for i in (0, 7, slam.n_poses // 2, slam.n_poses - 1):
+        np.testing.assert_allclose(marg.pose_cov[i], slam.isam.marginalCovariance(X(i)), rtol=RTOL, atol=ATOL)
+    for k, j in enumerate(slam.landmark_ids):
+        np.testing.assert_allclose(marg.landmark_cov[k], slam.isam.marginalCovariance(gtsam.symbol("l", int(j))),
+                                   rtol=RTOL, atol=ATOL)
+
+
+def test_refresh_bound_is_applied():
+    """Without relinearisation the state is rebuilt after REFRESH_STEPS incremental steps: a
+    landmark-free chain never relinearises (odometry residuals stay zero), though iSAM2 reports
+    relinearised variables at every 10th update."""
+    cfg = make_config("paper", 40)
+    empty = Measurements(np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
+    slam = Slam(cfg, np.array([1.0, 2.0, 0.3]), empty)
+    for k in range(REFRESH_STEPS + 5):
+        slam.step(np.array([0.5, 0.0, 0.01]), empty)
+        slam.marginals()
+    assert slam.full_recomputes == 2
+    assert_same(slam.marginals(), slam.exact_marginals())
