@@ -8,6 +8,14 @@ Run ``explore-bench timing`` or ``python -m bench.timing`` (``--help`` for optio
 * with ``--gcn``: the GCN decision time split into graph build and forward pass (frontier outputs,
   2-hop), beside the full-graph torch forward on the same graphs, at the given map sizes.
 
+For a 100 m random split it also prints issue 13's targets at 4500-4900 poses (the median
+marginal recovery per step against the median SLAM update per step of the same run, and the
+median whole step against 15 ms). ``--json FILE`` writes the same figures as JSON: per (map size,
+policy) of ``--split`` the pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``,
+``poses_hi``, ``steps``, ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``:
+median seconds per step), and the whole-trial wall times. Bad values are one line on stderr and
+exit code 2.
+
 Timings are measurements of this machine, never asserted in tests.
 """
 
@@ -19,13 +27,25 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from explore.config import make_config  # noqa: E402
+from bench.runner import UsageError  # noqa: E402
+from explore.config import PROFILES, make_config  # noqa: E402
 from explore.episode import NullObserver, StepRecord, run_trial  # noqa: E402
+from explore.registry import policy_names  # noqa: E402
+
+#: The pose range of issue 13's per-step targets (100 m random, trial 0).
+TARGET_POSES = (4500, 4900)
+TARGET_STEP_S = 0.015
+BUCKET_KEYS = ("map_size", "policy", "poses_lo", "poses_hi", "steps", "slam_s", "marginals_s", "vmap_s",
+               "metrics_s", "total_s")
 
 
 class StepTimes(NullObserver):
@@ -50,21 +70,69 @@ def whole_trials(profile: str, size: float, policy: str, trials: int, seed: int)
     return walls, steps
 
 
-def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bucket: int) -> list[str]:
+@dataclass
+class Split:
+    """One long trial's per-step timing rows (n_poses, slam, marginals, vmap, metrics seconds)."""
+
+    map_size: float
+    policy: str
+    trial: int
+    steps: int
+    reason: str
+    wall_s: float
+    rows: np.ndarray = field(repr=False)
+
+    def buckets(self, bucket: int) -> list[dict]:
+        a = self.rows
+        out = []
+        for lo in range(0, int(a[:, 0].max()) + 1, bucket):
+            m = (a[:, 0] >= lo) & (a[:, 0] < lo + bucket)
+            if not m.any():
+                continue
+            med = np.median(a[m, 1:], axis=0)
+            out.append(dict(zip(BUCKET_KEYS, (self.map_size, self.policy, lo, lo + bucket - 1, int(m.sum()),
+                                              *map(float, med), float(np.median(a[m, 1:].sum(1)))))))
+        return out
+
+    def target(self) -> dict | None:
+        """Issue 13's figures at TARGET_POSES poses (None when the trial has no step there)."""
+        a = self.rows
+        m = (a[:, 0] >= TARGET_POSES[0]) & (a[:, 0] <= TARGET_POSES[1])
+        if not m.any():
+            return None
+        med = np.median(a[m, 1:], axis=0)
+        return {"poses_lo": TARGET_POSES[0], "poses_hi": TARGET_POSES[1], "steps": int(m.sum()),
+                "slam_s": float(med[0]), "marginals_s": float(med[1]), "total_s": float(np.median(a[m, 1:].sum(1))),
+                "marginals_at_most_slam": bool(med[1] <= med[0]),
+                "step_at_most_15ms": bool(np.median(a[m, 1:].sum(1)) <= TARGET_STEP_S)}
+
+
+def run_split(profile: str, size: float, policy: str, trial: int, seed: int) -> Split:
     obs = StepTimes()
     s = run_trial(make_config(profile, size), seed, trial, policy, obs)
-    a = np.array(obs.rows)
-    lines = [f"{profile} {size:g} m {policy} trial {trial}: {s.steps} steps, {s.reason}, {s.wall_time_s:.1f} s",
+    return Split(size, policy, trial, s.steps, s.reason, s.wall_time_s, np.array(obs.rows))
+
+
+def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
+    lines = [f"{profile} {sp.map_size:g} m {sp.policy} trial {sp.trial}: {sp.steps} steps, {sp.reason}, "
+             f"{sp.wall_s:.1f} s",
              f"{'poses':>11} {'steps':>6} {'slam ms':>8} {'marg ms':>8} {'vmap ms':>8} {'metr ms':>8} {'total ms':>9}"]
-    for lo in range(0, int(a[:, 0].max()) + 1, bucket):
-        m = (a[:, 0] >= lo) & (a[:, 0] < lo + bucket)
-        if not m.any():
-            continue
-        med = np.median(a[m, 1:], axis=0) * 1e3
-        tot = np.median(a[m, 1:].sum(1)) * 1e3
-        lines.append(f"{lo:>5}-{lo + bucket - 1:<5} {int(m.sum()):>6} {med[0]:>8.2f} {med[1]:>8.2f} {med[2]:>8.2f} "
-                     f"{med[3]:>8.2f} {tot:>9.2f}")
+    for b in sp.buckets(bucket):
+        lines.append(f"{b['poses_lo']:>5}-{b['poses_hi']:<5} {b['steps']:>6} {b['slam_s'] * 1e3:>8.2f} "
+                     f"{b['marginals_s'] * 1e3:>8.2f} {b['vmap_s'] * 1e3:>8.2f} {b['metrics_s'] * 1e3:>8.2f} "
+                     f"{b['total_s'] * 1e3:>9.2f}")
+    t = sp.target()
+    if t is not None:
+        lines.append(f"target at {t['poses_lo']}-{t['poses_hi']} poses ({t['steps']} steps): median marginals "
+                     f"{t['marginals_s'] * 1e3:.2f} ms vs median slam {t['slam_s'] * 1e3:.2f} ms "
+                     f"({'met' if t['marginals_at_most_slam'] else 'missed'}); median step "
+                     f"{t['total_s'] * 1e3:.2f} ms vs {TARGET_STEP_S * 1e3:g} ms "
+                     f"({'met' if t['step_at_most_15ms'] else 'missed'})")
     return lines
+
+
+def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bucket: int) -> list[str]:
+    return split_lines(profile, run_split(profile, size, policy, trial, seed), bucket)
 
 
 def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
@@ -111,31 +179,108 @@ def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     return lines
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="explore-bench timing", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line and exit 2, like ``run``, not argparse's usage block
+        raise UsageError(message)
+
+
+def _positive_int(text: str, option: str, minimum: int = 1) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise UsageError(f"{option} must be an integer, got {text!r}") from None
+    if value < minimum:
+        raise UsageError(f"{option} must be at least {minimum}, got {value}")
+    return value
+
+
+def parse_split(text: str) -> list[tuple[float, str]]:
+    """``"40:nearest,100:random"`` -> [(40.0, "nearest"), (100.0, "random")] (UsageError if bad)."""
+    known = policy_names()
+    out = []
+    for item in text.split(","):
+        size, sep, policy = item.strip().partition(":")
+        if not sep:
+            raise UsageError(f"--split items must be map_size:policy, got {item!r}")
+        try:
+            value = float(size)
+        except ValueError:
+            raise UsageError(f"--split map size must be a number, got {size!r}") from None
+        if not (value > 0 and value < float("inf")):
+            raise UsageError(f"--split map size must be a positive number, got {size!r}")
+        if policy not in known:
+            raise UsageError(f"--split: unknown policy {policy!r}; known: {', '.join(known)}")
+        out.append((value, policy))
+    return out
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = _Parser(prog="explore-bench timing", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", default="paper")
-    ap.add_argument("--trials", type=int, default=10, help="whole 40 m trials for the median")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--trials", default="10", help="whole 40 m trials for the median")
+    ap.add_argument("--seed", default="0")
     ap.add_argument("--split", default="40:nearest,100:random",
                     help="map_size:policy pairs for the per-step split (random at 100 m passes 2000 poses)")
-    ap.add_argument("--bucket", type=int, default=500)
+    ap.add_argument("--bucket", default="500")
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON to FILE")
     ap.add_argument("--gcn", default=None, help="map sizes for the GCN decision-time split, e.g. 40,100")
-    ap.add_argument("--gcn-trials", type=int, default=2)
+    ap.add_argument("--gcn-trials", default="2")
     ap.add_argument("--weights", default=None, help="GCN weights [default: the shipped ones]")
     args = ap.parse_args(argv)
+    if args.profile not in PROFILES:
+        raise UsageError(f"unknown profile {args.profile!r}; known: {', '.join(PROFILES)}")
+    args.trials = _positive_int(args.trials, "--trials")
+    args.seed = _positive_int(args.seed, "--seed", 0)
+    args.bucket = _positive_int(args.bucket, "--bucket")
+    args.gcn_trials = _positive_int(args.gcn_trials, "--gcn-trials")
+    args.split = parse_split(args.split)
     if args.gcn:
-        sizes = [float(x) for x in args.gcn.split(",")]
-        print("\n".join(gcn_split(args.profile, sizes, args.gcn_trials, args.seed, args.weights)))
-        return
+        try:
+            args.gcn = [float(x) for x in args.gcn.split(",")]
+        except ValueError:
+            raise UsageError(f"--gcn must be comma-separated map sizes, got {args.gcn!r}") from None
+    if args.json is not None:
+        parent = Path(args.json).resolve().parent
+        if not parent.is_dir():
+            raise UsageError(f"--json {args.json}: folder {parent} does not exist")
+    return args
+
+
+def run(args: argparse.Namespace) -> dict:
+    """The timings of ``args`` (printed as they come); returns the JSON document."""
+    doc: dict = {"profile": args.profile, "seed": args.seed, "bucket": args.bucket}
+    if args.gcn:
+        print("\n".join(gcn_split(args.profile, args.gcn, args.gcn_trials, args.seed, args.weights)))
+        return doc
     run_trial(make_config(args.profile, 40), args.seed, 0, "nearest")  # warm the numba cache
     walls, steps = whole_trials(args.profile, 40, "nearest", args.trials, args.seed)
     print(f"{args.profile} 40 m nearest, {args.trials} trials: median wall {statistics.median(walls):.3f} s "
           f"(min {min(walls):.3f}, max {max(walls):.3f}); steps median {statistics.median(steps):g} "
           f"(min {min(steps)}, max {max(steps)})")
-    for item in args.split.split(","):
-        size, policy = item.split(":")
-        print("\n".join(step_split(args.profile, float(size), policy, 0, args.seed, args.bucket)))
+    doc["whole_trials"] = {"map_size": 40.0, "policy": "nearest", "trials": args.trials, "wall_s": walls,
+                           "steps": steps}
+    doc["splits"], doc["buckets"] = [], []
+    for size, policy in args.split:
+        sp = run_split(args.profile, size, policy, 0, args.seed)
+        print("\n".join(split_lines(args.profile, sp, args.bucket)), flush=True)
+        doc["splits"].append({"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                              "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()})
+        doc["buckets"] += sp.buckets(args.bucket)
+    return doc
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse, time, print (and write ``--json``). Bad input: ``error: <message>`` on stderr and
+    SystemExit(2), before anything is timed or written."""
+    try:
+        args = parse_args(argv)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    doc = run(args)
+    if args.json is not None:
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":

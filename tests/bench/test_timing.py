@@ -1,0 +1,73 @@
+"""``explore-bench timing``: bad values are one line and exit 2, ``--json`` writes the per-step
+buckets with exactly the documented keys (the figures themselves are never asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bench.timing import BUCKET_KEYS, parse_split
+from bench.runner import UsageError
+from harness_helpers import invoke
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--profile", "bogus"], "unknown profile 'bogus'"),
+    (["--trials", "0"], "--trials must be at least 1, got 0"),
+    (["--trials", "two"], "--trials must be an integer"),
+    (["--split", "100:nope"], "unknown policy 'nope'"),
+    (["--split", "100"], "--split items must be map_size:policy"),
+    (["--split", "big:random"], "--split map size must be a number"),
+    (["--split=-40:random"], "--split map size must be a positive number"),
+    (["--bucket", "0"], "--bucket must be at least 1"),
+    (["--seed", "-1"], "--seed must be at least 0"),
+    (["--no-such-option"], "unrecognized arguments: --no-such-option"),
+])
+def test_bad_values_are_one_line_and_exit_2(tmp_path, args, needle):
+    out = tmp_path / "t.json"
+    run = invoke("timing", "--json", str(out), *args)
+    assert run.exit_code == 2, (run.stdout, run.stderr)
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], run.stderr
+    assert run.stdout == ""
+    assert not out.exists()
+
+
+def test_json_into_a_missing_folder_is_refused(tmp_path):
+    run = invoke("timing", "--json", str(tmp_path / "missing" / "t.json"))
+    assert run.exit_code == 2 and run.stderr.startswith("error: --json") and run.stdout == ""
+
+
+def test_parse_split():
+    assert parse_split("40:nearest, 100:random") == [(40.0, "nearest"), (100.0, "random")]
+    with pytest.raises(UsageError, match="inf"):
+        parse_split("inf:random")
+
+
+def test_timing_writes_json(tmp_path):
+    """The real command once (a subprocess, as a user runs it), on small maps."""
+    out = tmp_path / "timing.json"
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-m", "bench.timing", "--trials", "1", "--split", "20:nearest,20:random",
+                           "--bucket", "20", "--json", str(out)], cwd=root, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(out.read_text())
+    assert doc["profile"] == "paper" and doc["bucket"] == 20
+    whole = doc["whole_trials"]
+    assert whole["trials"] == 1 and len(whole["wall_s"]) == 1 and whole["wall_s"][0] > 0 and whole["steps"][0] > 4
+    assert [(s["map_size"], s["policy"]) for s in doc["splits"]] == [(20.0, "nearest"), (20.0, "random")]
+    for split in doc["splits"]:
+        rows = [b for b in doc["buckets"] if (b["map_size"], b["policy"]) == (split["map_size"], split["policy"])]
+        assert rows and all(tuple(b) == BUCKET_KEYS for b in rows)
+        assert sum(b["steps"] for b in rows) == split["steps"]  # every step in exactly one bucket
+        assert [b["poses_lo"] for b in rows] == sorted(b["poses_lo"] for b in rows)
+        for b in rows:
+            assert b["poses_hi"] == b["poses_lo"] + 19 and b["steps"] >= 1
+            assert all(b[k] >= 0 for k in ("slam_s", "marginals_s", "vmap_s", "metrics_s", "total_s"))
+        assert split["wall_s"] > 0 and split["target"] is None  # 20 m trials never reach 4500 poses
+    assert f"20 m random trial 0: {doc['splits'][1]['steps']} steps" in proc.stdout
