@@ -92,7 +92,7 @@ class Marginals:
             if f.state.version != f.version:
                 raise ValueError("these marginals are stale: their SLAM has stepped since (take the columns "
                                  "before stepping, or from a Slam.copy())")
-            return f.state.G[:, f.cols], f.state.H[np.ix_(f.cols, f.cols)]
+            return f.state.G_columns(f.cols), f.state.H[np.ix_(f.cols, f.cols)]
         npd = f.ub.shape[1]
         e_last = np.zeros((npd, 3))
         e_last[npd - 3:, :] = np.eye(3)
@@ -188,9 +188,109 @@ def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_la
     return Marginals(pose_cov, lm_cov, _Factorisation(ub, W, T, sll))
 
 
-def _state_from_scratch(m: Marginals, landmark_ids: np.ndarray) -> IncrementalState:
-    G, H = m.last_pose_and_landmark_columns()
-    return IncrementalState(m.pose_cov, G, H, [int(j) for j in landmark_ids])
+@numba.njit(cache=True)
+def _band_solve_rows(ub: np.ndarray, X: np.ndarray) -> None:  # pragma: no cover - compiled
+    """In place X <- A^-1 X for A = U^T U, U upper banded (LAPACK storage, as ``cholesky_banded``),
+    X (n, k) row-major: the right-hand sides are swept row by row, so every inner loop runs over
+    contiguous memory (``cho_solve_banded`` solves one column at a time). Each row is accumulated in
+    a private buffer, which lets the compiler vectorise the inner loop."""
+    u = ub.shape[0] - 1
+    n, k = X.shape
+    acc = np.empty(k)
+    for i in range(n):  # U^T y = x
+        for j in range(k):
+            acc[j] = X[i, j]
+        for m in range(max(0, i - u), i):
+            c = ub[u + m - i, i]
+            for j in range(k):
+                acc[j] -= c * X[m, j]
+        d = 1.0 / ub[u, i]
+        for j in range(k):
+            X[i, j] = acc[j] * d
+    for i in range(n - 1, -1, -1):  # U w = y
+        for j in range(k):
+            acc[j] = X[i, j]
+        for m in range(i + 1, min(n, i + u + 1)):
+            c = ub[u + i - m, m]
+            for j in range(k):
+                acc[j] -= c * X[m, j]
+        d = 1.0 / ub[u, i]
+        for j in range(k):
+            X[i, j] = acc[j] * d
+
+
+@numba.njit(cache=True)
+def _add_block_products(D: np.ndarray, T: np.ndarray, W: np.ndarray) -> None:  # pragma: no cover - compiled
+    """In place D[p] += T[3p:3p+3] @ W[3p:3p+3]^T for every pose p."""
+    n = D.shape[0]
+    k = T.shape[1]
+    for p in range(n):
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for j in range(k):
+                    acc += T[3 * p + a, j] * W[3 * p + b, j]
+                D[p, a, b] += acc
+
+
+def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
+                  n_poses: int, reuse: IncrementalState | None = None) -> IncrementalState:
+    """The incremental state recomputed from scratch: the same algebra as ``fast_marginals`` (which
+    the tests hold it to), written straight into the state's buffers: one row-major banded solve
+    for W = A^-1 B (in the landmark columns) and A^-1 E_last (in the x_last columns), then
+    T = W Sigma_LL in chunks. ``reuse``: a state nobody else holds, whose buffers are overwritten
+    (its version moves on), which saves the page faults of fresh 10 MB arrays."""
+    n_landmarks = len(landmark_ids)
+    sj = graph.linearize(values).sparseJacobian_()
+    rows = sj[0].astype(np.int64) - 1
+    cols = sj[1].astype(np.int64) - 1
+    nl, npd = 2 * n_landmarks, 3 * n_poses
+    keep = cols < nl + npd
+    J = sp.csr_matrix((sj[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npd))
+    info = (J.T @ J).tocsr()
+    A = info[nl:, nl:].tocsr()
+    u = 5
+    ab = np.zeros((u + 1, npd))
+    for k in range(u + 1):
+        ab[u - k, k:] = A.diagonal(k)
+    ub = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
+    if reuse is not None and reuse.fits(n_poses, n_landmarks):
+        st = reuse
+        st.n_poses, st.n_l, st.version, st.steps_since_full = n_poses, nl, st.version + 1, 0
+    else:
+        st = IncrementalState(n_poses, n_landmarks)
+    st.order = [int(j) for j in landmark_ids]
+    st.D[:] = _pose_blocks_from_band(_banded_selected_inverse(ub), n_poses)
+    Gx, W, H = st.Gx, st.GL, st.H
+    Gx[:] = 0.0
+    Gx[npd - 3:] = np.eye(3)
+    _band_solve_rows(ub, Gx)  # Z = A^-1 E_last
+    if nl == 0:
+        H[:3, :3] = st.D[n_poses - 1]
+        return st
+    B = info[nl:, :nl].tocoo()
+    W[:] = 0.0
+    W[B.row, B.col] = B.data
+    _band_solve_rows(ub, W)  # W = A^-1 B
+    C = info[:nl, :nl].toarray()
+    S = C - info[:nl, nl:] @ W
+    S = 0.5 * (S + S.T)
+    cho = scipy.linalg.cho_factor(S, check_finite=False)
+    sll = scipy.linalg.cho_solve(cho, np.eye(nl), check_finite=False)
+    w_last = W[npd - 3:].copy()
+    chunk = 3 * 256
+    for lo in range(0, npd, chunk):  # T = W Sigma_LL; D += T W^T blocks; GL = -T, in place
+        hi = min(npd, lo + chunk)
+        t = W[lo:hi] @ sll
+        _add_block_products(st.D[lo // 3:hi // 3], t, W[lo:hi])
+        W[lo:hi] = -t
+    t_last = -W[npd - 3:]  # T at x_last
+    Gx -= W @ w_last.T  # Z + T W_last^T, W now holding -T
+    H[3:, 3:] = sll
+    H[:3, 3:] = -t_last
+    H[3:, :3] = -t_last.T
+    H[:3, :3] = st.D[n_poses - 1]
+    return st
 
 
 def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
@@ -417,8 +517,9 @@ class Slam:
         relinearised = p.flagged and self._linearization_point_moved()
         if (inc is None or relinearised or not self.incremental or inc.steps_since_full >= REFRESH_STEPS
                 or inc.n_poses != self.n_poses - 1):
-            m = self.scratch_marginals()
-            self._inc, self._inc_owned = _state_from_scratch(m, self.landmark_ids), True
+            st = scratch_state(self.graph(), self.linearization_point(), self.landmark_ids, self.n_poses,
+                               reuse=inc if self._inc_owned else None)
+            self._inc, self._inc_owned = st, True
             self.full_recomputes += 1
             return
         if not self._inc_owned:
