@@ -422,13 +422,17 @@ class Slam:
         self._add_measurements(graph, values, i, guess, meas)
         self._update(graph, values, i + 1)
 
-    def copy(self) -> "Slam":
+    def copy(self, share_marginals: bool = True) -> "Slam":
         """An independent copy (``gtsam.ISAM2(isam)`` is the copy constructor; ISAM2 cannot be
-        pickled or deep-copied). Arrays are shared: they are replaced on update, never mutated."""
+        pickled or deep-copied). Arrays are shared: they are replaced on update, never mutated.
+        The incremental marginal state is shared until either side changes it (copy on write);
+        ``share_marginals=False`` copies it now instead."""
         new = Slam.__new__(Slam)
         new.__dict__.update(self.__dict__)
-        # the incremental state is shared until either side changes it (copy on write)
-        self._inc_owned = new._inc_owned = False
+        if share_marginals or self._inc is None:
+            self._inc_owned = new._inc_owned = False
+        else:
+            new._inc, new._inc_owned = self._inc.copy(), True
         new.isam = gtsam.ISAM2(self.isam)
         new._estimate = gtsam.Values(self._estimate)
         new.odometry = list(self.odometry)

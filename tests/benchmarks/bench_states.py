@@ -2,8 +2,9 @@
 snapshots (a decision state with its own SLAM copy, its exploration graph, and the next step).
 
 ``drive`` follows exactly the trajectory of ``TrialState.step`` (test_states.py checks it) but
-rebuilds the marginals and the virtual map only at decisions, which is what makes a 2000-pose
-state take seconds instead of minutes.
+rebuilds the virtual map only at decisions, which is what makes a 2000-pose state take seconds
+instead of minutes. (``Slam.step`` keeps the incremental marginals up to date by itself when
+nobody asks for them, so the snapshots' marginals are bit for bit those of ``TrialState.step``.)
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ from explore.virtual_map import build_virtual_map
 #: Pose counts of the 100 m snapshots: the SLAM step at ~300 and ~2000 poses, the GCN's ~500-node
 #: graph, and 1000 and 1500 for the ~5000-node batch (with 500 and 2000).
 LONG_MARKS = (300, 500, 1000, 1500, 2000)
+#: The 4000+ pose snapshot: issue 13's timing trial (100 m, random policy, trial 0), whose random
+#: stream is the random policy's own (the seeded_random trajectory of long100 ends at 3974 poses).
+RANDOM_MARK = 4500
 
 
 @dataclass(frozen=True)
@@ -81,7 +85,7 @@ def drive(state: TrialState, choose: Callable[[Candidates], int], marks: tuple[i
             out[todo.pop(0)] = snapshot(state, cands, commands[0])
         if not todo:
             return out
-        for u in commands:  # TrialState.step without the per-step marginals, E-step and metrics
+        for u in commands:  # TrialState.step without the per-step E-step and metrics
             state.sim.move(u)
             state.slam.step(u, state.sim.sense())
             state.distance += math.hypot(u[0], u[1])
@@ -117,3 +121,17 @@ def long100() -> dict[int, Snapshot]:
     decision after each of LONG_MARKS poses."""
     state, _, _ = start_trial(make_config("paper", 100), TrialSeeds(0, 100, 0))
     return drive(state, seeded_random(0), LONG_MARKS)
+
+
+def policy_random(seeds: TrialSeeds) -> Callable[[Candidates], int]:
+    """The random-frontier policy's choice (``RandomFrontier.decide``) from its own stream."""
+    rng = seeds.policy_rng("random")
+    return lambda cands: int(rng.integers(len(cands)))
+
+
+def long100_random() -> Snapshot:
+    """The 100 m random-policy trial 0 (paper profile, seeds (0, 100, 0), the policy's stream) at
+    the first decision after RANDOM_MARK poses: about 21 s of CPU to build."""
+    seeds = TrialSeeds(0, 100, 0)
+    state, _, _ = start_trial(make_config("paper", 100), seeds)
+    return drive(state, policy_random(seeds), (RANDOM_MARK,))[RANDOM_MARK]

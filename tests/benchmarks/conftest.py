@@ -43,6 +43,12 @@ def long100(single_threaded) -> dict[int, bench_states.Snapshot]:
     return bench_states.long100()
 
 
+@pytest.fixture(scope="session")
+def long100_random(single_threaded) -> bench_states.Snapshot:
+    """Built once per session, only for the 4000+ pose cases (about 21 s of CPU)."""
+    return bench_states.long100_random()
+
+
 @pytest.fixture
 def calibrated(benchmark, single_threaded):
     """``calibrated(target, rounds, setup=None, reps=1, **sizes)``: time ``target`` with
