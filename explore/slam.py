@@ -233,26 +233,100 @@ def _add_block_products(D: np.ndarray, T: np.ndarray, W: np.ndarray) -> None:  #
                 D[p, a, b] += acc
 
 
-def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
-                  n_poses: int, reuse: IncrementalState | None = None) -> IncrementalState:
-    """The incremental state recomputed from scratch: the same algebra as ``fast_marginals`` (which
-    the tests hold it to), written straight into the state's buffers: one row-major banded solve
-    for W = A^-1 B (in the landmark columns) and A^-1 E_last (in the x_last columns), then
-    T = W Sigma_LL in chunks. ``reuse``: a state nobody else holds, whose buffers are overwritten
-    (its version moves on), which saves the page faults of fresh 10 MB arrays."""
-    n_landmarks = len(landmark_ids)
-    sj = graph.linearize(values).sparseJacobian_()
-    rows = sj[0].astype(np.int64) - 1
-    cols = sj[1].astype(np.int64) - 1
-    nl, npd = 2 * n_landmarks, 3 * n_poses
-    keep = cols < nl + npd
-    J = sp.csr_matrix((sj[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npd))
-    info = (J.T @ J).tocsr()
-    A = info[nl:, nl:].tocsr()
+@numba.njit(cache=True)
+def _assemble(n_poses, Jp, odo, mp, ml, Jx, Jl, ab, C, Bm):  # pragma: no cover - compiled
+    """The information matrix from whitened Jacobian blocks: the prior Jp (3, 3) on x0, odometry
+    odo (P-1, 3, 6) = [J0 | J1] on (x_k, x_k+1), measurements Jx (N, 2, 3), Jl (N, 2, 2) on
+    (x_mp, l_ml). Writes the pose block A into ab (LAPACK upper band storage, bandwidth 5), the
+    landmark block into C (2M, 2M) and the pose-landmark blocks Jx^T Jl into Bm (N, 3, 2)."""
     u = 5
-    ab = np.zeros((u + 1, npd))
-    for k in range(u + 1):
-        ab[u - k, k:] = A.diagonal(k)
+    for a in range(3):
+        for b in range(a, 3):
+            acc = 0.0
+            for r in range(3):
+                acc += Jp[r, a] * Jp[r, b]
+            ab[u + a - b, b] += acc
+    for k in range(n_poses - 1):
+        i0 = 3 * k
+        for a in range(6):
+            for b in range(a, 6):
+                acc = 0.0
+                for r in range(3):
+                    acc += odo[k, r, a] * odo[k, r, b]
+                ab[u + a - b, i0 + b] += acc
+    for m in range(mp.shape[0]):
+        i0, l0 = 3 * mp[m], 2 * ml[m]
+        for a in range(3):
+            for b in range(a, 3):
+                acc = 0.0
+                for r in range(2):
+                    acc += Jx[m, r, a] * Jx[m, r, b]
+                ab[u + a - b, i0 + b] += acc
+            for b in range(2):
+                acc = 0.0
+                for r in range(2):
+                    acc += Jx[m, r, a] * Jl[m, r, b]
+                Bm[m, a, b] = acc
+        for a in range(2):
+            for b in range(2):
+                acc = 0.0
+                for r in range(2):
+                    acc += Jl[m, r, a] * Jl[m, r, b]
+                C[l0 + a, l0 + b] += acc
+
+
+@numba.njit(cache=True)
+def _scatter_B(W, mp, ml, Bm):  # pragma: no cover - compiled
+    """W (3P, 2M) = B, the pose-landmark block, from the per-measurement blocks (W zeroed)."""
+    for m in range(mp.shape[0]):
+        for a in range(3):
+            for b in range(2):
+                W[3 * mp[m] + a, 2 * ml[m] + b] += Bm[m, a, b]
+
+
+@numba.njit(cache=True)
+def _schur_from_blocks(S, W, mp, ml, Bm):  # pragma: no cover - compiled
+    """In place S -= B^T W, with B given by its per-measurement blocks."""
+    k = W.shape[1]
+    for m in range(mp.shape[0]):
+        i0, l0 = 3 * mp[m], 2 * ml[m]
+        for b in range(2):
+            for a in range(3):
+                c = Bm[m, a, b]
+                for j in range(k):
+                    S[l0 + b, j] -= c * W[i0 + a, j]
+
+
+def bearing_range_jacobians_whitened(poses: np.ndarray, points: np.ndarray,
+                                     weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened Jacobians of gtsam's BearingRangeFactor2D, vectorised: poses (N, 3), points (N, 2),
+    weights (2,) = 1 / (sigma_bearing, sigma_range). Returns Jx (N, 2, 3) (right perturbation of
+    the pose) and Jl (N, 2, 2). They do not depend on the measured values (the bearing error is
+    Rot2's local coordinates, whose derivative is 1)."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
+    qx, qy = c * dx + s * dy, -s * dx + c * dy
+    r2 = qx * qx + qy * qy
+    r = np.sqrt(r2)
+    n = poses.shape[0]
+    jx, jl = np.zeros((n, 2, 3)), np.empty((n, 2, 2))
+    jx[:, 0, 0], jx[:, 0, 1], jx[:, 0, 2] = qy / r2, -qx / r2, -1.0
+    jx[:, 1, 0], jx[:, 1, 1] = -qx / r, -qy / r
+    g0, g1 = -qy / r2, qx / r2
+    jl[:, 0, 0], jl[:, 0, 1] = g0 * c - g1 * s, g0 * s + g1 * c
+    jl[:, 1, 0], jl[:, 1, 1] = dx / r, dy / r
+    jx *= weights[None, :, None]
+    jl *= weights[None, :, None]
+    return jx, jl
+
+
+def _state_from_information(ab: np.ndarray, C: np.ndarray, fill_B, schur, landmark_ids: np.ndarray,
+                            n_poses: int, reuse: IncrementalState | None) -> IncrementalState:
+    """The algebra of ``fast_marginals``, written straight into an incremental state's buffers.
+    ab: the pose block A in upper band storage; C: the landmark block; fill_B(W) writes B into the
+    zeroed (3P, 2M) W; schur(S, W) subtracts B^T W from S = C (after W = A^-1 B)."""
+    n_landmarks = len(landmark_ids)
+    nl, npd = 2 * n_landmarks, 3 * n_poses
     ub = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
     if reuse is not None and reuse.fits(n_poses, n_landmarks):
         st = reuse
@@ -268,12 +342,11 @@ def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landm
     if nl == 0:
         H[:3, :3] = st.D[n_poses - 1]
         return st
-    B = info[nl:, :nl].tocoo()
     W[:] = 0.0
-    W[B.row, B.col] = B.data
+    fill_B(W)
     _band_solve_rows(ub, W)  # W = A^-1 B
-    C = info[:nl, :nl].toarray()
-    S = C - info[:nl, nl:] @ W
+    S = C.copy()
+    schur(S, W)
     S = 0.5 * (S + S.T)
     cho = scipy.linalg.cho_factor(S, check_finite=False)
     sll = scipy.linalg.cho_solve(cho, np.eye(nl), check_finite=False)
@@ -291,6 +364,39 @@ def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landm
     H[3:, :3] = -t_last.T
     H[:3, :3] = st.D[n_poses - 1]
     return st
+
+
+def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
+                  n_poses: int, reuse: IncrementalState | None = None) -> IncrementalState:
+    """The incremental state from scratch, from gtsam's linearisation of the whole graph (as
+    ``fast_marginals``): one row-major banded solve for W = A^-1 B (in the landmark columns) and
+    A^-1 E_last (in the x_last columns), then T = W Sigma_LL in chunks. ``reuse``: a state nobody
+    else holds, whose buffers are overwritten (its version moves on), which saves the page faults
+    of fresh 10 MB arrays. ``Slam`` assembles the same matrix from cached Jacobians instead
+    (``Slam.recompute_state``)."""
+    n_landmarks = len(landmark_ids)
+    sj = graph.linearize(values).sparseJacobian_()
+    rows = sj[0].astype(np.int64) - 1
+    cols = sj[1].astype(np.int64) - 1
+    nl, npd = 2 * n_landmarks, 3 * n_poses
+    keep = cols < nl + npd
+    J = sp.csr_matrix((sj[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npd))
+    info = (J.T @ J).tocsr()
+    A = info[nl:, nl:].tocsr()
+    u = 5
+    ab = np.zeros((u + 1, npd))
+    for k in range(u + 1):
+        ab[u - k, k:] = A.diagonal(k)
+    B = info[nl:, :nl].tocoo()
+    Bt = info[:nl, nl:]
+
+    def fill_B(W):
+        W[B.row, B.col] = B.data
+
+    def schur(S, W):
+        S -= Bt @ W
+
+    return _state_from_information(ab, info[:nl, :nl].toarray(), fill_B, schur, landmark_ids, n_poses, reuse)
 
 
 def exact_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landmark_ids: np.ndarray,
@@ -332,13 +438,20 @@ class Slam:
         self._inc_owned = True
         self._pending: _Pending | None = None
         self.full_recomputes = 0
+        self.odometry_relinearised = 0  # odometry factors whose cached Jacobian had to be redone
         # iSAM2's linearisation point as last checked, and the variables inserted since (the values
         # they were inserted with): to tell whether a step flagged for relinearisation changed it
         self._lin_ref = (np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty((0, 2)))
         self._unchecked: list[gtsam.Values] = []
+        # whitened odometry Jacobians [J0 | J1] at the linearisation point, factor k on (x_k, x_k+1),
+        # valid where _odo_ok (cleared when either pose's linearisation point moves)
+        self._odo_factors: list = []
+        self._odo_J = np.zeros((64, 3, 6))
+        self._odo_ok = np.zeros(64, dtype=bool)
         m, s = cfg.motion, cfg.sensor
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta]))
         self._meas_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s.sigma_bearing, s.sigma_range]))
+        self._meas_weights = 1.0 / np.array([s.sigma_bearing, s.sigma_range])
         prior_info = np.diag(1.0 / np.square(np.asarray(m.prior_sigmas)))
         self._prior_noise = gtsam.noiseModel.Gaussian.Information(prior_info)
         self.isam = gtsam.ISAM2()
@@ -353,7 +466,8 @@ class Slam:
         self._marginals: Marginals | None = None
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         pose0 = np.asarray(prior_pose, dtype=float)
-        graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose0), self._prior_noise))
+        self._prior_factor = gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose0), self._prior_noise)
+        graph.add(self._prior_factor)
         values.insert(X(0), gtsam.Pose2(*pose0))
         self._add_measurements(graph, values, 0, pose0, first)
         self._update(graph, values, 1)
@@ -415,7 +529,15 @@ class Slam:
         i = self.n_poses
         u = np.asarray(u, dtype=float)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(*u), self._odom_noise))
+        odo = gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(*u), self._odom_noise)
+        graph.add(odo)
+        self._odo_factors.append(odo)
+        if len(self._odo_factors) > self._odo_ok.shape[0]:
+            cap = 2 * len(self._odo_factors)
+            J, ok = np.zeros((cap, 3, 6)), np.zeros(cap, dtype=bool)
+            J[:self._odo_ok.shape[0]], ok[:self._odo_ok.shape[0]] = self._odo_J, self._odo_ok
+            self._odo_J, self._odo_ok = J, ok
+        self._odo_ok[i - 1] = False
         guess = compose(self.poses[-1], u)
         values.insert(X(i), gtsam.Pose2(*guess))
         self.odometry.append(u)
@@ -437,6 +559,8 @@ class Slam:
         new._estimate = gtsam.Values(self._estimate)
         new.odometry = list(self.odometry)
         new._unchecked = list(self._unchecked)
+        new._odo_factors = list(self._odo_factors)
+        new._odo_J, new._odo_ok = self._odo_J.copy(), self._odo_ok.copy()
         new.meas_pose, new.meas_landmark = list(self.meas_pose), list(self.meas_landmark)
         new.meas_bearing, new.meas_range = list(self.meas_bearing), list(self.meas_range)
         return new
@@ -487,29 +611,57 @@ class Slam:
 
     def _linearization_point_moved(self) -> bool:
         """Whether iSAM2's linearisation point differs from the one last checked plus the values
-        the variables inserted since came with; takes the current one as the new reference."""
+        the variables inserted since came with; takes the current one as the new reference and
+        drops the cached odometry Jacobians of the poses that moved."""
         lp = self.linearization_point()
         poses = gtsam.utilities.extractPose2(lp).reshape(-1, 3)
         lms = gtsam.utilities.extractPoint2(lp).reshape(-1, 2)  # key order = id order
         ids = self.landmark_ids
         ref_poses, ref_ids, ref_lms = self._lin_ref
-        moved = not (np.array_equal(poses[:ref_poses.shape[0]], ref_poses)
-                     and np.array_equal(lms[np.searchsorted(ids, ref_ids)], ref_lms))
+        exp_poses, exp_lms = np.full_like(poses, np.nan), np.full_like(lms, np.nan)
+        exp_poses[:ref_poses.shape[0]] = ref_poses
+        exp_lms[np.searchsorted(ids, ref_ids)] = ref_lms
         for values in self._unchecked:
-            if moved:
-                break
             for key in values.keys():
                 sym = gtsam.Symbol(key)
                 if chr(sym.chr()) == "x":
                     p = values.atPose2(key)
-                    moved = not np.array_equal(poses[sym.index()], [p.x(), p.y(), p.theta()])
+                    exp_poses[sym.index()] = (p.x(), p.y(), p.theta())
                 else:
-                    moved = not np.array_equal(lms[np.searchsorted(ids, sym.index())], values.atPoint2(key))
-                if moved:
-                    break
+                    exp_lms[np.searchsorted(ids, sym.index())] = values.atPoint2(key)
+        moved_poses = np.any(poses != exp_poses, axis=1)
+        moved = bool(moved_poses.any() or np.any(lms != exp_lms))
+        n_odo = len(self._odo_factors)
+        self._odo_ok[:n_odo] &= ~(moved_poses[:n_odo] | moved_poses[1:n_odo + 1])
         self._lin_ref = (poses, ids, lms)
         self._unchecked = []
         return moved
+
+    def recompute_state(self, reuse: IncrementalState | None = None) -> IncrementalState:
+        """The incremental state recomputed from scratch at the linearisation point (what a step
+        where iSAM2 relinearised takes): the information matrix assembled from the cached odometry
+        Jacobians (gtsam relinearises the factors of poses that moved), gtsam's prior Jacobian and
+        the bearing-range Jacobians in closed form, then the algebra of ``fast_marginals``."""
+        lp = self.linearization_point()
+        poses = gtsam.utilities.extractPose2(lp).reshape(-1, 3)
+        lms = gtsam.utilities.extractPoint2(lp).reshape(-1, 2)
+        n_odo = len(self._odo_factors)
+        for k in np.flatnonzero(~self._odo_ok[:n_odo]).tolist():
+            self._odo_J[k] = self._odo_factors[k].linearize(lp).jacobian()[0]
+            self._odo_ok[k] = True
+            self.odometry_relinearised += 1
+        Jp = self._prior_factor.linearize(lp).jacobian()[0]
+        mp = np.asarray(self.meas_pose, dtype=np.int64)
+        ml = np.searchsorted(self.landmark_ids, np.asarray(self.meas_landmark, dtype=np.int64))
+        Jx, Jl = bearing_range_jacobians_whitened(poses[mp], lms[ml], self._meas_weights)
+        n_poses, nl = self.n_poses, 2 * self.n_landmarks
+        ab = np.zeros((6, 3 * n_poses))
+        C = np.zeros((nl, nl))
+        Bm = np.empty((mp.size, 3, 2))
+        _assemble(n_poses, Jp, self._odo_J[:n_odo], mp, ml, Jx, Jl, ab, C, Bm)
+        return _state_from_information(ab, C, lambda W: _scatter_B(W, mp, ml, Bm),
+                                       lambda S, W: _schur_from_blocks(S, W, mp, ml, Bm),
+                                       self.landmark_ids, n_poses, reuse)
 
     def _advance(self) -> None:
         """Apply the pending step to the incremental state, or recompute it (module doc)."""
@@ -521,8 +673,7 @@ class Slam:
         relinearised = p.flagged and self._linearization_point_moved()
         if (inc is None or relinearised or not self.incremental or inc.steps_since_full >= REFRESH_STEPS
                 or inc.n_poses != self.n_poses - 1):
-            st = scratch_state(self.graph(), self.linearization_point(), self.landmark_ids, self.n_poses,
-                               reuse=inc if self._inc_owned else None)
+            st = self.recompute_state(reuse=inc if self._inc_owned else None)
             self._inc, self._inc_owned = st, True
             self.full_recomputes += 1
             return
@@ -534,6 +685,7 @@ class Slam:
         jf = factors.at(0).linearize(lp)
         A, _ = jf.jacobian()
         inc.add_pose(A[:, 0:3], A[:, 3:6])
+        self._odo_J[self.n_poses - 2], self._odo_ok[self.n_poses - 2] = A, True
         rows, lms = [], []
         for k in range(1, factors.size()):
             f = factors.at(k)

@@ -1,7 +1,7 @@
 """SLAM step with marginal recovery: one iSAM2 update and every pose's and landmark's marginal
 (``Slam.step`` + ``Slam.marginals``, the incremental path of explore/slam.py) at about 300, 2000
 and 4500 poses; the from-scratch recompute that steps where iSAM2 relinearised take
-(``scratch_state``) at 2000 and 4500 poses; and the scratch reference ``fast_marginals`` alone,
+(``Slam.recompute_state``) at 2000 and 4500 poses; and the scratch reference ``fast_marginals`` alone,
 so that a slowdown of the marginal recovery is not diluted by the iSAM2 update."""
 
 import numpy as np
@@ -40,15 +40,20 @@ def test_slam_step_marginals(calibrated, request, poses):
 
 
 @pytest.mark.parametrize("poses", [2000, 4500])
-def test_scratch_state(calibrated, request, poses):
-    slam = _snap(request, poses).decision.slam
-    ref = _snap(request, poses).decision.marginals
-    graph, values = slam.graph(), slam.linearization_point()
+def test_recompute_state(calibrated, request, poses):
+    """The from-scratch recompute of a step where iSAM2 relinearised (``Slam.recompute_state``:
+    cached odometry Jacobians, closed-form bearing-range ones, the banded algebra), on a copy of
+    the snapshot's SLAM with every cached Jacobian valid (a real relinearisation also redoes the
+    odometry Jacobians of the poses that moved: 15 in the median at 4000+ poses, about 0.3 ms)."""
+    snap = _snap(request, poses)
+    slam, ref = snap.decision.slam.copy(), snap.decision.marginals
     work = IncrementalState(slam.n_poses, slam.n_landmarks)  # the buffers a recompute reuses
-    st = calibrated(lambda: scratch_state(graph, values, slam.landmark_ids, slam.n_poses, reuse=work), rounds=25,
-                    poses=slam.n_poses, landmarks=slam.n_landmarks, factors=graph.size())
+    st = calibrated(lambda: slam.recompute_state(reuse=work), rounds=25, poses=slam.n_poses,
+                    landmarks=slam.n_landmarks, factors=slam.graph().size())
     assert st is work
     np.testing.assert_allclose(st.D, ref.pose_cov, rtol=RTOL, atol=ATOL)
+    ref_st = scratch_state(slam.graph(), slam.linearization_point(), slam.landmark_ids, slam.n_poses)
+    np.testing.assert_allclose(st.H, ref_st.H, rtol=RTOL, atol=ATOL)
 
 
 @pytest.mark.parametrize("poses", [300, 2000])

@@ -24,7 +24,7 @@ from explore.episode import TrialSeeds, start_trial
 from explore.planner import plan
 from explore.policies import DecisionState, RandomFrontier
 from explore.robot import Measurements
-from explore.slam import REFRESH_STEPS, Slam, exact_marginals
+from explore.slam import REFRESH_STEPS, Slam, bearing_range_jacobians_whitened, exact_marginals, scratch_state
 from explore.virtual_map import build_virtual_map
 
 RTOL, ATOL = 1e-6, 1e-12
@@ -237,3 +237,43 @@ def test_refresh_bound_is_applied():
         slam.marginals()
     assert slam.full_recomputes == 2
     assert_same(slam.marginals(), slam.exact_marginals())
+
+
+def test_closed_form_bearing_range_jacobians_match_gtsam(rng):
+    """At residuals that are not zero (the linearisation point is not where the measurements were
+    taken), against gtsam's own linearisation of BearingRangeFactor2D, whitened."""
+    sig = np.array([0.008727, 0.02])
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    poses = np.column_stack([rng.uniform(-20, 20, (30, 2)), rng.uniform(-np.pi, np.pi, 30)])
+    points = poses[:, :2] + rng.uniform(-6, 6, (30, 2))
+    jx, jl = bearing_range_jacobians_whitened(poses, points, 1.0 / sig)
+    for k in range(30):
+        f = gtsam.BearingRangeFactor2D(X(0), gtsam.symbol("l", 0), gtsam.Rot2(rng.uniform(-3, 3)),
+                                       rng.uniform(0.5, 6), noise)
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*poses[k]))
+        v.insert(gtsam.symbol("l", 0), points[k])
+        A = f.linearize(v).jacobian()[0]
+        np.testing.assert_allclose(jx[k], A[:, 0:3], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(jl[k], A[:, 3:5], rtol=1e-9, atol=1e-9)
+
+
+def test_recompute_from_cached_jacobians_matches_gtsams_linearisation():
+    """After a long trial's relinearisations: every cached odometry Jacobian still valid equals
+    gtsam's at the current linearisation point, and the recompute equals scratch_state's (gtsam
+    linearising the whole graph) on every array of the state."""
+    slam = drive_random(make_config("paper", 60), TrialSeeds(5, 60, 1), 603, lambda s: s.marginals())
+    lp = slam.linearization_point()
+    n_odo = slam.n_poses - 1
+    ok = slam._odo_ok[:n_odo]
+    assert ok.sum() > 0.5 * n_odo
+    # iSAM2 moved poses of odometry factors cached earlier (those were relinearised by gtsam)
+    assert slam.odometry_relinearised > 20 and slam.full_recomputes > 5
+    for k in np.flatnonzero(ok).tolist():
+        np.testing.assert_allclose(slam._odo_J[k], slam._odo_factors[k].linearize(lp).jacobian()[0],
+                                   rtol=0, atol=1e-12)
+    a = slam.recompute_state()
+    b = scratch_state(slam.graph(), lp, slam.landmark_ids, slam.n_poses)
+    for x, y in ((a.D, b.D), (a.Gx, b.Gx), (a.GL, b.GL), (a.H, b.H)):
+        np.testing.assert_allclose(x, y, rtol=RTOL, atol=ATOL * 1e3 * np.abs(y).max())
+    assert a.order == b.order == slam.landmark_ids.tolist()
