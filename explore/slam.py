@@ -4,8 +4,10 @@ The marginals are those of the linear system at iSAM2's linearisation point
 (``isam.getLinearizationPoint()``), what iSAM2's own ``marginalCovariance`` and the authors'
 FastMarginals compute (docs/metrics.md says why). By default ``Slam.marginals`` updates them
 incrementally from one step to the next (``explore.incremental``: exact low-rank updates through
-the variables the new factors touch) and recomputes them from scratch with ``fast_marginals`` in a
-step where iSAM2 relinearised any variable. ``Slam(..., incremental=False)`` recomputes every step.
+the variables the new factors touch) and recomputes them from scratch (``Slam.recompute_state``:
+the algebra below, on an information matrix assembled from cached Jacobians) in a step where
+iSAM2 moved its linearisation point. ``Slam(..., incremental=False)`` recomputes every step.
+docs/performance.md has the measurements behind these choices.
 
 Scratch path for the marginals (``fast_marginals``). The factor graph is a chain of poses (prior on
 x0, odometry between consecutive poses) plus pose-landmark bearing-range factors, so the
