@@ -135,7 +135,7 @@ def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bu
 
 
 def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
-    import torch  # noqa: F401 (loaded so that pin_threads sets its thread count)
+    import torch  # loaded first, so that pin_threads sets its thread count
 
     from explore.episode import TrialSeeds, run_episode
     from explore.gcn import GCNPolicy, make_batch

@@ -113,22 +113,21 @@ def test_grid_logged_only_when_it_changes(base_run):
     assert 1 <= rows < n_steps
 
 
-def test_logging_cost_is_a_small_part_of_a_trial(tmp_path):
-    """A warm 40 m trial with and without the recorder, in this process. The target is 10 % of
-    the trial's wall time; the bound here is looser so a busy CI machine does not fail it, and the
-    measured fraction is reported by the harness in trials.parquet (record_time_s)."""
+def test_a_recording_is_small_verified_and_accounts_for_its_time(tmp_path):
+    """A 40 m recording stays far below 5 MB, is verified and checksummed when written, and the
+    recorder's own time is measured (the harness reports it as record_time_s in trials.parquet;
+    timings are measured there and in docs/benchmarks.md, never asserted in a unit test)."""
+    import hashlib
+
     cfg = make_config("paper", 40)
-    run_trial(cfg, 0, 0, "nearest")  # numba and rerun warm-up
-    Recorder(tmp_path / "warm.rrd", recording_id="warm", recording_name="warm").close()
-    bare = min(run_trial(cfg, 0, 1, "nearest").wall_time_s for _ in range(2))
-    fractions = []
-    for _ in range(2):
-        rec = Recorder(tmp_path / "t.rrd", recording_id="t", recording_name="t", properties={"config": cfg.to_dict()})
-        t0 = time.perf_counter()
-        run_trial(cfg, 0, 1, "nearest", rec)
-        fractions.append(rec.time_s / (time.perf_counter() - t0))
-    assert min(fractions) < 0.2, (fractions, bare)
+    rec = Recorder(tmp_path / "t.rrd", recording_id="t", recording_name="t", properties={"config": cfg.to_dict()})
+    t0 = time.perf_counter()
+    run_trial(cfg, 0, 1, "nearest", rec)
+    total = time.perf_counter() - t0
+    assert rec.closed and 0 < rec.time_s < total
     assert (tmp_path / "t.rrd").stat().st_size < 5_000_000
+    assert rec.finish() == hashlib.sha256((tmp_path / "t.rrd").read_bytes()).hexdigest()
+    assert not list(tmp_path.glob(".*.tmp"))
 
 
 # -- helpers ------------------------------------------------------------------------------------

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from bench.errors import UsageError
 from bench.timing import BUCKET_KEYS, parse_split
-from bench.runner import UsageError
-from harness_helpers import invoke
+from tests.bench.harness_helpers import invoke
 
 
 @pytest.mark.parametrize("args, needle", [

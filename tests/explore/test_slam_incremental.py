@@ -211,7 +211,7 @@ def test_marginals_equal_isam2s_own():
     """iSAM2's marginalCovariance reads its Bayes tree, the factorisation at its linearisation point:
     the same marginals, to round-off, in the same (body) frame."""
     state, _, _ = start_trial(make_config("paper", 40), TrialSeeds(7, 40, 3))
-    from conftest import advance
+    from tests.explore.helpers import advance
 
     advance(state, 10)
     slam = state.slam
