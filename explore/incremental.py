@@ -101,14 +101,14 @@ class IncrementalState:
         self.D[:], self.Gx[:], self.GL[:], self.H[:] = D, Gx, GL, H
 
     @classmethod
-    def from_arrays(cls, pose_cov: np.ndarray, G: np.ndarray, H: np.ndarray, order: list[int]) -> "IncrementalState":
+    def from_arrays(cls, pose_cov: np.ndarray, G: np.ndarray, H: np.ndarray, order: list[int]) -> IncrementalState:
         """From D (P, 3, 3), G (3P, 3 + 2M), H and the landmark ids of G's landmark columns."""
         new = cls(pose_cov.shape[0], len(order))
         new.D[:], new.Gx[:], new.GL[:], new.H[:] = pose_cov, G[:, :3], G[:, 3:], H
         new.order = [int(j) for j in order]
         return new
 
-    def copy(self) -> "IncrementalState":
+    def copy(self) -> IncrementalState:
         """An independent copy, with room for the next few hundred poses."""
         new = IncrementalState.__new__(IncrementalState)
         new.__dict__.update(self.__dict__)

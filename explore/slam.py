@@ -546,7 +546,7 @@ class Slam:
         self._add_measurements(graph, values, i, guess, meas)
         self._update(graph, values, i + 1)
 
-    def copy(self, share_marginals: bool = True) -> "Slam":
+    def copy(self, share_marginals: bool = True) -> Slam:
         """An independent copy (``gtsam.ISAM2(isam)`` is the copy constructor; ISAM2 cannot be
         pickled or deep-copied). Arrays are shared: they are replaced on update, never mutated.
         The incremental marginal state is shared until either side changes it (copy on write);

@@ -240,7 +240,8 @@ def test_ray_missing_is_one_line_and_exit_2(tmp_path, monkeypatch):
     (["--executor", "local", "--address", "auto"], "--address is for --executor ray, not local"),
     (["--executor", "ray", "--address", "nohost"], "--address must be auto or HOST:PORT, got 'nohost'"),
     (["--executor", "ray", "--address", "127.0.0.1:70000"], "--address must be auto or HOST:PORT"),
-    (["--executor", "dask"], "Invalid value for '--executor': Value error, 'dask' is not one of 'serial', 'local', 'ray'"),
+    (["--executor", "dask"],
+     "Invalid value for '--executor': Value error, 'dask' is not one of 'serial', 'local', 'ray'"),
 ])
 def test_executor_bad_input(tmp_path, args, message):
     if "ray" in args and not ray_available():

@@ -10,8 +10,8 @@ nobody asks for them, so the snapshots' marginals are bit for bit those of ``Tri
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

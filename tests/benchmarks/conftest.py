@@ -9,13 +9,13 @@ a collection marker, so none of these fixtures is built then). The gate (``.ci/g
 from __future__ import annotations
 
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import pytest
 
+from explore.episode import warmup
 from tests.benchmarks import bench_states
 from tests.benchmarks.bench_calibration import calibration_workload
-from explore.episode import warmup
 
 
 @pytest.fixture(scope="session")

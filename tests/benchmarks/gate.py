@@ -9,10 +9,10 @@ benchmark's ratios with the committed baseline (tests/benchmarks/baseline.json).
 
 A benchmark fails when its ratio is more than ``--threshold`` (1.5) times its baseline ratio in two
 of up to three runs: the full run, then reruns of just the benchmarks that tripped until two runs
-agree (noise rarely strikes the same benchmark twice; a real slowdown does every time). A benchmark with no baseline, or a baseline entry
-with no benchmark, fails too: the baseline must describe the suite. Exit codes: 0 pass, 1 a
-benchmark is slower (or the suite and the baseline disagree), 2 bad input or the suite itself
-failed.
+agree (noise rarely strikes the same benchmark twice; a real slowdown does every time). A benchmark
+with no baseline, or a baseline entry with no benchmark, fails too: the baseline must describe the
+suite. Exit codes: 0 pass, 1 a benchmark is slower (or the suite and the baseline disagree), 2 bad
+input or the suite itself failed.
 """
 
 from __future__ import annotations

@@ -4,11 +4,11 @@ independent of the state it was taken from. Plain tests: they run in the normal 
 
 import numpy as np
 
-from tests.benchmarks.bench_states import drive, nearest, seeded_random, snapshot
 from explore.config import make_config
 from explore.episode import TrialSeeds, start_trial
 from explore.graph import build_graph
 from explore.planner import plan
+from tests.benchmarks.bench_states import drive, nearest, seeded_random, snapshot
 
 
 def _by_trial_state(cfg, seeds, choose, n_poses):

@@ -5,7 +5,6 @@ only by floating-point round-off; a relative tolerance of 1e-6 on every block (w
 floor of 1e-12) leaves room for conditioning (the x0 prior has sigma 1.7e-4 rad) and nothing else.
 """
 
-import gtsam
 import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X

@@ -232,7 +232,7 @@ def test_refresh_bound_is_applied():
     cfg = make_config("paper", 40)
     empty = Measurements(np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
     slam = Slam(cfg, np.array([1.0, 2.0, 0.3]), empty)
-    for k in range(REFRESH_STEPS + 5):
+    for _ in range(REFRESH_STEPS + 5):
         slam.step(np.array([0.5, 0.0, 0.01]), empty)
         slam.marginals()
     assert slam.full_recomputes == 2
