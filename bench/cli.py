@@ -476,11 +476,18 @@ def run_status(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A ru
 
 @app.command("policies")
 def list_policies() -> None:
-    """List the registered policies."""
-    from explore.registry import policy_names
+    """List the registered policies (built-ins and plugins) and where each comes from."""
+    from bench.worker import PluginError, load_plugins
+    from explore.registry import describe_source, policy_names
 
-    for p in policy_names():
-        typer.echo(p)
+    try:
+        load_plugins()
+    except PluginError as exc:
+        _fail(f"cannot load a plugin: {exc}")
+    names = policy_names()
+    width = max(len(n) for n in names)
+    for p in names:
+        typer.echo(f"{p:<{width}}  {describe_source(p)}")
 
 
 if __name__ == "__main__":  # python -m bench.cli

@@ -27,8 +27,8 @@ from explore.policies import Decision, DecisionState  # noqa: E402
 
 class CheckedEM(EMPolicy):
     """The fast EM policy that also evaluates the exact reference at every decision: at the
-    belief-mode estimate (what the fast path claims to compute) and, to show the size of the
-    linearisation-point effect, at iSAM2's relinearised estimate."""
+    linearisation point the fast path uses (iSAM2's, where every marginal is taken: docs/metrics.md)
+    and, to show the size of the linearisation-point effect, at iSAM2's relinearised estimate."""
 
     def __init__(self, cfg, rng) -> None:
         super().__init__(cfg, rng)
@@ -59,7 +59,7 @@ def agree(sizes: list[float], trials: int, seed: int, profile: str) -> None:
     a = np.array(rows, dtype=float)
     multi = a[:, 2] > 1
     print(f"\n{len(a)} decision states ({int(multi.sum())} with more than one candidate), {profile} profile")
-    for name, c in (("exact at the belief estimate", 4), ("exact at iSAM2's relinearised estimate", 7)):
+    for name, c in (("exact at the linearisation point", 4), ("exact at iSAM2's relinearised estimate", 7)):
         same = a[:, 3] == a[:, c]
         print(f"{name}: same choice {int(same.sum())}/{len(a)} (with >1 candidate "
               f"{int(same[multi].sum())}/{int(multi.sum())}); max |fast - exact| / reward range: median "

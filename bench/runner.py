@@ -41,9 +41,9 @@ from bench.files import versions
 from bench.parse import check_name, parse_int, parse_list, parse_seed
 from bench.store import RunFolder, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
-from bench.worker import load_plugins
+from bench.worker import PluginError, load_plugins
 from explore.config import PROFILES, Config, make_config
-from explore.registry import make_policy, policy_names
+from explore.registry import make_policy, policy_names, policy_source
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
@@ -145,13 +145,12 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
              workers: str | int | None = None, executor: str = "local", record: bool = True,
              em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None) -> RunPlan:
     """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
-    UsageError before writing anything, except creating ``out`` when it is missing. The plugin
-    modules of ``$EXPLORE_BENCH_PLUGINS`` are imported first (their policies are then known)."""
+    UsageError before writing anything, except creating ``out`` when it is missing. The plugins
+    (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then known)."""
     try:
         load_plugins()
-    except Exception as exc:  # a plugin that cannot be imported is bad input
-        raise UsageError(f"cannot import a plugin of $EXPLORE_BENCH_PLUGINS: {type(exc).__name__}: "
-                         f"{exc}".splitlines()[0]) from None
+    except PluginError as exc:  # a plugin that cannot be loaded is bad input
+        raise UsageError(f"cannot load a plugin: {exc}") from None
     if profile not in PROFILES:
         raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     n_trials = parse_int(trials, "--trials", 1, MAX_TRIALS)
@@ -338,7 +337,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
              argv: list[str] | None) -> RunOutcome:
     vers = versions()
     session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
-               "executor": plan.executor, "workers": plan.workers, "pid": os.getpid()}
+               "executor": plan.executor, "workers": plan.workers, "pid": os.getpid(),
+               "policies": {p: policy_source(p) for p in plan.request.policies}}
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()

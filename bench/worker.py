@@ -74,15 +74,52 @@ def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
                 os.environ[k] = v
 
 
+#: The entry-point group of policy plugins: ``name = "module:factory"``.
+ENTRY_POINT_GROUP = "explore_bench.policies"
+_LOADED: set[str] = set()
+
+
+class PluginError(Exception):
+    """A plugin cannot be loaded: the message names the entry point or module and says why."""
+
+
 def load_plugins() -> list[str]:
-    """Import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated), in order, and
-    return their names. A plugin registers its policies on import (``explore.registry.register``);
-    since every worker calls this before its first job, a plugin's policy exists in spawned workers
-    and on Ray nodes too (the module must be importable there). Raises ImportError."""
-    names = [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]
-    for name in names:
-        importlib.import_module(name)
-    return names
+    """Register the policies of every installed package's ``explore_bench.policies`` entry points
+    (``[project.entry-points."explore_bench.policies"] mypolicy = "mypkg.module:factory"``), then
+    import every module named in ``$EXPLORE_BENCH_PLUGINS`` (comma-separated; such a module calls
+    ``explore.registry.register`` itself). Every command and every worker (local pool, Ray) calls
+    this first, so all of them know the same policies. Returns the names of what was loaded; raises
+    PluginError (one line) for a missing module, an import error or a name that is taken."""
+    from importlib import metadata
+
+    from explore import registry
+
+    loaded = []
+    for ep in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+        where = f"entry point {ep.name} = {ep.value!r}"
+        if f"ep:{ep.name}" in _LOADED:
+            continue
+        try:
+            factory = ep.load()
+        except Exception as exc:  # the module is missing or raises on import
+            raise PluginError(f"{where}: {type(exc).__name__}: {exc}".splitlines()[0]) from None
+        dist = getattr(ep, "dist", None)
+        source = {"kind": "plugin", "module": ep.value, "distribution": dist.name if dist else "",
+                  "version": dist.version if dist else ""}
+        try:
+            registry.register(ep.name, factory, source=source)
+        except ValueError as exc:
+            raise PluginError(f"{where}: {exc}") from None
+        _LOADED.add(f"ep:{ep.name}")
+        loaded.append(ep.name)
+    for name in [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:
+            raise PluginError(f"module {name} of ${PLUGINS_ENV}: {type(exc).__name__}: {exc}".splitlines()[0]) \
+                from None
+        loaded.append(name)
+    return loaded
 
 
 def _die_with_parent() -> None:

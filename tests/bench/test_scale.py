@@ -278,8 +278,9 @@ def test_plugin_that_cannot_be_imported_is_bad_input(tmp_path, monkeypatch):
     monkeypatch.setenv(PLUGINS_ENV, "no_such_plugin_module")
     run = invoke("run", "--trials", "1", "--policies", "nearest", "--out", str(tmp_path), "--name", "r")
     assert run.exit_code == 2
-    assert run.stderr.strip() == ("explore-bench: error: cannot import a plugin of $EXPLORE_BENCH_PLUGINS: "
-                                  "ModuleNotFoundError: No module named 'no_such_plugin_module'")
+    assert run.stderr.strip() == ("explore-bench: error: cannot load a plugin: module no_such_plugin_module of "
+                                  "$EXPLORE_BENCH_PLUGINS: ModuleNotFoundError: No module named "
+                                  "'no_such_plugin_module'")
     assert not (tmp_path / "r").exists()
 
 
