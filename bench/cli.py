@@ -191,28 +191,45 @@ def dataset(
 @app.command()
 def train(
     data: Path = typer.Argument(..., help="A dataset folder made by `explore-bench dataset`."),
-    out: Path = typer.Option(Path("recordings/gcn/gcn.pt"), "--out", help="Weight file to write."),
-    rounds: int = typer.Option(20, "--rounds", help="Rounds: a new random batch of graphs each."),
-    batch_graphs: int = typer.Option(32, "--batch-graphs", help="Graphs per batch."),
-    epochs: int = typer.Option(500, "--epochs", help="Optimisation steps on each batch."),
-    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate."),
-    hidden: int = typer.Option(1000, "--hidden", help="Hidden units of the first convolution."),
-    loss_nodes: str = typer.Option("all", "--loss-nodes", help="all (labels of poses/landmarks are 0) or frontiers."),
+    model: str = typer.Option("gcn", "--model", help="gcn (the paper's GCN) or gnn (message passing + DAgger)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Weight file to write (default recordings/<model>/<model>.pt)."),
+    rounds: int = typer.Option(20, "--rounds", help="gcn: rounds, a new random batch of graphs each."),
+    batch_graphs: Optional[int] = typer.Option(None, "--batch-graphs", help="Graphs (decisions) per batch (gcn 32, gnn 64)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="gcn: steps per batch (500); gnn: epochs of the first fit (8)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (gcn 1e-3, gnn 2e-3)."),
+    hidden: Optional[int] = typer.Option(None, "--hidden", help="Hidden units (gcn 1000, gnn 32)."),
+    loss_nodes: str = typer.Option("all", "--loss-nodes", help="gcn: all (labels of poses/landmarks are 0) or frontiers."),
+    dagger_rounds: int = typer.Option(3, "--dagger-rounds", help="gnn: DAgger rounds after the teacher fit."),
+    dagger_maps: int = typer.Option(100, "--dagger-maps", help="gnn: fresh training maps rolled out per round."),
+    beta: float = typer.Option(0.5, "--beta", help="gnn: teacher-control probability of round 1 (falls to 0)."),
+    epochs_warm: int = typer.Option(3, "--epochs-warm", help="gnn: epochs on all data after each round."),
+    workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="gnn: rollout processes (default: cores)."),
     heldout: float = typer.Option(0.1, "--heldout", help="Fraction of maps held out for evaluation."),
     seed: int = typer.Option(0, "--seed", help="Training seed."),
 ) -> None:
-    """Train the GCN (the paper's schedule by default); write weights, loss curve and model card."""
-    from bench.training import train_from_dataset
-    from explore.gcn import TrainConfig
-
-    if min(rounds, batch_graphs, epochs, hidden) < 1 or lr <= 0 or not (0 <= heldout < 1):
-        _fail("--rounds, --batch-graphs, --epochs, --hidden must be >= 1, --lr > 0, --heldout in [0, 1)")
-    if loss_nodes not in ("all", "frontiers"):
-        _fail(f"--loss-nodes must be all or frontiers, got {loss_nodes!r}")
+    """Train a learned policy on a dataset; write weights and a model card (gcn: the paper's schedule
+    by default; gnn: a teacher fit and DAgger rounds, resumed from <out stem>.dagger/ when run again)."""
+    if model not in ("gcn", "gnn"):
+        _fail(f"--model must be gcn or gnn, got {model!r}")
+    out = out if out is not None else Path(f"recordings/{model}/{model}.pt")
     if out.exists() and out.is_dir():
         _fail(f"--out {out} is a folder; give a file name")
     if not (data / "dataset.json").is_file():
         _fail(f"{data} is not a dataset folder (no dataset.json)")
+    if not (0 <= heldout < 1):
+        _fail("--heldout must be in [0, 1)")
+    if model == "gnn":
+        _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers, heldout,
+                   seed)
+        return
+    from bench.training import train_from_dataset
+    from explore.gcn import TrainConfig
+
+    epochs, lr, hidden, batch_graphs = epochs or 500, lr or 1e-3, hidden or 1000, batch_graphs or 32
+    if min(rounds, batch_graphs, epochs, hidden) < 1 or lr <= 0:
+        _fail("--rounds, --batch-graphs, --epochs, --hidden must be >= 1, --lr > 0")
+    if loss_nodes not in ("all", "frontiers"):
+        _fail(f"--loss-nodes must be all or frontiers, got {loss_nodes!r}")
     tc = TrainConfig(rounds=rounds, batch_graphs=batch_graphs, epochs_per_round=epochs, lr=lr, hidden=hidden,
                      loss_nodes=loss_nodes, seed=seed)
     err = Console(stderr=True)
@@ -234,6 +251,54 @@ def train(
         typer.echo(f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
                    f"random {h['random']:.3f}, nearest {h['nearest']:.3f}")
     typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})")
+
+
+def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: int, dagger_maps: int, beta: float,
+               epochs_warm: int, workers, heldout: float, seed: int) -> None:
+    from bench.dagger import DaggerConfig, train_gnn
+    from bench.executors import available_cores
+    from bench.runner import _int
+    from explore.gcn import WeightsError
+    from explore.gnn import GnnTrainConfig
+
+    d = GnnTrainConfig()
+    tc = GnnTrainConfig(hidden=hidden or d.hidden, lr=lr or d.lr, batch_decisions=batch or d.batch_decisions,
+                        epochs=epochs or d.epochs, epochs_warm=epochs_warm, seed=seed)
+    if min(tc.hidden, tc.epochs, tc.batch_decisions, dagger_maps) < 1 or min(dagger_rounds, epochs_warm) < 0 or tc.lr <= 0 \
+            or not (0 <= beta <= 1):
+        _fail("--hidden, --epochs, --batch-graphs, --dagger-maps must be >= 1, --dagger-rounds, --epochs-warm >= 0, --lr > 0, "
+              "--beta in [0, 1]")
+    try:
+        n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
+    except UsageError as exc:
+        _fail(str(exc))
+    dc = DaggerConfig(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, heldout_fraction=heldout,
+                      workers=n_workers)
+    err = Console(stderr=True)
+    columns = (TextColumn("[bold]{task.fields[stage]}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+    with Progress(*columns, console=err) as progress:
+        task = progress.add_task("train", total=1, stage="gnn", info="")
+
+        def prog(stage: str, done: int, total: int, info: str) -> None:
+            progress.update(task, completed=done, total=total, stage=stage, info=info)
+
+        try:
+            card = train_gnn(data, out, tc, dc, prog)
+        except (ValueError, WeightsError) as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            typer.echo(f"explore-bench: interrupted; run the same command again to resume from "
+                       f"{out.parent / (out.stem + '.dagger')}", err=True)
+            raise typer.Exit(130)
+    g = card["heldout"].get("gnn")
+    if g:
+        for key in ("teacher_states", "own_states"):
+            m = g[key]
+            typer.echo(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
+                       f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
+                       f"{m['critical_recall']:.3f}")
+    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {out.parent / (out.stem + '.dagger')})")
 
 
 @app.command()

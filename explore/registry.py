@@ -28,7 +28,14 @@ def _gcn(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
     return GCNPolicy(cfg, rng, **kwargs)
 
 
-_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em, "gcn": _gcn}
+def _gnn(cfg: Config, rng: np.random.Generator, **kwargs) -> Policy:
+    from explore.gnn import GNNPolicy  # message passing + DAgger (issue 12); torch only when used
+
+    return GNNPolicy(cfg, rng, **kwargs)
+
+
+_REGISTRY: dict[str, PolicyFactory] = {"nearest": NearestFrontier, "random": RandomFrontier, "em": _em, "gcn": _gcn,
+                                       "gnn": _gnn}
 
 
 def register(name: str, factory: PolicyFactory) -> None:

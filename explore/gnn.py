@@ -1,0 +1,446 @@
+"""The ``gnn`` policy (issue 12): a message-passing network on the exploration graph, trained on its
+own states (DAgger, EM labels) with a listwise loss over each decision's frontiers.
+
+Why not the paper's GCN: two degree-normalised mean convolutions over the raw five features cannot
+form the quantities EM's choice depends on (the *minimum* uncertainty over the poses that observed a
+landmark, the age of its oldest observation, the current pose's uncertainty against that minimum),
+and a landmark frontier does not see the current pose within two hops. This network keeps the same
+graph (``explore.graph.build_graph``) and reads more off it:
+
+* node inputs (``NODE_FEATURES``): node type, log-uncertainty and its difference to the current
+  pose's, distance, angle as cos/sin, occupancy, pose age, and for a landmark the min / max log
+  trace over its observer poses and the age of its oldest and newest observation; is-nearest for
+  candidate 0; all standardised with training-set statistics stored in the weights;
+* a graph context vector (``CONTEXT_FEATURES``: current / max / mean pose trace, counts) broadcast
+  to every node and to the readout;
+* edge inputs: edge type (odometry, measurement, nearest-frontier, frontier-landmark), log length,
+  time direction of an odometry edge;
+* ``layers`` message-passing layers, each m_uv = ReLU(W h_u + V e_uv), aggregated by mean *and*
+  max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
+* a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit; the policy takes the
+  arg-max, training uses a softmax over the frontiers of one decision (listwise cross-entropy
+  against q ∝ exp(normalised EM reward / tau)).
+
+Pure torch on CPU; no global random state (parameters come from a ``torch.Generator``). Weight
+files are ``torch.save`` dictionaries with a format tag, the feature set, the profile and the
+graph constants, checked on load.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from explore.config import Config
+from explore.em import em_rewards, labels, normalise
+from explore.gcn import Sample, WeightsError
+from explore.graph import ExplorationGraph, build_graph
+from explore.policies import Decision, DecisionState
+
+FORMAT = "explore-bench-gnn/1"
+FEATURE_SET = "gnn-features/1"
+NODE_FEATURES = (
+    "is_landmark", "is_pose", "is_frontier", "is_current", "log_s1", "log_s1_minus_current",
+    "log1p_distance", "cos_angle", "sin_angle", "occupancy", "age", "observer_min_log_s1_minus_current",
+    "observer_max_log_s1_minus_current", "log1p_degree", "is_nearest", "newest_observation_age",
+)
+CONTEXT_FEATURES = (
+    "log_s1_current", "log_s1_max_pose", "log_s1_mean_pose", "log_s1_min_pose", "log_s1_mean_landmark",
+    "log_s1_max_landmark", "poses_per_100", "landmarks_per_10", "frontiers_per_10",
+)
+EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "log1p_length", "forward")
+N_NODE, N_CTX, N_EDGE = len(NODE_FEATURES), len(CONTEXT_FEATURES), len(EDGE_FEATURES)
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class GraphInputs:
+    """The network's view of one exploration graph: x (n, N_NODE), ctx (N_CTX,), directed edges
+    src -> dst (2E,) with features e (2E, N_EDGE), frontier node indices (K,). Raw, not standardised."""
+
+    x: np.ndarray
+    ctx: np.ndarray
+    src: np.ndarray
+    dst: np.ndarray
+    e: np.ndarray
+    frontier_nodes: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.x.shape[0])
+
+
+def graph_inputs(g: ExplorationGraph) -> GraphInputs:
+    """Node, context and edge inputs read off the exploration graph (nothing else is needed)."""
+    n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
+    f = g.features.astype(np.float64)
+    kind = np.zeros(n, dtype=np.int64)  # 0 landmark, 1 pose, 2 frontier
+    kind[n_l:n_l + n_p] = 1
+    kind[n_l + n_p:] = 2
+    cur = n_l + n_p - 1
+    logs1 = np.log(np.maximum(f[:, 0], _EPS))
+    lc = logs1[cur]
+    pose_idx = np.full(n, -1, dtype=np.int64)
+    pose_idx[n_l:n_l + n_p] = np.arange(n_p)
+    a, b = g.edges[:, 0], g.edges[:, 1]
+    ka, kb = kind[a], kind[b]
+    # edge types: 0 odometry (pose-pose), 1 measurement (pose-landmark), 2 frontier-pose, 3 frontier-landmark
+    etype = np.where((ka == 1) & (kb == 1), 0,
+                     np.where(((ka == 1) & (kb == 0)) | ((ka == 0) & (kb == 1)), 1,
+                              np.where((ka == 2) & (kb == 1) | (ka == 1) & (kb == 2), 2, 3)))
+    # landmark observer statistics over measurement edges
+    meas = etype == 1
+    lm = np.where(ka[meas] == 0, a[meas], b[meas])
+    ps = np.where(ka[meas] == 0, b[meas], a[meas])
+    obs_min = np.full(n, np.inf)
+    obs_max = np.full(n, -np.inf)
+    first = np.full(n, np.iinfo(np.int64).max)
+    last = np.full(n, -1)
+    np.minimum.at(obs_min, lm, logs1[ps])
+    np.maximum.at(obs_max, lm, logs1[ps])
+    np.minimum.at(first, lm, pose_idx[ps])
+    np.maximum.at(last, lm, pose_idx[ps])
+    seen = np.isfinite(obs_min)
+    deg = np.bincount(np.concatenate([a, b]), minlength=n)
+    x = np.zeros((n, N_NODE))
+    x[:, 0] = kind == 0
+    x[:, 1] = kind == 1
+    x[:, 2] = kind == 2
+    x[cur, 3] = 1.0
+    x[:, 4] = logs1
+    x[:, 5] = logs1 - lc
+    x[:, 6] = np.log1p(f[:, 1])
+    x[:, 7] = np.cos(f[:, 2])
+    x[:, 8] = np.sin(f[:, 2])
+    x[:, 9] = f[:, 3]
+    age = np.zeros(n)
+    age[n_l:n_l + n_p] = (n_p - 1 - np.arange(n_p)) / 100.0
+    age[seen] = (n_p - 1 - first[seen]) / 100.0
+    x[:, 10] = age
+    x[seen, 11] = obs_min[seen] - lc
+    x[seen, 12] = obs_max[seen] - lc
+    x[:, 13] = np.log1p(deg)
+    if g.frontier_nodes.size:
+        x[g.frontier_nodes[0], 14] = 1.0
+    x[seen, 15] = (n_p - 1 - last[seen]) / 100.0
+    pl = logs1[n_l:n_l + n_p]
+    ll = logs1[:n_l]
+    ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
+                    np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
+                    n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
+    src = np.concatenate([a, b])
+    dst = np.concatenate([b, a])
+    e1 = np.zeros((a.size, N_EDGE))
+    e1[np.arange(a.size), etype] = 1.0
+    e1[:, 4] = np.log1p(g.weights)
+    fwd = np.zeros(a.size)
+    odo = etype == 0
+    fwd[odo] = np.sign(pose_idx[b[odo]] - pose_idx[a[odo]])
+    e2 = e1.copy()
+    e1[:, 5] = fwd
+    e2[:, 5] = -fwd
+    return GraphInputs(x.astype(np.float32), ctx.astype(np.float32), src.astype(np.int64), dst.astype(np.int64),
+                       np.concatenate([e1, e2]).astype(np.float32), g.frontier_nodes.astype(np.int64))
+
+
+@dataclass(frozen=True)
+class GnnBatch:
+    """A disjoint union of graph inputs: x (N, F); ctx (G, C); src/dst (E,), e (E, FE) with the edges
+    sorted by dst and in_degree (N,) the number of edges into each node (the segments); node_graph
+    (N,); frontier (Fb,) node indices; frontier_graph (Fb,) decision index of each; target (Fb,)
+    per-decision target distribution (zeros when unknown)."""
+
+    x: torch.Tensor
+    ctx: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
+    e: torch.Tensor
+    in_degree: torch.Tensor
+    node_graph: torch.Tensor
+    frontier: torch.Tensor
+    frontier_graph: torch.Tensor
+    target: torch.Tensor
+
+
+def collate(inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray] | None = None) -> GnnBatch:
+    sizes = np.array([g.n_nodes for g in inputs])
+    off = np.concatenate([[0], np.cumsum(sizes)])[:-1]
+    k = np.array([g.frontier_nodes.size for g in inputs])
+    t = (torch.as_tensor(np.concatenate(targets), dtype=torch.float32) if targets is not None
+         else torch.zeros(int(k.sum())))
+    src = np.concatenate([g.src + o for g, o in zip(inputs, off)])
+    dst = np.concatenate([g.dst + o for g, o in zip(inputs, off)])
+    order = np.argsort(dst, kind="stable")
+    return GnnBatch(
+        torch.as_tensor(np.concatenate([g.x for g in inputs])),
+        torch.as_tensor(np.stack([g.ctx for g in inputs])),
+        torch.as_tensor(src[order]),
+        torch.as_tensor(dst[order]),
+        torch.as_tensor(np.concatenate([g.e for g in inputs])[order]),
+        torch.as_tensor(np.bincount(dst, minlength=int(sizes.sum()))),
+        torch.as_tensor(np.repeat(np.arange(len(inputs)), sizes)),
+        torch.as_tensor(np.concatenate([g.frontier_nodes + o for g, o in zip(inputs, off)])),
+        torch.as_tensor(np.repeat(np.arange(len(inputs)), k)),
+        t,
+    )
+
+
+def _init_linear(lin: nn.Linear, gen: torch.Generator) -> nn.Linear:
+    with torch.no_grad():
+        bound = 1.0 / lin.in_features ** 0.5
+        lin.weight.uniform_(-bound, bound, generator=gen)
+        lin.bias.uniform_(-bound, bound, generator=gen)
+    return lin
+
+
+class GNN(nn.Module):
+    """Message passing on the exploration graph with mean + max aggregation, edge inputs, a graph
+    context vector and a frontier readout. ``forward`` returns one logit per frontier node."""
+
+    def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.hidden, self.layers = hidden, layers
+        for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
+            self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
+        h = hidden
+        self.inp = _init_linear(nn.Linear(N_NODE + N_CTX, h), gen)
+        self.msg = nn.ModuleList(_init_linear(nn.Linear(h, h), gen) for _ in range(layers))
+        self.msg_e = nn.ModuleList(_init_linear(nn.Linear(N_EDGE, h), gen) for _ in range(layers))
+        self.upd = nn.ModuleList(_init_linear(nn.Linear(3 * h + N_CTX, h), gen) for _ in range(layers))
+        self.out1 = _init_linear(nn.Linear(h + N_NODE + N_CTX, h), gen)
+        self.out2 = _init_linear(nn.Linear(h, 1), gen)
+
+    def set_standardisation(self, x_mean, x_std, c_mean, c_std) -> None:
+        with torch.no_grad():
+            for buf, v in ((self.x_mean, x_mean), (self.x_std, x_std), (self.c_mean, c_mean), (self.c_std, c_std)):
+                buf.copy_(torch.as_tensor(np.asarray(v, dtype=np.float32)))
+
+    def forward(self, b: GnnBatch) -> torch.Tensor:
+        x = (b.x - self.x_mean) / self.x_std
+        c = (b.ctx - self.c_mean) / self.c_std
+        cn = c[b.node_graph]
+        h = torch.relu(self.inp(torch.cat([x, cn], 1)))
+        deg = b.in_degree.clamp_min(1).to(h.dtype).unsqueeze(1)
+        for l in range(self.layers):
+            m = torch.relu(self.msg[l](h)[b.src] + self.msg_e[l](b.e))
+            # segments of the dst-sorted edges; messages are >= 0, so an empty max (-inf) becomes 0
+            mean = torch.zeros_like(h).index_add_(0, b.dst, m) / deg
+            mx = torch.segment_reduce(m, "max", lengths=b.in_degree, unsafe=True).clamp_min(0.0)
+            h = h + torch.relu(self.upd[l](torch.cat([h, mean, mx, cn], 1)))
+        f = b.frontier
+        z = torch.relu(self.out1(torch.cat([h[f], x[f], c[b.frontier_graph]], 1)))
+        return self.out2(z).squeeze(-1)
+
+
+def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int) -> torch.Tensor:
+    """Mean over decisions of the cross-entropy between the target distribution and the softmax of
+    the logits over that decision's frontiers."""
+    g = b.frontier_graph
+    mx = torch.full((n_decisions,), -torch.inf).scatter_reduce(0, g, logits.detach(), "amax", include_self=True)
+    z = logits - mx[g]
+    lse = torch.log(torch.zeros(n_decisions).index_add_(0, g, torch.exp(z)))
+    return -(b.target * (z - lse[g])).sum() / n_decisions
+
+
+def target_distribution(rewards: np.ndarray, tau: float) -> np.ndarray:
+    """q ∝ exp(normalised reward / tau) over one decision's candidates."""
+    r = normalise(rewards) / tau
+    q = np.exp(r - r.max())
+    return (q / q.sum()).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class GnnTrainConfig:
+    hidden: int = 32
+    layers: int = 3
+    lr: float = 2e-3
+    batch_decisions: int = 64
+    epochs: int = 8
+    """Epochs of the first fit (teacher data); later DAgger rounds warm-start with ``epochs_warm``."""
+    epochs_warm: int = 3
+    weight_decay: float = 1e-5
+    tau: float = 0.05
+    seed: int = 0
+
+
+def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
+    x = np.concatenate([g.x for g in inputs]).astype(np.float64)
+    c = np.stack([g.ctx for g in inputs]).astype(np.float64)
+    xs, cs = x.std(0), c.std(0)
+    return x.mean(0), np.where(xs > 1e-6, xs, 1.0), c.mean(0), np.where(cs > 1e-6, cs, 1.0)
+
+
+def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
+    gen = torch.Generator().manual_seed(tc.seed)
+    model = GNN(tc.hidden, tc.layers, gen)
+    model.set_standardisation(*standardisation(inputs))
+    return model
+
+
+def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray], tc: GnnTrainConfig, epochs: int,
+        seed: int, progress: Callable[[int, int, float], None] | None = None) -> list[float]:
+    """Adam on shuffled mini-batches of decisions; returns the mean loss of every epoch. The
+    order comes from ``numpy.random.default_rng(seed)``: the same call gives the same weights."""
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    n = len(inputs)
+    per_epoch = -(-n // tc.batch_decisions)
+    losses = []
+    model.train()
+    for ep in range(epochs):
+        order = rng.permutation(n)
+        total = 0.0
+        for i in range(per_epoch):
+            pick = order[i * tc.batch_decisions:(i + 1) * tc.batch_decisions]
+            b = collate([inputs[j] for j in pick], [targets[j] for j in pick])
+            opt.zero_grad()
+            loss = listwise_loss(model(b), b, len(pick))
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(pick)
+        losses.append(total / n)
+        if progress is not None:
+            progress(ep + 1, epochs, losses[-1])
+    model.eval()
+    return losses
+
+
+def receptive_field(gi: GraphInputs, hops: int) -> GraphInputs:
+    """The subgraph induced by the nodes within ``hops`` edges of a frontier node. With ``hops`` equal
+    to the number of layers the frontier logits are exactly those of the whole graph (a node at
+    distance d needs its inputs up to layer L - d, which depend only on nodes within L hops; every
+    node closer than L keeps all its edges, so the mean's degree is unchanged). Checked in a test."""
+    keep = np.zeros(gi.n_nodes, dtype=bool)
+    keep[gi.frontier_nodes] = True
+    for _ in range(hops):
+        keep[gi.dst[keep[gi.src]]] = True
+    if keep.all():
+        return gi
+    nodes = np.flatnonzero(keep)
+    pos = np.full(gi.n_nodes, -1, dtype=np.int64)
+    pos[nodes] = np.arange(nodes.size)
+    sel = keep[gi.src] & keep[gi.dst]
+    return GraphInputs(gi.x[nodes], gi.ctx, pos[gi.src[sel]], pos[gi.dst[sel]], gi.e[sel], pos[gi.frontier_nodes])
+
+
+def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
+    """One logit per frontier candidate of the graph (evaluated on the frontiers' receptive field)."""
+    with torch.inference_mode():
+        return model(collate([receptive_field(graph_inputs(g), model.layers)])).numpy().astype(float)
+
+
+def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
+    meta = json.loads(json.dumps({**meta, "feature_set": FEATURE_SET, "hidden": model.hidden,
+                                  "layers": model.layers}, default=str))
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "meta": meta, "state_dict": model.state_dict()}, buf)
+    data = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data
+
+
+def load_weights(path: Path, cfg: Config | None = None) -> tuple[GNN, dict]:
+    """Load a weight file; ``WeightsError`` (one line) when it is missing, corrupt, or made for
+    another model, feature set, profile or graph constants."""
+    p = Path(path)
+    if not p.is_file():
+        raise WeightsError(f"GNN weights not found: {p}")
+    try:
+        blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        raise WeightsError(f"GNN weights file {p} is corrupt or not a torch file ({type(exc).__name__})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        what = "a GCN file" if isinstance(blob, dict) and str(blob.get("format", "")).startswith("explore-bench-gcn") \
+            else "not an explore-bench GNN file"
+        raise WeightsError(f"GNN weights file {p} is {what} (format {FORMAT})")
+    meta = dict(blob.get("meta", {}))
+    if meta.get("feature_set") != FEATURE_SET:
+        raise WeightsError(f"GNN weights {p} use feature set {meta.get('feature_set')!r}, this code {FEATURE_SET!r}")
+    if cfg is not None:
+        for key, want in (("profile", cfg.profile), ("angle_feature", cfg.graph.angle_feature),
+                          ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)):
+            if key in meta and meta[key] != want:
+                raise WeightsError(f"GNN weights {p} were trained with {key}={meta[key]!r} but the "
+                                   f"{cfg.profile} profile uses {want!r}")
+    try:
+        model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)))
+        model.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
+    model.eval()
+    return model, meta
+
+
+def weights_meta(cfg: Config, tc: GnnTrainConfig, extra: dict) -> dict:
+    return {"profile": cfg.profile, "angle_feature": cfg.graph.angle_feature,
+            "odometry_edge_epsilon": cfg.graph.odometry_edge_epsilon, "train": asdict(tc), **extra}
+
+
+def shipped_weights(profile: str) -> Path:
+    return Path(__file__).parent / "models" / f"gnn_{profile}.pt"
+
+
+class GNNPolicy:
+    """Arg-max of the network's logit over the frontier candidates. Weights: the ``weights``
+    argument, else ``cfg.graph.weights`` (the run's ``--weights``), else the shipped file."""
+
+    name = "gnn"
+
+    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
+        self.cfg = cfg
+        path = weights or cfg.graph.weights
+        self.model, self.meta = load_weights(Path(path) if path else shipped_weights(cfg.profile), cfg)
+
+    def score_graph(self, g: ExplorationGraph) -> np.ndarray:
+        return scores(self.model, g)
+
+    def decide(self, state: DecisionState) -> Decision:
+        t0 = time.perf_counter()
+        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+        t1 = time.perf_counter()
+        s = self.score_graph(g)
+        t2 = time.perf_counter()
+        choice = int(np.argmax(s))
+        return Decision(choice, s, state.candidates.positions[choice].copy(), {"logit": s},
+                        timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
+
+
+class DaggerPolicy:
+    """A DAgger rollout: at every decision the EM teacher labels every candidate (the sample is
+    kept); with probability ``beta`` the teacher acts (a uniformly random label-1 frontier, as in
+    §8.2), otherwise the learner (any object with ``score_graph``). ``learner=None`` is the pure
+    teacher. Randomness from the policy's own Generator, one draw per decision for the mixing."""
+
+    name = "dagger"
+
+    def __init__(self, cfg: Config, rng: np.random.Generator, learner=None, beta: float = 0.0) -> None:
+        self.cfg, self.rng, self.learner, self.beta = cfg, rng, learner, float(beta)
+        self.samples: list[Sample] = []
+        self.learner_acted: list[bool] = []
+
+    def decide(self, state: DecisionState) -> Decision:
+        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+        rw = em_rewards(state)
+        lab = labels(state.cfg, rw.raw)
+        self.samples.append(Sample(g, rw.raw, lab))
+        teacher = self.learner is None or self.rng.random() < self.beta
+        label1 = np.flatnonzero(lab)
+        teacher_choice = int(self.rng.choice(label1))
+        if teacher:
+            choice, s = teacher_choice, rw.normalised
+        else:
+            s = np.asarray(self.learner.score_graph(g), dtype=float)
+            choice = int(np.argmax(s))
+        self.learner_acted.append(not teacher)
+        return Decision(choice, s, state.candidates.positions[choice].copy(),
+                        {"reward": rw.raw, "label": lab.astype(float)})

@@ -1,0 +1,115 @@
+"""DAgger training of the gnn on a real tiny dataset: rounds, resume, reproducibility, measures, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.dagger import DaggerConfig, decision_measures, rollouts, train_gnn
+from bench.dataset import DatasetSpec, generate, map_path
+from explore.config import make_config
+from explore.gcn import Sample
+from explore.gnn import GnnTrainConfig, load_weights
+
+TC = GnnTrainConfig(hidden=8, epochs=2, epochs_warm=1, batch_decisions=16, seed=2)
+DC = DaggerConfig(rounds=2, maps_per_round=1, beta=0.5, heldout_fraction=0.3, workers=1)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dagger")
+    data = root / "ds"
+    generate(data, 3, DatasetSpec(map_size=20.0, seed=3), workers=1)
+    out = root / "w" / "gnn.pt"
+    card = train_gnn(data, out, TC, DC)
+    return data, out, card
+
+
+def test_rounds_write_weights_card_and_rollouts(tiny):
+    data, out, card = tiny
+    work = out.parent / "gnn.dagger"
+    assert [p.name for p in sorted(work.glob("model_*.pt"))] == ["model_0.pt", "model_1.pt", "model_2.pt"]
+    assert [r["beta"] for r in card["dagger"]["rounds_detail"]] == [0.5, 0.0]
+    for k in (1, 2):
+        assert map_path(work / f"round_{k}", k * 100_000).is_file()
+    assert card["dataset"]["train_maps"] == 2 and card["dataset"]["heldout_maps"] == 1
+    g = card["heldout"]["gnn"]
+    for key in ("teacher_states", "own_states"):
+        assert g[key]["decisions"] > 0 and 0 <= g[key]["top1_label_rate"] <= 1 and g[key]["mean_regret"] >= 0
+    assert "teacher_states" in card["heldout"]["gcn"]  # the shipped paper gcn judged on the same maps
+    md = out.with_suffix(".card.md").read_text()
+    assert "gnn, own states" in md and "critical recall" in md
+    model, meta = load_weights(out, make_config("paper", 20))
+    assert meta["card"]["dagger"]["rounds"] == 2 and meta["hidden"] == 8
+
+
+def test_training_resumes_and_is_reproducible(tiny, tmp_path):
+    data, out, card = tiny
+    work = out.parent / "gnn.dagger"
+    stamps = {p.name: p.stat().st_mtime_ns for p in work.rglob("*") if p.is_file() and p.suffix in (".pt", ".npz")}
+    (work / "model_2.pt").unlink()  # as if interrupted after round 2's rollouts
+    train_gnn(data, out, TC, DC)
+    after = {p.name: p.stat().st_mtime_ns for p in work.rglob("*") if p.is_file() and p.suffix in (".pt", ".npz")}
+    assert {k: v for k, v in after.items() if k != "model_2.pt"} == {k: v for k, v in stamps.items()
+                                                                     if k != "model_2.pt"}
+    fresh = tmp_path / "again.pt"
+    train_gnn(data, fresh, TC, DC)
+    a, _ = load_weights(out)
+    b, _ = load_weights(fresh)
+    for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+        assert np.array_equal(x.numpy(), y.numpy())
+    with pytest.raises(ValueError, match="other settings"):
+        train_gnn(data, out, GnnTrainConfig(hidden=8, epochs=3, epochs_warm=1, batch_decisions=16, seed=2), DC)
+
+
+def test_rollout_folder_refuses_another_learner(tiny, tmp_path):
+    data, out, _ = tiny
+    meta = json.loads((data / "dataset.json").read_text())
+    work = out.parent / "gnn.dagger"
+    with pytest.raises(ValueError, match="another learner"):
+        rollouts(work / "round_1", [100_000], meta, "gnn", work / "model_1.pt", 0.5)
+
+
+def test_decision_measures_by_hand():
+    from explore.graph import ExplorationGraph
+
+    g = ExplorationGraph(np.zeros((3, 5), np.float32), np.zeros((0, 2), np.int64), np.zeros(0, np.float32),
+                         np.arange(3), 0, 0)
+    s = [Sample(g, np.array([0.0, 10.0, 4.0]), np.array([0, 1, 0], np.int8)),  # critical: nearest rejected
+         Sample(g, np.array([5.0, 1.0, 0.0]), np.array([1, 0, 0], np.int8))]
+    m = decision_measures(s, lambda graph: 1)
+    assert m["top1_label_rate"] == 0.5 and m["mean_regret"] == pytest.approx((0 + 4) / 2)
+    assert m["critical_decisions"] == 1 and m["critical_recall"] == 1.0
+    assert m["mean_normalised_regret"] == pytest.approx((0 + 0.8) / 2)
+    near = decision_measures(s, lambda graph: 0)
+    assert near["critical_recall"] == 0.0 and near["top1_label_rate"] == 0.5
+    rand = decision_measures(s, None)
+    assert rand["top1_label_rate"] == pytest.approx((1 / 3 + 1 / 3) / 2)
+
+
+def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    data, out, _ = tiny
+    r = CliRunner()
+    res = r.invoke(app, ["train", str(data), "--model", "gnn", "--out", str(out), "--hidden", "8", "--epochs", "2", "--batch-graphs", "16",
+                         "--epochs-warm", "1", "--dagger-rounds", "2", "--dagger-maps", "1", "--heldout", "0.3",
+                         "--workers", "1", "--seed", "2"])
+    assert res.exit_code == 0, res.output
+    assert "own states" in res.output
+    res = r.invoke(app, ["train", str(data), "--model", "nope"])
+    assert res.exit_code == 2 and "--model" in res.stderr
+    # a gnn file for the gcn, a gcn file for the gnn, and a paper file in a lab run: exit 2, one line
+    from explore.gcn import shipped_weights
+
+    for policy, weights, profile in (("gcn", out, "paper"), ("gnn", shipped_weights("paper"), "paper"),
+                                     ("gnn", out, "lab")):
+        res = r.invoke(app, ["run", "--trials", "1", "--policies", policy, "--weights", str(weights), "--profile",
+                             profile, "--map-sizes", "20", "--out", str(tmp_path / "o"), "--name", "x",
+                             "--executor", "serial"])
+        assert res.exit_code == 2, res.output
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "weights" in lines[0]
+        assert not (tmp_path / "o" / "x").exists()

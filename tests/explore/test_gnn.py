@@ -1,0 +1,197 @@
+"""The gnn policy's inputs, network, loss, training, weight files and DAgger rollout policy."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from explore.config import make_config
+from explore.gcn import GCN, Sample, WeightsError
+from explore.gcn import save_weights as save_gcn
+from explore.gnn import (GNN, N_EDGE, NODE_FEATURES, DaggerPolicy, GNNPolicy, GnnTrainConfig, collate, fit,
+                         graph_inputs, listwise_loss, load_weights, new_model, receptive_field, save_weights,
+                         scores, shipped_weights, target_distribution, weights_meta)
+from explore.graph import ExplorationGraph, build_graph
+from tests.explore.test_graph_gcn import tiny_state
+
+F = {name: i for i, name in enumerate(NODE_FEATURES)}
+
+
+def test_inputs_of_the_hand_built_graph():
+    """l2 seen from x0 and x1; nodes l2, x0, x1 (current), f0 (nearest, edge to x1), f1 (edge to l2)."""
+    cfg, grid, slam, marg, vmap, cands = tiny_state("paper")
+    g = build_graph(cfg, grid, slam, marg, vmap, cands)
+    gi = graph_inputs(g)
+    x = gi.x
+    assert x.shape == (5, len(NODE_FEATURES))
+    assert x[:, F["is_landmark"]].tolist() == [1, 0, 0, 0, 0]
+    assert x[:, F["is_pose"]].tolist() == [0, 1, 1, 0, 0]
+    assert x[:, F["is_frontier"]].tolist() == [0, 0, 0, 1, 1]
+    assert x[:, F["is_current"]].tolist() == [0, 0, 1, 0, 0]
+    assert x[:, F["is_nearest"]].tolist() == [0, 0, 0, 1, 0]
+    s1 = np.log(g.features[:, 0].astype(float))
+    np.testing.assert_allclose(x[:, F["log_s1"]], s1, rtol=1e-5)
+    np.testing.assert_allclose(x[:, F["log_s1_minus_current"]], s1 - s1[2], atol=1e-5)
+    # the landmark's observers are x0 and x1: min / max of their log traces against the current one
+    np.testing.assert_allclose(x[0, F["observer_min_log_s1_minus_current"]], min(s1[1], s1[2]) - s1[2], atol=1e-5)
+    np.testing.assert_allclose(x[0, F["observer_max_log_s1_minus_current"]], max(s1[1], s1[2]) - s1[2], atol=1e-5)
+    # ages in steps / 100: x0 is one step old; the landmark's oldest view is x0, its newest x1
+    assert x[1, F["age"]] == pytest.approx(0.01) and x[2, F["age"]] == 0
+    assert x[0, F["age"]] == pytest.approx(0.01) and x[0, F["newest_observation_age"]] == 0
+    np.testing.assert_allclose(x[:, F["log1p_degree"]], np.log1p([3, 2, 3, 1, 1]), rtol=1e-6)
+    np.testing.assert_allclose(gi.ctx[0], s1[2], rtol=1e-5)  # current pose's log trace
+    # every undirected edge twice, with its type and the time direction of odometry
+    assert gi.src.size == 2 * g.edges.shape[0] and gi.e.shape == (gi.src.size, N_EDGE)
+    types = {(int(a), int(b)): tuple(int(v) for v in e[:4]) for a, b, e in zip(gi.src, gi.dst, gi.e)}
+    assert types[(1, 2)] == types[(2, 1)] == (1, 0, 0, 0)
+    assert types[(1, 0)] == types[(0, 2)] == (0, 1, 0, 0)
+    assert types[(3, 2)] == (0, 0, 1, 0) and types[(4, 0)] == (0, 0, 0, 1)
+    fwd = {(int(a), int(b)): float(e[5]) for a, b, e in zip(gi.src, gi.dst, gi.e)}
+    assert fwd[(1, 2)] == 1 and fwd[(2, 1)] == -1 and fwd[(0, 1)] == 0
+
+
+def random_graph(rng, n_l=5, n_p=30, n_f=4):
+    """A graph with the structure of build_graph's: pose chain, measurements, frontier edges."""
+    n = n_l + n_p + n_f
+    feats = np.zeros((n, 5), np.float32)
+    feats[:, 0] = rng.uniform(0.01, 2.0, n)
+    feats[:, 1] = rng.uniform(0, 20, n)
+    feats[:, 2] = rng.uniform(-math.pi, math.pi, n)
+    feats[:, 3] = rng.uniform(0, 1, n)
+    feats[:, 4] = -1
+    feats[n_l + n_p - 1, 4] = 0
+    feats[n_l + n_p:, 4] = 1
+    edges = [[n_l + i, n_l + i + 1] for i in range(n_p - 1)]
+    for i in range(n_p):  # each pose sees the landmark(s) of its stretch of the trajectory
+        for j in {i * n_l // n_p, min(n_l - 1, i * n_l // n_p + int(rng.integers(2)))}:
+            edges.append([n_l + i, j])
+    edges.append([n_l + n_p, n_l + n_p - 1])
+    for j in range(n_l):
+        if rng.random() < 0.5:
+            edges.append([n_l + n_p + int(rng.integers(1, n_f)), j])
+    edges = np.asarray(edges, np.int64)
+    return ExplorationGraph(feats, edges, rng.uniform(0.1, 5, len(edges)).astype(np.float32),
+                            np.arange(n_l + n_p, n), n_l, n_p)
+
+
+def test_receptive_field_and_batching_give_the_whole_graph_logits():
+    rng = np.random.default_rng(0)
+    graphs = [random_graph(rng, n_p=60), random_graph(rng, n_l=8, n_p=120, n_f=6)]
+    model = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(1)).eval()
+    with torch.no_grad():
+        whole = [model(collate([graph_inputs(g)])).numpy() for g in graphs]
+        both = model(collate([graph_inputs(g) for g in graphs])).numpy()
+    np.testing.assert_allclose(both, np.concatenate(whole), rtol=1e-5, atol=1e-6)
+    for g, w in zip(graphs, whole):
+        sub = receptive_field(graph_inputs(g), 3)
+        assert sub.n_nodes < g.n_nodes  # the field is smaller than the graph here
+        np.testing.assert_allclose(scores(model, g), w, rtol=1e-5, atol=1e-6)
+    # a field one hop short changes the answer (the check above is not vacuous)
+    with torch.no_grad():
+        short = model(collate([receptive_field(graph_inputs(graphs[1]), 1)])).numpy()
+    assert not np.allclose(short, whole[1], atol=1e-6)
+
+
+def test_listwise_loss_is_the_per_decision_softmax_cross_entropy():
+    rng = np.random.default_rng(1)
+    graphs = [random_graph(rng, n_f=3), random_graph(rng, n_f=5)]
+    rewards = [rng.normal(size=3), rng.normal(size=5)]
+    q = [target_distribution(r, 0.05) for r in rewards]
+    assert all(abs(t.sum() - 1) < 1e-6 and int(np.argmax(t)) == int(np.argmax(r)) for t, r in zip(q, rewards))
+    b = collate([graph_inputs(g) for g in graphs], q)
+    logits = torch.tensor(rng.normal(size=8), dtype=torch.float32)
+    want = -(torch.tensor(q[0]) * torch.log_softmax(logits[:3], 0)).sum() \
+        - (torch.tensor(q[1]) * torch.log_softmax(logits[3:], 0)).sum()
+    torch.testing.assert_close(listwise_loss(logits, b, 2), want / 2)
+
+
+def synthetic_samples(n, seed):
+    """Decisions whose best frontier is the one with the highest uncertainty (s1)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        g = random_graph(rng, n_p=10)
+        r = g.features[g.frontier_nodes, 0].astype(float)
+        out.append(Sample(g, r, (r == r.max()).astype(np.int8)))
+    return out
+
+
+def test_training_is_reproducible_and_learns():
+    samples = synthetic_samples(48, 2)
+    tc = GnnTrainConfig(hidden=16, lr=1e-2, batch_decisions=16, seed=4)
+    inputs = [graph_inputs(s.graph) for s in samples]
+    targets = [target_distribution(s.rewards, tc.tau) for s in samples]
+    runs = []
+    for _ in range(2):
+        m = new_model(tc, inputs)
+        runs.append((m, fit(m, inputs, targets, tc, 25, seed=7)))
+    (m1, l1), (m2, l2) = runs
+    assert l1 == l2
+    for a, b in zip(m1.state_dict().values(), m2.state_dict().values()):
+        assert torch.equal(a, b)
+    assert l1[-1] < 0.5 * l1[0]
+    hits = np.mean([s.labels[int(np.argmax(scores(m1, s.graph)))] for s in samples])
+    assert hits > 0.8  # chance is about 0.25
+
+
+def test_weight_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
+    paper = make_config("paper")
+    model = GNN(hidden=8, layers=3)
+    path = tmp_path / "w.pt"
+    save_weights(model, weights_meta(paper, GnnTrainConfig(hidden=8), {}), path)
+    loaded, meta = load_weights(path, paper)
+    assert meta["hidden"] == 8 and meta["profile"] == "paper" and not loaded.training
+    for a, b in zip(model.state_dict().values(), loaded.state_dict().values()):
+        assert torch.equal(a, b)
+    with pytest.raises(WeightsError, match="not found"):
+        load_weights(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    with pytest.raises(WeightsError, match="corrupt"):
+        load_weights(tmp_path / "bad.pt")
+    with pytest.raises(WeightsError, match="profile='paper'"):
+        load_weights(path, make_config("lab"))
+    save_gcn(GCN(hidden=4), {}, tmp_path / "gcn.pt")
+    with pytest.raises(WeightsError, match="a GCN file"):
+        load_weights(tmp_path / "gcn.pt")
+    blob = torch.load(path, weights_only=True)
+    blob["meta"]["feature_set"] = "gnn-features/0"
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(WeightsError, match="feature set"):
+        load_weights(tmp_path / "old.pt")
+    blob = torch.load(path, weights_only=True)
+    blob["meta"]["hidden"] = 9
+    torch.save(blob, tmp_path / "shape.pt")
+    with pytest.raises(WeightsError, match="do not match"):
+        load_weights(tmp_path / "shape.pt")
+
+
+class Fixed:
+    """A learner that always prefers the last candidate."""
+
+    def score_graph(self, g):
+        return np.arange(g.frontier_nodes.size, dtype=float)
+
+
+def test_dagger_policy_labels_every_decision_and_mixes_control(mid_trial_state):
+    from explore.policies import DecisionState
+
+    st = mid_trial_state
+    cands = st.candidates()
+    assert len(cands) >= 2
+    ds = DecisionState(st.cfg, st.grid, st.steps, st.slam, st.marginals, st.vmap, cands, st.sim)
+    learner = DaggerPolicy(st.cfg, np.random.default_rng(0), Fixed(), beta=0.0)
+    teacher = DaggerPolicy(st.cfg, np.random.default_rng(0), Fixed(), beta=1.0)
+    for _ in range(3):
+        d = learner.decide(ds)
+        assert d.choice == len(cands) - 1
+        d = teacher.decide(ds)
+        assert teacher.samples[-1].labels[d.choice] == 1
+    assert learner.learner_acted == [True] * 3 and teacher.learner_acted == [False] * 3
+    s = learner.samples[0]
+    assert s.labels.shape == (len(cands),) and s.labels.max() == 1
+    np.testing.assert_array_equal(s.rewards, teacher.samples[0].rewards)
+    mixed = DaggerPolicy(st.cfg, np.random.default_rng(3), Fixed(), beta=0.5)
+    for _ in range(12):
+        mixed.decide(ds)
+    assert 0 < sum(mixed.learner_acted) < 12
