@@ -203,6 +203,8 @@ def train(
     dagger_maps: int = typer.Option(100, "--dagger-maps", help="gnn: fresh training maps rolled out per round."),
     beta: float = typer.Option(0.5, "--beta", help="gnn: teacher-control probability of round 1 (falls to 0)."),
     epochs_warm: int = typer.Option(3, "--epochs-warm", help="gnn: epochs on all data after each round."),
+    critical_weight: float = typer.Option(1.0, "--critical-weight", help="gnn: loss weight of a decision in which EM rejects the nearest frontier."),
+    tau: float = typer.Option(0.05, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / tau)."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="gnn: rollout processes (default: cores)."),
     heldout: float = typer.Option(0.1, "--heldout", help="Fraction of maps held out for evaluation."),
     seed: int = typer.Option(0, "--seed", help="Training seed."),
@@ -220,7 +222,7 @@ def train(
         _fail("--heldout must be in [0, 1)")
     if model == "gnn":
         _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers, heldout,
-                   seed)
+                   seed, critical_weight, tau)
         return
     from bench.training import train_from_dataset
     from explore.gcn import TrainConfig
@@ -254,7 +256,8 @@ def train(
 
 
 def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: int, dagger_maps: int, beta: float,
-               epochs_warm: int, workers, heldout: float, seed: int) -> None:
+               epochs_warm: int, workers, heldout: float, seed: int, critical_weight: float = 1.0,
+               tau: float = 0.05) -> None:
     from bench.dagger import DaggerConfig, train_gnn
     from bench.executors import available_cores
     from bench.runner import _int
@@ -263,11 +266,12 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: 
 
     d = GnnTrainConfig()
     tc = GnnTrainConfig(hidden=hidden or d.hidden, lr=lr or d.lr, batch_decisions=batch or d.batch_decisions,
-                        epochs=epochs or d.epochs, epochs_warm=epochs_warm, seed=seed)
+                        epochs=epochs or d.epochs, epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight,
+                        seed=seed)
     if min(tc.hidden, tc.epochs, tc.batch_decisions, dagger_maps) < 1 or min(dagger_rounds, epochs_warm) < 0 or tc.lr <= 0 \
-            or not (0 <= beta <= 1):
+            or not (0 <= beta <= 1) or not (tau > 0) or not (critical_weight > 0):
         _fail("--hidden, --epochs, --batch-graphs, --dagger-maps must be >= 1, --dagger-rounds, --epochs-warm >= 0, --lr > 0, "
-              "--beta in [0, 1]")
+              "--beta in [0, 1], --tau and --critical-weight > 0")
     try:
         n_workers = available_cores() if workers is None else _int(workers, "--workers", 1)
     except UsageError as exc:

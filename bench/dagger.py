@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import time
@@ -176,8 +177,11 @@ def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | 
 
     inputs = [graph_inputs(s.graph) for s in samples]
     targets = [target_distribution(s.rewards, tc.tau) for s in samples]
+    weights = None
+    if tc.critical_weight != 1.0:
+        weights = [tc.critical_weight if s.labels[0] == 0 else 1.0 for s in samples]
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
-    return fit(model, inputs, targets, tc, epochs, seed, cb)
+    return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
 
 
 def _atomic_save(model, meta: dict, path: Path) -> None:
@@ -303,8 +307,9 @@ def _row(name: str, m: dict | None) -> str:
     if not m:
         return f"| {name} | – | – | – | – |"
     cr = m["critical_recall"]
+    recall = "–" if math.isnan(cr) else f"{cr:.3f}"
     return (f"| {name} | {m['decisions']} | {m['top1_label_rate']:.3f} | {m['mean_regret']:.3f} | "
-            f"{'–' if cr != cr else f'{cr:.3f}'} ({m['critical_decisions']}) |")
+            f"{recall} ({m['critical_decisions']}) |")
 
 
 def card_markdown(card: dict, name: str) -> str:
@@ -319,14 +324,14 @@ def card_markdown(card: dict, name: str) -> str:
         f"- Teacher data: {d['maps']} maps of {d['map_size']:g} m, profile `{d['profile']}`, training seed domain, "
         f"root seed {d['seed']}; {d['train_maps']} maps ({d['train_decisions']} decisions) for training, "
         f"{d['heldout_maps']} maps ({d['heldout_decisions']} decisions) held out.",
-        f"- DAgger: {g['rounds']} rounds × {g['maps_per_round']} maps; teacher-control probability "
-        + ", ".join(f"{r['beta']:.2f}" for r in g["rounds_detail"])
-        + "; decisions per round " + ", ".join(str(r["decisions"]) for r in g["rounds_detail"])
-        + " (critical fraction " + ", ".join(f"{r['critical_fraction']:.2f}" for r in g["rounds_detail"])
-        + f"); {g['total_decisions']} decisions in the last fit.",
+        (f"- DAgger: {g['rounds']} rounds × {g['maps_per_round']} maps; teacher-control probability "
+         + ", ".join(f"{r['beta']:.2f}" for r in g["rounds_detail"])
+         + "; decisions per round " + ", ".join(str(r["decisions"]) for r in g["rounds_detail"])
+         + " (critical fraction " + ", ".join(f"{r['critical_fraction']:.2f}" for r in g["rounds_detail"])
+         + f"); {g['total_decisions']} decisions in the last fit."),
         f"- Schedule: Adam lr {s['lr']}, weight decay {s['weight_decay']}, {s['batch_decisions']} decisions per "
         f"batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all data after each "
-        f"round (warm start); seed {s['seed']}.",
+        f"round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}; seed {s['seed']}.",
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]

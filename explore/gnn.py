@@ -241,14 +241,18 @@ class GNN(nn.Module):
         return self.out2(z).squeeze(-1)
 
 
-def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int) -> torch.Tensor:
-    """Mean over decisions of the cross-entropy between the target distribution and the softmax of
-    the logits over that decision's frontiers."""
+def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
+                  weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean over decisions (weighted by ``weights`` (n_decisions,) when given) of the cross-entropy
+    between the target distribution and the softmax of the logits over that decision's frontiers."""
     g = b.frontier_graph
     mx = torch.full((n_decisions,), -torch.inf).scatter_reduce(0, g, logits.detach(), "amax", include_self=True)
     z = logits - mx[g]
     lse = torch.log(torch.zeros(n_decisions).index_add_(0, g, torch.exp(z)))
-    return -(b.target * (z - lse[g])).sum() / n_decisions
+    ce = b.target * (z - lse[g])
+    if weights is None:
+        return -ce.sum() / n_decisions
+    return -(weights[g] * ce).sum() / weights.sum()
 
 
 def target_distribution(rewards: np.ndarray, tau: float) -> np.ndarray:
@@ -269,6 +273,8 @@ class GnnTrainConfig:
     epochs_warm: int = 3
     weight_decay: float = 1e-5
     tau: float = 0.05
+    critical_weight: float = 1.0
+    """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
     seed: int = 0
 
 
@@ -287,9 +293,12 @@ def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
 
 
 def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray], tc: GnnTrainConfig, epochs: int,
-        seed: int, progress: Callable[[int, int, float], None] | None = None) -> list[float]:
-    """Adam on shuffled mini-batches of decisions; returns the mean loss of every epoch. The
-    order comes from ``numpy.random.default_rng(seed)``: the same call gives the same weights."""
+        seed: int, progress: Callable[[int, int, float], None] | None = None,
+        weights: Sequence[float] | None = None) -> list[float]:
+    """Adam on shuffled mini-batches of decisions (``weights``: one loss weight per decision);
+    returns the mean loss of every epoch. The order comes from ``numpy.random.default_rng(seed)``:
+    the same call gives the same weights."""
+    w_all = None if weights is None else torch.as_tensor(np.asarray(weights, dtype=np.float32))
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     n = len(inputs)
@@ -303,7 +312,7 @@ def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray]
             pick = order[i * tc.batch_decisions:(i + 1) * tc.batch_decisions]
             b = collate([inputs[j] for j in pick], [targets[j] for j in pick])
             opt.zero_grad()
-            loss = listwise_loss(model(b), b, len(pick))
+            loss = listwise_loss(model(b), b, len(pick), None if w_all is None else w_all[torch.as_tensor(pick)])
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(pick)

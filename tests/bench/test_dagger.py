@@ -26,7 +26,7 @@ def tiny(tmp_path_factory):
 
 
 def test_rounds_write_weights_card_and_rollouts(tiny):
-    data, out, card = tiny
+    _, out, card = tiny
     work = out.parent / "gnn.dagger"
     assert [p.name for p in sorted(work.glob("model_*.pt"))] == ["model_0.pt", "model_1.pt", "model_2.pt"]
     assert [r["beta"] for r in card["dagger"]["rounds_detail"]] == [0.5, 0.0]
@@ -39,12 +39,12 @@ def test_rounds_write_weights_card_and_rollouts(tiny):
     assert "teacher_states" in card["heldout"]["gcn"]  # the shipped paper gcn judged on the same maps
     md = out.with_suffix(".card.md").read_text()
     assert "gnn, own states" in md and "critical recall" in md
-    model, meta = load_weights(out, make_config("paper", 20))
+    _, meta = load_weights(out, make_config("paper", 20))
     assert meta["card"]["dagger"]["rounds"] == 2 and meta["hidden"] == 8
 
 
 def test_training_resumes_and_is_reproducible(tiny, tmp_path):
-    data, out, card = tiny
+    data, out, _ = tiny
     work = out.parent / "gnn.dagger"
     stamps = {p.name: p.stat().st_mtime_ns for p in work.rglob("*") if p.is_file() and p.suffix in (".pt", ".npz")}
     (work / "model_2.pt").unlink()  # as if interrupted after round 2's rollouts

@@ -104,6 +104,9 @@ def test_listwise_loss_is_the_per_decision_softmax_cross_entropy():
     want = -(torch.tensor(q[0]) * torch.log_softmax(logits[:3], 0)).sum() \
         - (torch.tensor(q[1]) * torch.log_softmax(logits[3:], 0)).sum()
     torch.testing.assert_close(listwise_loss(logits, b, 2), want / 2)
+    ce1 = -(torch.tensor(q[0]) * torch.log_softmax(logits[:3], 0)).sum()
+    ce2 = -(torch.tensor(q[1]) * torch.log_softmax(logits[3:], 0)).sum()
+    torch.testing.assert_close(listwise_loss(logits, b, 2, torch.tensor([3.0, 1.0])), (3 * ce1 + ce2) / 4)
 
 
 def synthetic_samples(n, seed):
