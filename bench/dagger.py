@@ -214,8 +214,10 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         raise ValueError(f"{data} has no training decisions")
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
+    # critical_weight 1 (unweighted) is left out, so that work folders made before the option resume
+    train_spec = {k: v for k, v in asdict(tc).items() if not (k == "critical_weight" and v == 1.0)}
     spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
-            "train": asdict(tc), "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
+            "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
     spec_path = work / "spec.json"
     if spec_path.exists() and json.loads(spec_path.read_text()) != spec:
         raise ValueError(f"{work} holds a DAgger run with other settings ({spec_path}); delete the folder "

@@ -169,6 +169,18 @@ def test_weight_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
         load_weights(tmp_path / "shape.pt")
 
 
+@pytest.mark.parametrize("profile", ["paper"])
+def test_shipped_weights_load_for_both_profiles(profile):
+    cfg = make_config(profile, 40)
+    model, meta = load_weights(shipped_weights(profile), cfg)
+    assert meta["profile"] == profile and meta["card"]["dagger"]["rounds"] >= 3
+    other = "lab" if profile == "paper" else "paper"
+    with pytest.raises(WeightsError):
+        load_weights(shipped_weights(profile), make_config(other, 40))
+    pol = GNNPolicy(cfg, np.random.default_rng(0))
+    assert pol.meta["profile"] == profile
+
+
 class Fixed:
     """A learner that always prefers the last candidate."""
 
