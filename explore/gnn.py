@@ -341,8 +341,61 @@ def receptive_field(gi: GraphInputs, hops: int) -> GraphInputs:
     return GraphInputs(gi.x[nodes], gi.ctx, pos[gi.src[sel]], pos[gi.dst[sel]], gi.e[sel], pos[gi.frontier_nodes])
 
 
+class NumpyScorer:
+    """The forward pass of a trained ``GNN`` in numpy (float32) for one graph: the same arithmetic as
+    ``GNN.forward`` (checked in a test) without torch's per-operation cost, which dominates on
+    graphs of a few hundred nodes. Evaluated on the frontiers' receptive field."""
+
+    def __init__(self, model: GNN) -> None:
+        def wb(lin: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+            return lin.weight.detach().numpy().T.astype(np.float32).copy(), lin.bias.detach().numpy().astype(np.float32)
+
+        self.layers, self.h = model.layers, model.hidden
+        self.xm, self.xs = model.x_mean.numpy().copy(), model.x_std.numpy().copy()
+        self.cm, self.cs = model.c_mean.numpy().copy(), model.c_std.numpy().copy()
+        h, fn = self.h, N_NODE
+        w, self.b_in = wb(model.inp)
+        self.w_in_x, self.w_in_c = w[:fn], w[fn:]
+        self.msg = [wb(m) for m in model.msg]
+        self.msg_e = [wb(m) for m in model.msg_e]
+        self.upd = []
+        for u in model.upd:
+            w, b = wb(u)
+            self.upd.append((w[:h], w[h:2 * h], w[2 * h:3 * h], w[3 * h:], b))
+        w, self.b_o1 = wb(model.out1)
+        self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:]
+        w2, b2 = wb(model.out2)
+        self.w_o2, self.b_o2 = w2[:, 0], float(b2[0])
+
+    def __call__(self, g: ExplorationGraph) -> np.ndarray:
+        gi = receptive_field(graph_inputs(g), self.layers)
+        n = gi.n_nodes
+        x = (gi.x - self.xm) / self.xs
+        c = (gi.ctx - self.cm) / self.cs
+        order = np.argsort(gi.dst, kind="stable")
+        src, dst, e = gi.src[order], gi.dst[order], gi.e[order]
+        deg = np.bincount(dst, minlength=n)
+        has = deg > 0
+        starts = (np.cumsum(deg) - deg)[has]
+        inv = (1.0 / deg[has]).astype(np.float32)[:, None]
+        h = np.maximum(x @ self.w_in_x + (c @ self.w_in_c + self.b_in), 0.0)
+        for l in range(self.layers):
+            (wm, bm), (we, be) = self.msg[l], self.msg_e[l]
+            u_h, u_mean, u_max, u_c, u_b = self.upd[l]
+            mean = np.zeros_like(h)
+            mx = np.zeros_like(h)
+            if src.size:
+                m = np.maximum((h @ wm + bm)[src] + (e @ we + be), 0.0)
+                mean[has] = np.add.reduceat(m, starts, axis=0) * inv
+                mx[has] = np.maximum.reduceat(m, starts, axis=0)
+            h = h + np.maximum(h @ u_h + mean @ u_mean + mx @ u_max + (c @ u_c + u_b), 0.0)
+        f = gi.frontier_nodes
+        z = np.maximum(h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1), 0.0)
+        return (z @ self.w_o2 + self.b_o2).astype(float)
+
+
 def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
-    """One logit per frontier candidate of the graph (evaluated on the frontiers' receptive field)."""
+    """One logit per frontier candidate of the graph (torch, on the frontiers' receptive field)."""
     with torch.inference_mode():
         return model(collate([receptive_field(graph_inputs(g), model.layers)])).numpy().astype(float)
 
@@ -409,9 +462,10 @@ class GNNPolicy:
         self.cfg = cfg
         path = weights or cfg.graph.weights
         self.model, self.meta = load_weights(Path(path) if path else shipped_weights(cfg.profile), cfg)
+        self.scorer = NumpyScorer(self.model)
 
     def score_graph(self, g: ExplorationGraph) -> np.ndarray:
-        return scores(self.model, g)
+        return self.scorer(g)
 
     def decide(self, state: DecisionState) -> Decision:
         t0 = time.perf_counter()

@@ -9,9 +9,27 @@ import torch
 from explore.config import make_config
 from explore.gcn import GCN, Sample, WeightsError
 from explore.gcn import save_weights as save_gcn
-from explore.gnn import (GNN, N_EDGE, NODE_FEATURES, DaggerPolicy, GNNPolicy, GnnTrainConfig, collate, fit,
-                         graph_inputs, listwise_loss, load_weights, new_model, receptive_field, save_weights,
-                         scores, shipped_weights, target_distribution, weights_meta)
+from explore.gnn import (
+    GNN,
+    N_EDGE,
+    NODE_FEATURES,
+    DaggerPolicy,
+    GNNPolicy,
+    GnnTrainConfig,
+    NumpyScorer,
+    collate,
+    fit,
+    graph_inputs,
+    listwise_loss,
+    load_weights,
+    new_model,
+    receptive_field,
+    save_weights,
+    scores,
+    shipped_weights,
+    target_distribution,
+    weights_meta,
+)
 from explore.graph import ExplorationGraph, build_graph
 from tests.explore.test_graph_gcn import tiny_state
 
@@ -87,6 +105,7 @@ def test_receptive_field_and_batching_give_the_whole_graph_logits():
         sub = receptive_field(graph_inputs(g), 3)
         assert sub.n_nodes < g.n_nodes  # the field is smaller than the graph here
         np.testing.assert_allclose(scores(model, g), w, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(NumpyScorer(model)(g), w, rtol=1e-4, atol=1e-5)
     # a field one hop short changes the answer (the check above is not vacuous)
     with torch.no_grad():
         short = model(collate([receptive_field(graph_inputs(graphs[1]), 1)])).numpy()
@@ -172,7 +191,7 @@ def test_weight_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
 @pytest.mark.parametrize("profile", ["paper"])
 def test_shipped_weights_load_for_both_profiles(profile):
     cfg = make_config(profile, 40)
-    model, meta = load_weights(shipped_weights(profile), cfg)
+    _, meta = load_weights(shipped_weights(profile), cfg)
     assert meta["profile"] == profile and meta["card"]["dagger"]["rounds"] >= 3
     other = "lab" if profile == "paper" else "paper"
     with pytest.raises(WeightsError):
