@@ -113,3 +113,12 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "weights" in lines[0]
         assert not (tmp_path / "o" / "x").exists()
+
+
+@pytest.mark.parametrize("profile", ["paper", "lab"])
+def test_default_policies_include_both_learned_policies_under_either_profile(profile, tmp_path):
+    from bench.runner import plan_run
+
+    plan = plan_run(trials=1, profile=profile, out=tmp_path, name="x", executor="serial")
+    assert {"nearest", "random", "em", "gcn", "gnn"} <= set(plan.request.policies)
+    assert not [n for n in plan.notes if "skipping" in n]

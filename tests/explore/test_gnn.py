@@ -188,7 +188,7 @@ def test_weight_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
         load_weights(tmp_path / "shape.pt")
 
 
-@pytest.mark.parametrize("profile", ["paper"])
+@pytest.mark.parametrize("profile", ["paper", "lab"])
 def test_shipped_weights_load_for_both_profiles(profile):
     cfg = make_config(profile, 40)
     _, meta = load_weights(shipped_weights(profile), cfg)
