@@ -12,9 +12,10 @@ from __future__ import annotations
 import json
 import platform
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -117,16 +118,21 @@ class MapJob:
     def key(self) -> int:
         return self.index
 
+    def policy(self, cfg: Any, seeds: Any) -> Any:
+        """The policy that drives the map and collects its samples (``.samples``): the EM teacher."""
+        from explore.gcn import TeacherPolicy
+
+        return TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
+
     def run(self) -> MapResult:
         from explore.episode import TRAIN, TrialSeeds, run_episode
-        from explore.gcn import TeacherPolicy
 
         cfg = make_config(self.spec.profile, self.spec.map_size)
         seeds = TrialSeeds(self.spec.seed, self.spec.map_size, self.index, TRAIN)
-        teacher = TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
-        summary = run_episode(cfg, seeds, teacher)
-        write_samples(map_path(Path(self.folder), self.index), teacher.samples)
-        return MapResult(self.index, len(teacher.samples), summary.reason)
+        pol = self.policy(cfg, seeds)
+        summary = run_episode(cfg, seeds, pol)
+        write_samples(map_path(Path(self.folder), self.index), pol.samples)
+        return MapResult(self.index, len(pol.samples), summary.reason)
 
     def failed(self, error: str, tb: str) -> MapResult:
         return MapResult(self.index, error=error, traceback=tb)
@@ -153,8 +159,6 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
     summary; a map whose teacher run raised is listed under "failed" (the others go on).
 
     A folder made for another spec is refused (ValueError) and left as it is."""
-    from bench.executors import make_executor
-
     folder.mkdir(parents=True, exist_ok=True)
     meta_path = folder / "dataset.json"
     meta = spec.to_json()
@@ -167,9 +171,21 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
 
         atomic_write_json(meta_path, {**meta, "python": platform.python_version()})
     todo = [i for i in range(maps) if not map_path(folder, i).exists()]
-    done = maps - len(todo)
+    summary = run_maps([MapJob(spec, i, str(folder)) for i in todo], maps - len(todo), maps, workers, progress,
+                       executor, address)
+    return {"maps": maps, **summary}
+
+
+def run_maps(jobs: Sequence[MapJob], done: int, total: int, workers: int = 1,
+             progress: Callable[[int, int, int], None] | None = None, executor: str | None = None,
+             address: str | None = None) -> dict:
+    """Run map jobs on an executor of bench.executors (default: serial for one worker, else the
+    local pool); ``progress(done, total, decisions)`` as they finish. A map whose run raised is
+    listed under "failed" (the others go on)."""
+    from bench.executors import make_executor
+
     if progress:
-        progress(done, maps, 0)
+        progress(done, total, 0)
     counts = {"done": done, "decisions": 0}
     failed: list[MapResult] = []
 
@@ -182,15 +198,14 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
             counts["done"] += 1
             counts["decisions"] += result.decisions
         if progress:
-            progress(counts["done"], maps, counts["decisions"])
+            progress(counts["done"], total, counts["decisions"])
 
-    name = executor or ("serial" if workers <= 1 else "local")
-    pool = make_executor(name, workers, address)
+    pool = make_executor(executor or ("serial" if workers <= 1 else "local"), workers, address)
     try:
-        pool.run([MapJob(spec, i, str(folder)) for i in todo], event)
+        pool.run(jobs, event)
     finally:
         pool.close()
-    return {"maps": maps, "generated": len(todo) - len(failed), "decisions_generated": counts["decisions"],
+    return {"generated": len(jobs) - len(failed), "decisions_generated": counts["decisions"],
             "failed": [(r.index, r.error) for r in sorted(failed, key=lambda r: r.index)]}
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import platform
 import time
 from collections.abc import Callable
@@ -13,6 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.dataset import load_dataset
+from bench.files import atomic_path, atomic_write_json, atomic_write_text
+from bench.worker import set_torch_threads
 from explore.config import make_config
 from explore.gcn import TrainConfig, evaluate, save_weights, train, weights_meta
 
@@ -30,7 +30,7 @@ def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction:
     ``out``.loss.png and ``out``.card.json / .md. Returns the card."""
     import torch
 
-    torch.set_num_threads(max(1, int(os.environ.get("EXPLORE_TORCH_THREADS", "1"))))
+    set_torch_threads(torch)
     meta, per_map = load_dataset(data)
     cfg = make_config(meta["profile"], meta["map_size"])
     train_maps, held_maps = split_maps(len(per_map), heldout_fraction)
@@ -53,13 +53,11 @@ def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction:
         "heldout_top1_label_rate": asdict(held) if held else None,
         "versions": {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": np.__version__},
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    save_weights(model, weights_meta(cfg, tc, {"card": card}), tmp)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        save_weights(model, weights_meta(cfg, tc, {"card": card}), tmp)
     _loss_plot(losses, tc, out.with_suffix(".loss.png"))
-    out.with_suffix(".card.json").write_text(json.dumps(card, indent=2))
-    out.with_suffix(".card.md").write_text(card_markdown(card, out.name))
+    atomic_write_json(out.with_suffix(".card.json"), card)
+    atomic_write_text(out.with_suffix(".card.md"), card_markdown(card, out.name))
     return card
 
 
@@ -82,7 +80,8 @@ def _loss_plot(losses: list[float], tc: TrainConfig, path: Path) -> None:
     ax.set_yscale("log")
     ax.legend(frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
 

@@ -58,6 +58,17 @@ def pin_threads() -> None:
         sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
+#: Threads torch may use to train in this process (training is the one job that may want more).
+TORCH_THREADS_ENV = "EXPLORE_TORCH_THREADS"
+
+
+def set_torch_threads(torch: Any) -> int:
+    """Set torch's intra-op threads for training: ``$EXPLORE_TORCH_THREADS`` (default 1)."""
+    n = max(1, int(os.environ.get(TORCH_THREADS_ENV, "1")))
+    torch.set_num_threads(n)
+    return n
+
+
 @contextmanager
 def thread_env(env: dict[str, str] = THREAD_ENV) -> Iterator[None]:
     """Set ``env`` in os.environ for the duration of the block (so that processes started in it

@@ -12,9 +12,9 @@ from __future__ import annotations
 import io
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -268,7 +268,7 @@ def load_weights(path: Path, cfg: Config | None = None) -> tuple[GCN, dict]:
         raise WeightsError(f"GCN weights not found: {p}")
     try:
         blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+    except Exception as exc:
         raise WeightsError(f"GCN weights file {p} is corrupt or not a torch file ({type(exc).__name__})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise WeightsError(f"GCN weights file {p} is not an explore-bench GCN file (format {FORMAT})")

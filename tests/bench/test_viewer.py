@@ -37,9 +37,14 @@ def _alive(pid: int) -> bool:
 
 
 def _listening(port: int) -> bool:
+    """Whether something accepts connections on 127.0.0.1:port. A port of the ephemeral range that
+    nobody listens on can still "connect": Linux may pick that same port as the source and the socket
+    connects to itself (TCP simultaneous open); that is not a listener."""
     with socket.socket() as s:
         s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        if s.connect_ex(("127.0.0.1", port)) != 0:
+            return False
+        return s.getsockname() != s.getpeername()
 
 
 def _cmdline(pid: int) -> str:
