@@ -1,7 +1,7 @@
 """Trial specs, the expansion of a run request into specs, and running one spec in a worker.
 
 A ``TrialSpec`` names one trial of one policy: (profile, map size, trial index, policy, root seed).
-Pairing (DESIGN.md "Determinism and pairing"): the seeds of a spec come from
+Pairing (docs/design.md "Determinism and pairing"): the seeds of a spec come from
 ``explore.episode.TrialSeeds(root seed, map size, trial)``, which does not depend on the policy, so
 every policy of one trial index runs on the same world, start pose and noise streams. Specs sort by
 their key (map size, trial, policy); tables and results follow that order, never completion order.

@@ -1,6 +1,6 @@
 """Every constant of the simulation, SLAM, virtual map and planners, as frozen dataclasses.
 
-Two profiles (ALGORITHM.md §14):
+Two profiles (docs/algorithm.md §14):
 
 * ``paper`` (default): the ISRR 2019 text. 5 m sensor, 6 m border that takes no frontiers and adds
   nothing to the reward, log-odds cap at p = 0.95, EM in belief mode, the paper's absolute angle
@@ -9,7 +9,7 @@ Two profiles (ALGORITHM.md §14):
   (quirk Q5), EM in oracle mode, reward over all cells, the code's heading-relative angle feature and
   self-loop weight 2.
 
-Quirks of ALGORITHM.md §13 that we keep are named fields; their docstrings say which quirk.
+Quirks of docs/algorithm.md §13 that we keep are named fields; their docstrings say which quirk.
 Angles are stored in radians; helper constructors take degrees where the spec gives degrees.
 """
 
@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 PROFILES = ("paper", "lab")
 
-#: Log-odds of one occupancy hit, ln(0.7/0.3) (ALGORITHM.md §0.1).
+#: Log-odds of one occupancy hit, ln(0.7/0.3) (docs/algorithm.md §0.1).
 LOGODDS_HIT = math.log(0.7 / 0.3)
 #: Lower log-odds clamp, ln(0.05/0.95) (p = 0.05).
 LOGODDS_MIN = math.log(0.05 / 0.95)
@@ -34,7 +34,7 @@ LOGODDS_MAX_INTENDED = math.log(0.95 / 0.05)
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Map and landmark placement (ALGORITHM.md §1.1-1.3)."""
+    """Map and landmark placement (docs/algorithm.md §1.1-1.3)."""
 
     map_size: float = 40.0
     """Side L of the square environment E = [-L/2, L/2]^2, metres."""
@@ -57,7 +57,7 @@ class WorldConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Range-bearing sensor (ALGORITHM.md §1.4)."""
+    """Range-bearing sensor (docs/algorithm.md §1.4)."""
 
     max_range: float = 5.0
     """Maximum range, metres (paper 5 m; code 6 m, quirk Q1)."""
@@ -71,7 +71,7 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class MotionConfig:
-    """Motion model and step limits (ALGORITHM.md §1.5-1.6)."""
+    """Motion model and step limits (docs/algorithm.md §1.5-1.6)."""
 
     sigma_xy: float = 0.1
     """Body-frame translation noise per step on x and y, metres; not scaled by length (Q11)."""
@@ -90,7 +90,7 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Occupancy grid and virtual map (ALGORITHM.md §3)."""
+    """Occupancy grid and virtual map (docs/algorithm.md §3)."""
 
     resolution: float = 2.0
     """Cell side, metres."""
@@ -106,12 +106,12 @@ class MapConfig:
     """EM17 skipped known-free cells (p < 0.49) in the E-step; the DRL code does not (Q16)."""
     explored_low: float = 0.49
     explored_high: float = 0.6
-    """A cell is explored when p < explored_low or p > explored_high (ALGORITHM.md §1.7)."""
+    """A cell is explored when p < explored_low or p > explored_high (docs/algorithm.md §1.7)."""
 
 
 @dataclass(frozen=True)
 class FrontierConfig:
-    """Frontier extraction (ALGORITHM.md §5)."""
+    """Frontier extraction (docs/algorithm.md §5)."""
 
     free_below: float = 0.45
     unknown_low: float = 0.49
@@ -123,7 +123,7 @@ class FrontierConfig:
 
 @dataclass(frozen=True)
 class EMConfig:
-    """EM reward (ALGORITHM.md §4)."""
+    """EM reward (docs/algorithm.md §4)."""
 
     mode: Literal["belief", "oracle"] = "belief"
     """belief: noise-free prediction of mapped landmarks (paper); oracle: copy of the true
@@ -143,7 +143,7 @@ class EMConfig:
 
 @dataclass(frozen=True)
 class GraphConfig:
-    """Exploration graph and GCN (ALGORITHM.md §7-8)."""
+    """Exploration graph and GCN (docs/algorithm.md §7-8)."""
 
     angle_feature: Literal["absolute", "relative"] = "absolute"
     """absolute: atan2 in (-pi, pi] (paper Eq. 11); relative: heading-relative in [0, 2pi) (code, Q7)."""

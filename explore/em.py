@@ -1,4 +1,4 @@
-"""The EM planner (ALGORITHM.md §4, §9): reward of every candidate by forward simulation.
+"""The EM planner (docs/algorithm.md §4, §9): reward of every candidate by forward simulation.
 
 r_a = U_0 - U_a - alpha_a D_a, with U the sum of tr(Sigma_v) over the cells that count (inner cells
 in ``paper``, all cells in ``lab``), alpha_a = alpha_start - (alpha_start - alpha_end) f_known of the
@@ -51,7 +51,7 @@ from explore.virtual_map import VirtualMap, build_virtual_map
 
 @dataclass(frozen=True)
 class Rewards:
-    """Per candidate (K,): raw reward r_a, normalised reward (ALGORITHM.md §4.6), U_a, alpha_a,
+    """Per candidate (K,): raw reward r_a, normalised reward (docs/algorithm.md §4.6), U_a, alpha_a,
     path cost D_a; u0 the utility of the current map."""
 
     raw: np.ndarray

@@ -1,10 +1,10 @@
-"""One trial: initial scan, then decide -> plan -> step until termination (ALGORITHM.md §1.3-1.7).
+"""One trial: initial scan, then decide -> plan -> step until termination (docs/algorithm.md §1.3-1.7).
 
 The episode does no I/O: it hands per-step and per-decision records to an observer. Records hold
 arrays owned by the episode that may be replaced but are never mutated after the record is made;
 an observer that keeps them past the call should still copy what it keeps.
 
-Seeds (DESIGN.md "Determinism and pairing"): one root seed; ``TrialSeeds`` derives, per map size,
+Seeds (docs/design.md "Determinism and pairing"): one root seed; ``TrialSeeds`` derives, per map size,
 trial index and world attempt, independent streams for world, start, motion noise and sensor noise
 that do not depend on the policy, and a separate stream per policy name. The motion and sensor
 streams consume a fixed number of draws per step, so two policies on one trial see the same noise

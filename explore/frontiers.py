@@ -1,4 +1,4 @@
-"""Frontier cells and the reduced candidate set (ALGORITHM.md §5)."""
+"""Frontier cells and the reduced candidate set (docs/algorithm.md §5)."""
 
 from __future__ import annotations
 

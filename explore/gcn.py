@@ -1,4 +1,4 @@
-"""The paper's GCN (ALGORITHM.md §8): model, batching, training loop, weight files, the policy.
+"""The paper's GCN (docs/algorithm.md §8): model, batching, training loop, weight files, the policy.
 
 H1 = ReLU(Â S W1 + b1), H2 = Dropout_0.5(H1), y = sigmoid(Â H2 W3 + b3), Â = D^-1/2 (A + s I) D^-1/2
 with A the distance-weighted adjacency and s the self-loop weight (1 paper, 2 code). Pure torch,

@@ -38,7 +38,7 @@ def bearing_range(pose: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.
 
 @dataclass(frozen=True)
 class Grid:
-    """The square grid over the extended map M = [-L/2 - m, L/2 + m]^2 (ALGORITHM.md §1.1).
+    """The square grid over the extended map M = [-L/2 - m, L/2 + m]^2 (docs/algorithm.md §1.1).
 
     Cells are row-major, the row index is the y index; cell (i, j) has its centre at
     (min + (j + 0.5) res, min + (i + 0.5) res).

@@ -1,4 +1,4 @@
-"""The exploration graph (ALGORITHM.md §7): nodes, distance-weighted edges, the five node features.
+"""The exploration graph (docs/algorithm.md §7): nodes, distance-weighted edges, the five node features.
 
 Node order: mapped landmarks (by id), poses x_0 .. x_T (the current pose last), then the frontier
 candidates in candidate order. Edges (undirected, stored once per direction):

@@ -1,4 +1,4 @@
-"""Per-step metrics (ALGORITHM.md §10; exact definitions in docs/metrics.md)."""
+"""Per-step metrics (docs/algorithm.md §10; exact definitions in docs/metrics.md)."""
 
 from __future__ import annotations
 

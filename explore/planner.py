@@ -1,4 +1,4 @@
-"""The straight-line planner (ALGORITHM.md §6): turn towards the goal, then drive straight."""
+"""The straight-line planner (docs/algorithm.md §6): turn towards the goal, then drive straight."""
 
 from __future__ import annotations
 
@@ -49,6 +49,6 @@ def plan(cfg: Config, pose: np.ndarray, goal: np.ndarray) -> np.ndarray:
 
 
 def path_cost(cfg: Config, commands: np.ndarray) -> float:
-    """D = sum sqrt(dx^2 + dy^2 + angle_weight * dtheta^2) over the commands (ALGORITHM.md §4.2)."""
+    """D = sum sqrt(dx^2 + dy^2 + angle_weight * dtheta^2) over the commands (docs/algorithm.md §4.2)."""
     c = np.asarray(commands, dtype=float).reshape(-1, 3)
     return float(np.sqrt(c[:, 0] ** 2 + c[:, 1] ** 2 + cfg.em.angle_weight * c[:, 2] ** 2).sum())

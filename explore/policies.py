@@ -1,4 +1,4 @@
-"""The Policy protocol and the baseline policies (ALGORITHM.md §9).
+"""The Policy protocol and the baseline policies (docs/algorithm.md §9).
 
 A policy sees the whole decision state and returns the chosen candidate and one score per
 candidate. It owns a ``numpy.random.Generator`` for any randomness of its own. EM and GCN fit the

@@ -1,4 +1,4 @@
-"""Ground truth robot: noisy body-frame motion and range-bearing sensing (ALGORITHM.md §1.4-1.5).
+"""Ground truth robot: noisy body-frame motion and range-bearing sensing (docs/algorithm.md §1.4-1.5).
 
 Common random numbers: every step draws a fixed number of normals from each stream (3 for motion,
 2 per true landmark for sensing) whatever the robot does, so two policies on the same seeds see

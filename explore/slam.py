@@ -1,4 +1,4 @@
-"""GTSAM iSAM2 SLAM with every pose's and landmark's marginal after every step (ALGORITHM.md §2).
+"""GTSAM iSAM2 SLAM with every pose's and landmark's marginal after every step (docs/algorithm.md §2).
 
 The marginals are those of the linear system at iSAM2's linearisation point
 (``isam.getLinearizationPoint()``), what iSAM2's own ``marginalCovariance`` and the authors'

@@ -1,4 +1,4 @@
-"""The virtual map: occupancy probabilities and virtual-landmark covariances (ALGORITHM.md §3).
+"""The virtual map: occupancy probabilities and virtual-landmark covariances (docs/algorithm.md §3).
 
 Both are rebuilt from scratch from the current SLAM estimate at every step.
 

@@ -1,4 +1,4 @@
-"""The seeded world: bounds, landmarks and the start pose (ALGORITHM.md §1.1-1.3)."""
+"""The seeded world: bounds, landmarks and the start pose (docs/algorithm.md §1.1-1.3)."""
 
 from __future__ import annotations
 

@@ -94,9 +94,9 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
 
     data, out, _ = tiny
     r = CliRunner()
-    res = r.invoke(app, ["train", str(data), "--model", "gnn", "--out", str(out), "--hidden", "8", "--epochs", "2", "--batch-graphs", "16",
-                         "--epochs-warm", "1", "--dagger-rounds", "2", "--dagger-maps", "1", "--heldout", "0.3",
-                         "--workers", "1", "--seed", "2"])
+    res = r.invoke(app, ["train", str(data), "--model", "gnn", "--out", str(out), "--hidden", "8", "--epochs", "2",
+                         "--batch-graphs", "16", "--epochs-warm", "1", "--dagger-rounds", "2", "--dagger-maps", "1",
+                         "--heldout", "0.3", "--workers", "1", "--seed", "2"])
     assert res.exit_code == 0, res.output
     assert "own states" in res.output
     res = r.invoke(app, ["train", str(data), "--model", "nope"])

@@ -1,6 +1,5 @@
 """Exploration graph on a hand-built state; the GCN's adjacency, batching, dropout, training, files."""
 
-import dataclasses
 import math
 
 import numpy as np
@@ -9,8 +8,18 @@ import torch
 
 from explore.config import make_config
 from explore.frontiers import Candidates
-from explore.gcn import (GCN, Sample, TrainConfig, WeightsError, evaluate, load_weights, make_batch,
-                         normalised_adjacency, save_weights, train)
+from explore.gcn import (
+    GCN,
+    Sample,
+    TrainConfig,
+    WeightsError,
+    evaluate,
+    load_weights,
+    make_batch,
+    normalised_adjacency,
+    save_weights,
+    train,
+)
 from explore.geometry import Grid
 from explore.graph import build_graph
 from explore.robot import Measurements
@@ -129,7 +138,8 @@ def tiny_samples(n=12, seed=0):
         feats[:, 4] = -1
         feats[nl + npo - 1, 4] = 0
         feats[nl + npo:, 4] = 1
-        edges = np.array([[nl + i, nl + i + 1] for i in range(npo - 1)] + [[nl + npo - 1, nl + npo + k] for k in range(nf)])
+        edges = np.array([[nl + i, nl + i + 1] for i in range(npo - 1)]
+                         + [[nl + npo - 1, nl + npo + k] for k in range(nf)])
         g = ExplorationGraph(feats, edges, np.ones(len(edges), np.float32), np.arange(nl + npo, nn), nl, npo)
         lab = np.zeros(nf, np.int8)
         lab[int(np.argmax(feats[nl + npo:, 0]))] = 1

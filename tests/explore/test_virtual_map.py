@@ -1,4 +1,4 @@
-"""Virtual map: hand-computed cases and a naive transcription of ALGORITHM.md §3.2-3.3."""
+"""Virtual map: hand-computed cases and a naive transcription of docs/algorithm.md §3.2-3.3."""
 
 import math
 
