@@ -375,8 +375,8 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: 
     from bench.dagger import DaggerConfig, train_gnn
     from bench.executors import available_cores
     from bench.parse import parse_int
-    from explore.gcn import WeightsError
     from explore.gnn import GnnTrainConfig
+    from explore.weights import WeightsError
 
     d = GnnTrainConfig()
     tc = GnnTrainConfig(hidden=hidden or d.hidden, lr=lr or d.lr, batch_decisions=batch or d.batch_decisions,

@@ -179,9 +179,9 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     skipped when they do not load) and the nearest frontier. Returns the card."""
     import torch
 
-    from explore.gcn import WeightsError
     from explore.gcn import shipped_weights as gcn_shipped
     from explore.gnn import graph_inputs, load_weights, new_model, weights_meta
+    from explore.weights import WeightsError
 
     set_torch_threads(torch)
     meta, per_map = load_dataset(data)

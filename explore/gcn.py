@@ -9,8 +9,6 @@ cross-entropy, w1 = 21, w0 = 1 (``BCEWithLogits`` with pos_weight). Weight files
 
 from __future__ import annotations
 
-import io
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -24,13 +22,11 @@ from explore.config import Config
 from explore.em import EMPolicy, em_rewards, labels
 from explore.graph import ExplorationGraph, build_graph
 from explore.policies import Decision, DecisionState
+from explore.weights import WeightsError as WeightsError  # re-exported: where it lived before
+from explore.weights import check_meta, load_state, pack, unpack
 
 FORMAT = "explore-bench-gcn/1"
 N_FEATURES = 5
-
-
-class WeightsError(ValueError):
-    """A weight file that is missing, corrupt, or made for another model or profile."""
 
 
 def normalised_adjacency(edges: np.ndarray, weights: np.ndarray, n: int, self_loop: float) -> torch.Tensor:
@@ -250,41 +246,18 @@ def evaluate(model: GCN, samples: Sequence[Sample], self_loop: float) -> HeldOut
 
 
 def save_weights(model: GCN, meta: dict, path: Path | None = None) -> bytes:
-    """Serialise (and write, when a path is given) the model with its metadata."""
-    # plain JSON types only, so that loading can stay weights_only (no arbitrary unpickling)
-    meta = json.loads(json.dumps({**meta, "hidden": model.lin1.out_features}, default=str))
-    buf = io.BytesIO()
-    torch.save({"format": FORMAT, "meta": meta, "state_dict": model.state_dict()}, buf)
-    data = buf.getvalue()
-    if path is not None:
-        Path(path).write_bytes(data)
-    return data
+    """Serialise (and write, when a path is given) the model with its metadata (explore.weights)."""
+    return pack(FORMAT, {**meta, "hidden": model.lin1.out_features}, model.state_dict(), path)
 
 
 def load_weights(path: Path, cfg: Config | None = None) -> tuple[GCN, dict]:
     """Load a weight file; raise ``WeightsError`` with one clear line when it does not fit."""
-    p = Path(path)
-    if not p.is_file():
-        raise WeightsError(f"GCN weights not found: {p}")
-    try:
-        blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(f"GCN weights file {p} is corrupt or not a torch file ({type(exc).__name__})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise WeightsError(f"GCN weights file {p} is not an explore-bench GCN file (format {FORMAT})")
-    meta = dict(blob.get("meta", {}))
+    meta, state, p = unpack(path, FORMAT, "GCN")
     if cfg is not None:
-        for key, want in (("self_loop_weight", cfg.graph.self_loop_weight), ("angle_feature", cfg.graph.angle_feature)):
-            if key in meta and meta[key] != want:
-                raise WeightsError(
-                    f"GCN weights {p} were trained with {key}={meta[key]!r} but the {cfg.profile} profile uses {want!r}"
-                )
+        check_meta(meta, (("self_loop_weight", cfg.graph.self_loop_weight), ("angle_feature", cfg.graph.angle_feature)),
+                   "GCN", p, cfg.profile)
     model = GCN(int(meta.get("hidden", 1000)))
-    try:
-        model.load_state_dict(blob["state_dict"])
-    except (RuntimeError, KeyError, TypeError) as exc:
-        raise WeightsError(f"GCN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
-    model.eval()
+    load_state(model, state, "GCN", p)
     return model, meta
 
 

@@ -28,8 +28,6 @@ graph constants, checked on load.
 
 from __future__ import annotations
 
-import io
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -42,9 +40,10 @@ from torch import nn
 
 from explore.config import Config
 from explore.em import em_rewards, labels, normalise
-from explore.gcn import Sample, WeightsError
+from explore.gcn import Sample
 from explore.graph import ExplorationGraph, build_graph
 from explore.policies import Decision, DecisionState
+from explore.weights import WeightsError, check_meta, load_state, pack, unpack
 
 FORMAT = "explore-bench-gnn/1"
 FEATURE_SET = "gnn-features/1"
@@ -408,45 +407,24 @@ def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
 
 
 def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
-    meta = json.loads(json.dumps({**meta, "feature_set": FEATURE_SET, "hidden": model.hidden,
-                                  "layers": model.layers}, default=str))
-    buf = io.BytesIO()
-    torch.save({"format": FORMAT, "meta": meta, "state_dict": model.state_dict()}, buf)
-    data = buf.getvalue()
-    if path is not None:
-        Path(path).write_bytes(data)
-    return data
+    return pack(FORMAT, {**meta, "feature_set": FEATURE_SET, "hidden": model.hidden, "layers": model.layers},
+                model.state_dict(), path)
 
 
 def load_weights(path: Path, cfg: Config | None = None) -> tuple[GNN, dict]:
     """Load a weight file; ``WeightsError`` (one line) when it is missing, corrupt, or made for
     another model, feature set, profile or graph constants."""
-    p = Path(path)
-    if not p.is_file():
-        raise WeightsError(f"GNN weights not found: {p}")
-    try:
-        blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(f"GNN weights file {p} is corrupt or not a torch file ({type(exc).__name__})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        what = "a GCN file" if isinstance(blob, dict) and str(blob.get("format", "")).startswith("explore-bench-gcn") \
-            else "not an explore-bench GNN file"
-        raise WeightsError(f"GNN weights file {p} is {what} (format {FORMAT})")
-    meta = dict(blob.get("meta", {}))
+    meta, state, p = unpack(path, FORMAT, "GNN")
     if meta.get("feature_set") != FEATURE_SET:
         raise WeightsError(f"GNN weights {p} use feature set {meta.get('feature_set')!r}, this code {FEATURE_SET!r}")
     if cfg is not None:
-        for key, want in (("profile", cfg.profile), ("angle_feature", cfg.graph.angle_feature),
-                          ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)):
-            if key in meta and meta[key] != want:
-                raise WeightsError(f"GNN weights {p} were trained with {key}={meta[key]!r} but the "
-                                   f"{cfg.profile} profile uses {want!r}")
+        check_meta(meta, (("profile", cfg.profile), ("angle_feature", cfg.graph.angle_feature),
+                          ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)), "GNN", p, cfg.profile)
     try:
         model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)))
-        model.load_state_dict(blob["state_dict"])
-    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+    except (TypeError, ValueError) as exc:
         raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
-    model.eval()
+    load_state(model, state, "GNN", p)
     return model, meta
 
 

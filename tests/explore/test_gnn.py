@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from explore.config import make_config
-from explore.gcn import GCN, Sample, WeightsError
+from explore.gcn import GCN, Sample
 from explore.gcn import save_weights as save_gcn
 from explore.gnn import (
     GNN,
@@ -31,6 +31,7 @@ from explore.gnn import (
     weights_meta,
 )
 from explore.graph import ExplorationGraph, build_graph
+from explore.weights import WeightsError
 from tests.explore.test_graph_gcn import tiny_state
 
 F = {name: i for i, name in enumerate(NODE_FEATURES)}
