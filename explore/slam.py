@@ -150,11 +150,11 @@ def _pose_blocks_from_band(zb: np.ndarray, n_poses: int) -> np.ndarray:
     return out
 
 
-def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_landmarks: int,
-                   n_poses: int) -> Marginals:
-    """All pose and landmark marginals of ``graph`` linearised at ``values`` (see module doc).
-
-    The graph's keys must be landmarks L(j) (any ids) and poses X(0..P-1) forming a chain."""
+def _information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_landmarks: int,
+                 n_poses: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The information matrix JᵀJ of gtsam's linearisation of ``graph`` at ``values`` (landmark
+    columns first, then the poses), and its pose block in upper banded form (bandwidth 5: the pose
+    chain couples neighbours only)."""
     sj = graph.linearize(values).sparseJacobian_()
     rows = sj[0].astype(np.int64) - 1
     cols = sj[1].astype(np.int64) - 1
@@ -167,6 +167,16 @@ def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_la
     ab = np.zeros((u + 1, npd))
     for k in range(u + 1):
         ab[u - k, k:] = A.diagonal(k)
+    return info, ab
+
+
+def fast_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_landmarks: int,
+                   n_poses: int) -> Marginals:
+    """All pose and landmark marginals of ``graph`` linearised at ``values`` (see module doc).
+
+    The graph's keys must be landmarks L(j) (any ids) and poses X(0..P-1) forming a chain."""
+    info, ab = _information(graph, values, n_landmarks, n_poses)
+    nl, npd = 2 * n_landmarks, 3 * n_poses
     ub = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
     zb = _banded_selected_inverse(ub)
     pose_cov = _pose_blocks_from_band(zb, n_poses)
@@ -377,18 +387,8 @@ def scratch_state(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, landm
     of fresh 10 MB arrays. ``Slam`` assembles the same matrix from cached Jacobians instead
     (``Slam.recompute_state``)."""
     n_landmarks = len(landmark_ids)
-    sj = graph.linearize(values).sparseJacobian_()
-    rows = sj[0].astype(np.int64) - 1
-    cols = sj[1].astype(np.int64) - 1
-    nl, npd = 2 * n_landmarks, 3 * n_poses
-    keep = cols < nl + npd
-    J = sp.csr_matrix((sj[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npd))
-    info = (J.T @ J).tocsr()
-    A = info[nl:, nl:].tocsr()
-    u = 5
-    ab = np.zeros((u + 1, npd))
-    for k in range(u + 1):
-        ab[u - k, k:] = A.diagonal(k)
+    info, ab = _information(graph, values, n_landmarks, n_poses)
+    nl = 2 * n_landmarks
     B = info[nl:, :nl].tocoo()
     Bt = info[:nl, nl:]
 
