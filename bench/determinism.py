@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 
 from bench.errors import UsageError
 from bench.runner import execute, plan_run
-from bench.store import read_table, read_tables
+from bench.store import read_manifest, read_table, read_tables
 from bench.tables import TABLES, WALL_CLOCK_COLUMNS
 
 
@@ -67,8 +67,6 @@ def _same(u: Any, v: Any, rtol: float = 0.0, atol: float = 0.0) -> bool:
 
 def version_differences(a: Path | str, b: Path | str) -> list[str]:
     """The packages (and project version) whose versions differ between the manifests of two runs."""
-    from bench.store import read_manifest
-
     ma, mb = read_manifest(Path(a)), read_manifest(Path(b))
     va, vb = (ma.versions if ma else {}), (mb.versions if mb else {})
     return [f"{k} {va.get(k, '-')} vs {vb.get(k, '-')}" for k in sorted(set(va) | set(vb))
