@@ -2,11 +2,13 @@
 exact references on real long trials: ``fast_marginals`` recomputed from scratch, and
 ``gtsam.Marginals``, both on the same graph at iSAM2's linearisation point.
 
-Tolerance: rtol 1e-6 with an absolute floor of 1e-12 on every pose and landmark block, as for the
-scratch path (test_slam.py). Both sides solve the same linear system; the incremental side adds
-the round-off of up to REFRESH_STEPS exact low-rank updates. Measured on the 100 m random trial
-below (4900 poses, every 37th step): at most 5e-11 of a block's scale (|d Sigma_ab| /
-sqrt(Sigma_aa Sigma_bb)).
+Tolerance, on every pose and landmark block: the variances (diagonal) within rtol 1e-6, and every
+entry within 1e-8 of its block's scale, |d Sigma_ab| <= 1e-8 sqrt(Sigma_aa Sigma_bb) (the error
+relative to a correlation of 1). Both sides solve the same linear system; the incremental side adds
+the round-off of up to REFRESH_STEPS exact low-rank updates. Measured: at most 5e-11 of a block's
+scale on the 100 m random trial below, 6.5e-10 on the 60 m paper trial (numpy 2.4.6). An elementwise
+rtol on the off-diagonal entries is the wrong measure: a cross-covariance near zero (-5.8e-5 beside
+variances of 2.5e-3, say) then fails on a 6e-11 difference, a relative 2e-8 of its block.
 
 The trials are random-frontier trials: the robot crosses its own path and re-observes old
 landmarks, which is where updates through many variables and iSAM2's relinearisation happen.
@@ -28,12 +30,25 @@ from explore.slam import REFRESH_STEPS, Slam, bearing_range_jacobians_whitened, 
 from explore.virtual_map import build_virtual_map
 
 RTOL, ATOL = 1e-6, 1e-12
+#: Largest difference of an entry relative to its block's scale sqrt(Sigma_aa Sigma_bb).
+SCALED = 1e-8
+
+
+def assert_blocks_close(a: np.ndarray, b: np.ndarray) -> None:
+    """(N, d, d) covariance blocks: variances within RTOL, every entry within SCALED of its scale."""
+    assert a.shape == b.shape
+    da, db = np.einsum("nii->ni", a), np.einsum("nii->ni", b)
+    np.testing.assert_allclose(da, db, rtol=RTOL, atol=ATOL)
+    sd = np.sqrt(np.abs(db))
+    scaled = np.abs(a - b) / np.maximum(sd[:, :, None] * sd[:, None, :], ATOL)
+    worst = np.unravel_index(np.argmax(scaled), scaled.shape) if scaled.size else None
+    assert not scaled.size or scaled.max() <= SCALED, (
+        f"block {worst}: {a[worst]!r} vs {b[worst]!r}, {scaled.max():.2e} of its scale (bound {SCALED:g})")
 
 
 def assert_same(a, b) -> None:
-    assert a.pose_cov.shape == b.pose_cov.shape and a.landmark_cov.shape == b.landmark_cov.shape
-    np.testing.assert_allclose(a.pose_cov, b.pose_cov, rtol=RTOL, atol=ATOL)
-    np.testing.assert_allclose(a.landmark_cov, b.landmark_cov, rtol=RTOL, atol=ATOL)
+    assert_blocks_close(a.pose_cov, b.pose_cov)
+    assert_blocks_close(a.landmark_cov, b.landmark_cov)
 
 
 def drive_random(cfg, seeds, max_poses: int, on_step) -> Slam:
