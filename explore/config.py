@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -259,3 +262,86 @@ def make_config(profile: str = "paper", map_size: float = 40.0) -> Config:
     else:
         raise ValueError(f"profile must be one of {', '.join(PROFILES)}, got {profile!r}")
     return cfg.with_map_size(map_size)
+
+
+#: The sections of a Config that ``override`` may change (``profile`` is chosen by name, and the map
+#: size by the run's map sizes).
+SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "profile")
+#: Fields that no override may set, with what to use instead.
+NOT_OVERRIDABLE = {("world", "map_size"): "the run's map sizes (--map-sizes)"}
+
+
+def section_fields(section: str) -> dict[str, Any]:
+    """Field name -> type of one section (ValueError naming the known sections if there is none)."""
+    if section not in SECTIONS:
+        raise ValueError(f"unknown config section {section!r}; known: {', '.join(SECTIONS)}")
+    cls = typing.get_type_hints(Config)[section]
+    return typing.get_type_hints(cls)
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    """``value`` as type ``tp`` (a field annotation), or ValueError naming ``where``. Integers are
+    taken for floats; nothing else is converted (no bool for a number, no number for a string)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and (value is None or (isinstance(value, str) and value.lower() == "none")):
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, where)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(errors[0] if errors else f"{where}: cannot take {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{where} must be one of {', '.join(map(str, args))}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{where} must have {len(args)} items, got {len(value)}")
+        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{where} must be a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a string, got {value!r}")
+        return value
+    raise ValueError(f"{where} cannot be set")  # a field type this function does not know
+
+
+def override(cfg: Config, changes: Mapping[str, Mapping[str, Any]]) -> Config:
+    """``cfg`` with ``changes[section][field] = value``: every key must exist, every value must have
+    the field's type (``_coerce``), and the result passes ``validate``; otherwise ValueError naming
+    the key (``section.field``). Angles are radians, as stored."""
+    out = cfg
+    for section, values in changes.items():
+        fields = section_fields(section)
+        if not isinstance(values, Mapping):
+            raise ValueError(f"config section {section!r} must be a table of fields, got {values!r}")
+        new = {}
+        for name, value in values.items():
+            where = f"{section}.{name}"
+            if name not in fields:
+                raise ValueError(f"unknown config key {where!r}; {section} has: {', '.join(fields)}")
+            if (section, name) in NOT_OVERRIDABLE:
+                raise ValueError(f"{where} cannot be set here: use {NOT_OVERRIDABLE[section, name]}")
+            new[name] = _coerce(fields[name], value, where)
+        out = dataclasses.replace(out, **{section: dataclasses.replace(getattr(out, section), **new)})
+    return out

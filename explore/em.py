@@ -34,13 +34,15 @@ Belief mode has two implementations that must agree (tests, and ``bench.em_check
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from explore.config import Config
+from explore.config import Config, override
 from explore.geometry import Grid, compose
 from explore.planner import path_cost, plan
 from explore.policies import Decision, DecisionState
@@ -230,6 +232,9 @@ def copy_simulator(sim: Simulator) -> Simulator:
 
 
 def _oracle_map(state: DecisionState, commands: np.ndarray, exact: bool) -> VirtualMap:
+    if state.simulator is None:
+        raise ValueError("EM in oracle mode reads the true simulator, and this decision state has none (the "
+                         "policy must set uses_simulator = True)")
     sim, slam = copy_simulator(state.simulator), state.slam.copy()
     for u in commands:
         sim.move(u)
@@ -269,10 +274,18 @@ class EMPolicy:
 
     name = "em"
 
-    def __init__(self, cfg: Config, rng: np.random.Generator, exact: bool = False) -> None:
-        self.cfg, self.rng, self.exact = cfg, rng, exact
+    def __init__(self, cfg: Config, rng: np.random.Generator, exact: bool = False, **em: Any) -> None:
+        """``em``: fields of the config's ``em`` section for this policy only (e.g. ``alpha_start=3``;
+        ``explore-bench run --policy-arg em.alpha_start=3``), checked by ``explore.config.override``.
+        In oracle mode the policy reads the true simulator (``uses_simulator``)."""
+        if not isinstance(exact, bool):
+            raise ValueError(f"exact must be true or false, got {exact!r}")
+        self.cfg, self.rng, self.exact = (override(cfg, {"em": em}) if em else cfg), rng, exact
+        self.uses_simulator = self.cfg.em.mode == "oracle"
 
     def decide(self, state: DecisionState) -> Decision:
+        if state.cfg is not self.cfg:
+            state = dataclasses.replace(state, cfg=self.cfg)
         rw = em_rewards(state, exact=self.exact)
         best = np.flatnonzero(rw.raw == rw.raw.max())
         choice = int(best[0]) if best.size == 1 else int(self.rng.choice(best))

@@ -34,7 +34,7 @@ from explore.metrics import (
     max_pose_uncertainty,
 )
 from explore.planner import plan
-from explore.policies import Decision, DecisionState, Policy
+from explore.policies import Decision, DecisionState, Policy, sees_simulator
 from explore.registry import make_policy
 from explore.robot import Simulator
 from explore.slam import Marginals, Slam
@@ -255,12 +255,17 @@ def start_trial(cfg: Config, seeds: TrialSeeds) -> tuple[TrialState, int, list[S
     )
 
 
-def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observer | None = None) -> EpisodeSummary:
-    """Run one trial of ``policy`` to termination, reporting to ``observer``."""
+def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observer | None = None,
+                name: str | None = None) -> EpisodeSummary:
+    """Run one trial of ``policy`` to termination, reporting to ``observer``. ``name``: the policy's
+    name in the records (default ``policy.name``; a run names an alias, e.g. "em-a3"). The policy
+    gets the true simulator only if it opted in (``explore.policies.sees_simulator``)."""
     obs = observer if observer is not None else NullObserver()
+    name = policy.name if name is None else name
+    truth = sees_simulator(policy)
     t_start = time.perf_counter()
     state, attempt, scan = start_trial(cfg, seeds)
-    obs.on_start(EpisodeStart(cfg, state.grid, state.world, seeds, policy.name, attempt))
+    obs.on_start(EpisodeStart(cfg, state.grid, state.world, seeds, name, attempt))
     for rec in scan:
         obs.on_step(rec)
     n_decisions = 0
@@ -271,7 +276,8 @@ def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observ
             reason = "no_frontier"
             break
         assert state.marginals is not None and state.vmap is not None
-        ds = DecisionState(cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands, state.sim)
+        ds = DecisionState(cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands,
+                           state.sim if truth else None)
         t0 = time.perf_counter()
         decision: Decision = policy.decide(ds)
         dt = time.perf_counter() - t0
@@ -287,18 +293,20 @@ def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observ
                 break
         n_decisions += 1
     assert state.last is not None
-    summary = EpisodeSummary(policy.name, reason, state.steps, n_decisions, state.distance,
+    summary = EpisodeSummary(name, reason, state.steps, n_decisions, state.distance,
                              time.perf_counter() - t_start, attempt, state.last.metrics)
     obs.on_end(summary)
     return summary
 
 
 def run_trial(cfg: Config, root_seed: int, trial: int, policy_name: str,
-              observer: Observer | None = None, **policy_kwargs) -> EpisodeSummary:
-    """Convenience: the seeds of (root_seed, map size, trial) and the named policy."""
+              observer: Observer | None = None, *, factory: str | None = None, **policy_kwargs) -> EpisodeSummary:
+    """Convenience: the seeds of (root_seed, map size, trial) and the named policy, built by the
+    registered ``factory`` (default: the factory of that name; a run's alias names another) with
+    ``policy_kwargs``. The policy's random stream follows ``policy_name``."""
     seeds = TrialSeeds(root_seed, cfg.world.map_size, trial)
-    policy = make_policy(policy_name, cfg, seeds.policy_rng(policy_name), **policy_kwargs)
-    return run_episode(cfg, seeds, policy, observer)
+    policy = make_policy(factory or policy_name, cfg, seeds.policy_rng(policy_name), **policy_kwargs)
+    return run_episode(cfg, seeds, policy, observer, name=policy_name)
 
 
 def warmup() -> None:

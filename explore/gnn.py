@@ -473,6 +473,7 @@ class DaggerPolicy:
 
     def __init__(self, cfg: Config, rng: np.random.Generator, learner=None, beta: float = 0.0) -> None:
         self.cfg, self.rng, self.learner, self.beta = cfg, rng, learner, float(beta)
+        self.uses_simulator = cfg.em.mode == "oracle"  # the oracle teacher reads the true simulator
         self.samples: list[Sample] = []
         self.learner_acted: list[bool] = []
 

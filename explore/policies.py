@@ -1,8 +1,11 @@
-"""The Policy protocol and the baseline policies (docs/algorithm.md §9).
+"""The Policy protocol and the baseline policies (docs/algorithm.md §9, docs/policies.md).
 
-A policy sees the whole decision state and returns the chosen candidate and one score per
-candidate. It owns a ``numpy.random.Generator`` for any randomness of its own. EM and GCN fit the
-same protocol; ``explore.registry`` maps names to factories.
+A policy sees the belief (``DecisionState``: the SLAM estimate and its marginals, the virtual map,
+the frontier candidates) and returns the chosen candidate and one score per candidate. It owns a
+``numpy.random.Generator`` for any randomness of its own, given by its factory. The true simulator
+is handed over only to a policy that says so (``uses_simulator = True``, see ``sees_simulator``);
+the harness records that flag. EM and the learned policies fit the same protocol;
+``explore.registry`` maps names to factories.
 """
 
 from __future__ import annotations
@@ -24,8 +27,13 @@ if TYPE_CHECKING:  # the state's types; not imported at run time, so the registr
 
 @dataclass(frozen=True)
 class DecisionState:
-    """What a policy may look at. ``simulator`` is the ground truth: only the oracle EM teacher
-    (the lab code's forward simulation, quirk Q4) reads it."""
+    """What a policy may look at, all in the world frame of the map (metres, radians): ``cfg`` the
+    trial's resolved config, ``grid`` the cells, ``step`` the steps so far, ``slam`` the estimate
+    (``slam.pose`` the current pose, ``slam.poses``, ``slam.landmarks``), ``marginals`` its
+    covariances, ``vmap`` the virtual map, ``candidates`` the frontier candidates (candidate 0 is the
+    nearest). ``simulator`` is the ground truth and is None unless the policy opted in
+    (``uses_simulator``): only the oracle EM (the lab code's forward simulation, quirk Q4) needs it.
+    Treat every field as read-only."""
 
     cfg: Config
     grid: Grid
@@ -34,7 +42,7 @@ class DecisionState:
     marginals: Marginals
     vmap: VirtualMap
     candidates: Candidates
-    simulator: Simulator
+    simulator: Simulator | None = None
 
 
 @dataclass(frozen=True)
@@ -52,9 +60,23 @@ class Decision:
 
 
 class Policy(Protocol):
+    """``decide`` is called once per decision of one trial, in order; a policy may keep whatever
+    it likes between the decisions of its trial (a new policy is built for every trial). Optional
+    attribute ``uses_simulator = True``: the policy is handed the true simulator."""
+
     name: str
 
     def decide(self, state: DecisionState) -> Decision: ...
+
+
+def sees_simulator(policy: object) -> bool:
+    """Whether the policy opted in to the true simulator (its ``uses_simulator`` attribute)."""
+    return bool(getattr(policy, "uses_simulator", False))
+
+
+def _no_arguments(name: str, args: dict[str, object]) -> None:
+    if args:
+        raise ValueError(f"policy {name} takes no arguments, got {', '.join(sorted(args))}")
 
 
 class NearestFrontier:
@@ -62,7 +84,8 @@ class NearestFrontier:
 
     name = "nearest"
 
-    def __init__(self, cfg: Config, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: Config, rng: np.random.Generator, **args: object) -> None:
+        _no_arguments(self.name, args)
         self.cfg = cfg
 
     def decide(self, state: DecisionState) -> Decision:
@@ -78,7 +101,8 @@ class RandomFrontier:
 
     name = "random"
 
-    def __init__(self, cfg: Config, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: Config, rng: np.random.Generator, **args: object) -> None:
+        _no_arguments(self.name, args)
         self.cfg = cfg
         self.rng = rng
 

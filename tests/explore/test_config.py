@@ -64,3 +64,37 @@ def test_any_positive_size_grid():
         g = Grid.from_config(make_config("paper", size))
         assert g.n_inner > 0
         assert g.centres.shape == (g.n * g.n, 2)
+
+
+def test_override_sets_typed_fields_and_keeps_the_rest():
+    from explore.config import override
+
+    base = make_config("paper", 40)
+    cfg = override(base, {"sensor": {"max_range": 8}, "world": {"landmark_density": 0.01}, "em": {"mode": "oracle"},
+                    "motion": {"prior_sigmas": [0.1, 0.1, 0.01]}, "termination": {"max_steps": 10}})
+    assert cfg.sensor.max_range == 8.0 and isinstance(cfg.sensor.max_range, float)
+    assert cfg.world.n_landmarks == 16 and cfg.em.mode == "oracle"
+    assert cfg.motion.prior_sigmas == (0.1, 0.1, 0.01) and cfg.termination.max_steps == 10
+    assert cfg.world.map_size == 40 and cfg.sensor.sigma_range == base.sensor.sigma_range
+    assert override(base, {"world": {"start_pose": [1, 2, 0.5]}}).world.start_pose == (1.0, 2.0, 0.5)
+    assert override(base, {"graph": {"weights": "none"}}).graph.weights is None
+
+
+@pytest.mark.parametrize("changes,message", [
+    ({"sensors": {"max_range": 8}}, "unknown config section 'sensors'"),
+    ({"sensor": {"range": 8}}, "unknown config key 'sensor.range'"),
+    ({"sensor": {"max_range": "far"}}, "sensor.max_range must be a finite number"),
+    ({"sensor": {"max_range": True}}, "sensor.max_range must be a finite number"),
+    ({"sensor": {"max_range": -1}}, "sensor.max_range must be a positive number"),
+    ({"termination": {"max_steps": 2.5}}, "termination.max_steps must be an integer"),
+    ({"em": {"mode": "psychic"}}, "em.mode must be one of belief, oracle"),
+    ({"motion": {"emit_zero_steps": 1}}, "motion.emit_zero_steps must be true or false"),
+    ({"motion": {"prior_sigmas": [1, 2]}}, "motion.prior_sigmas must have 3 items"),
+    ({"world": {"map_size": 60}}, "world.map_size cannot be set here"),
+    ({"sensor": 8}, "config section 'sensor' must be a table"),
+])
+def test_override_names_the_bad_key(changes, message):
+    from explore.config import override
+
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        override(make_config("paper", 40), changes)

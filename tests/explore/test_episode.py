@@ -95,3 +95,56 @@ def test_step_cap_terminates():
 def test_unknown_policy():
     with pytest.raises(ValueError, match="unknown policy 'bogus'"):
         run("paper", "bogus")
+
+
+class _Spy:
+    """Nearest frontier that remembers whether it was handed the simulator."""
+
+    name = "spy"
+
+    def __init__(self, uses_simulator):
+        if uses_simulator is not None:
+            self.uses_simulator = uses_simulator
+        self.seen = []
+
+    def decide(self, state):
+        from explore.policies import Decision
+
+        self.seen.append(state.simulator)
+        return Decision(0, np.zeros(len(state.candidates)), state.candidates.positions[0].copy())
+
+
+@pytest.mark.parametrize("opt_in", [None, False, True])
+def test_only_a_policy_that_opts_in_sees_the_simulator(opt_in):
+    cfg = make_config("paper", 40)
+    spy = _Spy(opt_in)
+    cfg = dataclasses.replace(cfg, termination=dataclasses.replace(cfg.termination, max_steps=12))
+    run_episode(cfg, TrialSeeds(0, 40.0, 0), spy)
+    assert spy.seen
+    if opt_in:
+        assert all(s is not None and hasattr(s, "pose") for s in spy.seen)
+    else:
+        assert all(s is None for s in spy.seen)
+
+
+def test_em_opts_in_only_in_oracle_mode_and_takes_its_own_em_fields():
+    cfg = make_config("paper", 40)
+    rng = np.random.default_rng(0)
+    assert not getattr(make_policy("em", cfg, rng), "uses_simulator", False)
+    assert make_policy("em", cfg, rng, mode="oracle").uses_simulator
+    assert make_policy("em", make_config("lab", 40), rng).uses_simulator
+    em = make_policy("em", cfg, rng, alpha_start=3)
+    assert em.cfg.em.alpha_start == 3.0 and cfg.em.alpha_start == 5.0
+    with pytest.raises(ValueError, match="unknown config key 'em.alpha'"):
+        make_policy("em", cfg, rng, alpha=3)
+
+
+def test_oracle_em_without_the_simulator_says_why():
+    from explore.em import em_rewards
+    from explore.policies import DecisionState
+
+    cfg = make_config("lab", 40)
+    state, _, _ = start_trial(cfg, TrialSeeds(0, 40.0, 0))
+    ds = DecisionState(cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, state.candidates())
+    with pytest.raises(ValueError, match="uses_simulator"):
+        em_rewards(ds)
