@@ -127,7 +127,20 @@ def run(
     em_mode: Optional[EMMode] = typer.Option(None, "--em-mode",
                                              help="EM forward simulation (default: the profile's)."),
     weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
-                                           help="GCN weights (default: the ones shipped for the profile)."),
+                                           help="Weights of the learned policy (default: the ones shipped for the "
+                                                "profile)."),
+    policy_arg: Optional[list[str]] = typer.Option(None, "--policy-arg", metavar="NAME.KEY=VALUE",
+                                                   help="An argument of policy NAME's factory (repeatable), e.g. "
+                                                        "em.alpha_start=3."),
+    policy_alias: Optional[list[str]] = typer.Option(None, "--policy-alias", metavar="ALIAS=POLICY",
+                                                     help="Run POLICY under the name ALIAS too (repeatable), e.g. "
+                                                          "em-a3=em with --policy-arg em-a3.alpha_start=3."),
+    set_: Optional[list[str]] = typer.Option(None, "--set", metavar="SECTION.FIELD=VALUE",
+                                             help="Change one config field over the profile (repeatable), e.g. "
+                                                  "sensor.max_range=8 (explore/config.py; angles in radians)."),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
+                                               help="Config sections over the profile ([sensor] max_range = 8); "
+                                                    "--set wins."),
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
     json_out: bool = typer.Option(False, "--json", help="Print the final summary as JSON on stdout."),
@@ -138,7 +151,8 @@ def run(
 
     plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile.value, seed=seed,
                     out=out, name=name, workers=workers, executor=executor.value, record=record,
-                    em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address)
+                    em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address,
+                    policy_args=policy_arg, policy_aliases=policy_alias, sets=set_, config_file=config_file)
     # a local Ray, or the connection to the cluster at --address, before anything is written
     pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     err = Console(stderr=True)
@@ -428,8 +442,11 @@ def report(
     figure_width: float = typer.Option(7.16, "--figure-width", metavar="INCHES",
                                        help="Figure width (default: 7.16, an IEEE two-column text width)."),
     font_size: float = typer.Option(8.0, "--font-size", metavar="PT", help="Base font size of the figures."),
+    reference: Optional[str] = typer.Option(None, "--reference", metavar="POLICY",
+                                            help="Policy of the paired comparisons (default: em if present, else "
+                                                 "the first policy)."),
 ) -> None:
-    """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against EM."""
+    """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against a reference."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.report import build_report
@@ -445,7 +462,7 @@ def report(
             progress.advance(task)
 
         result = build_report(run_dirs, out, rrd=rrd, progress=stage, figure_width=figure_width,
-                              font_size=font_size)
+                              font_size=font_size, reference=reference)
     for note in result.notes:
         err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")

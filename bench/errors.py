@@ -69,5 +69,7 @@ def is_disk_full(exc: BaseException) -> bool:
 
 def one_line(exc: BaseException) -> str:
     """``Type: message`` of an exception, first line only (for failed-trial reasons)."""
+    if isinstance(exc, SystemExit):  # a plugin calling sys.exit: say so, not just the code
+        return f"SystemExit: sys.exit({exc.code!r}) was called"
     text = f"{type(exc).__name__}: {exc}"
     return text.splitlines()[0] if text else type(exc).__name__

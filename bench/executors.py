@@ -46,6 +46,7 @@ from bench.worker import (
     THREAD_ENV,
     Job,
     init_worker,
+    pending_stop,
     run_detached,
     run_job,
     set_progress,
@@ -108,8 +109,12 @@ class SerialExecutor:
         try:
             for job in jobs:
                 on_event("start", job.key, None)
-                results[job.key] = run_job(job)
-                on_event("done", job.key, results[job.key])
+                result = run_job(job)
+                stop = pending_stop()
+                if stop is not None:  # the signal's exception was swallowed by C code inside the job
+                    raise stop
+                results[job.key] = result
+                on_event("done", job.key, result)
         finally:
             set_progress(None)
         return results

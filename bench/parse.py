@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import re
+import tomllib
+from pathlib import Path
+from typing import Any
 
 from bench.errors import UsageError
 
@@ -40,3 +44,85 @@ def check_name(name: str, option: str = "--name") -> None:
     if not NAME_RULE.match(name):
         raise UsageError(f"{option} must be 1-100 letters, digits, '.', '_' or '-' (not starting with '.', '_' "
                          f"or '-'), got {name!r}")
+
+
+def parse_value(text: str) -> Any:
+    """The value of a ``KEY=VALUE`` option: a TOML value when it reads as one (``8``, ``0.01``,
+    ``true``, ``"oracle"``, ``[1, 2, 0.5]``), else the text itself (``oracle``)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def toml_value(value: Any) -> str:
+    """A value written back as the TOML text ``parse_value`` reads (for the reproducing command)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return json.dumps(str(value))
+
+
+def parse_assignments(items: list[str] | None, option: str, what: str) -> dict[str, dict[str, Any]]:
+    """``PREFIX.KEY=VALUE`` items (repeatable options) -> {prefix: {key: value}}. ``what`` names
+    the prefix in messages ("NAME", "SECTION"). A key given twice is refused."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or []:
+        left, eq, raw = item.partition("=")
+        prefix, dot, key = left.strip().partition(".")
+        if not eq or not dot or not prefix or not key or "." in key:
+            raise UsageError(f"{option} must look like {what}.KEY=VALUE, got {item!r}")
+        if key in out.get(prefix, {}):
+            raise UsageError(f"{option} {prefix}.{key} is given twice")
+        out.setdefault(prefix, {})[key] = parse_value(raw.strip())
+    return out
+
+
+def parse_aliases(items: list[str] | None, option: str = "--policy-alias") -> dict[str, str]:
+    """``ALIAS=POLICY`` items -> {alias: policy} (names checked by the caller)."""
+    out: dict[str, str] = {}
+    for item in items or []:
+        alias, eq, target = (p.strip() for p in item.partition("="))
+        if not eq or not alias or not target:
+            raise UsageError(f"{option} must look like ALIAS=POLICY, got {item!r}")
+        if alias in out:
+            raise UsageError(f"{option} {alias} is given twice")
+        out[alias] = target
+    return out
+
+
+def read_config_file(path: str | Path, option: str = "--config") -> dict[str, dict[str, Any]]:
+    """A TOML file of config sections (``[sensor]\\nmax_range = 8``) -> {section: {field: value}};
+    UsageError (one line) when it cannot be read, is not TOML, or is not made of tables."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise UsageError(f"{option} {path} cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"{option} {path} is not a text file") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{option} {path} is not TOML: {exc}".splitlines()[0]) from None
+    for section, values in data.items():
+        if not isinstance(values, dict):
+            raise UsageError(f"{option} {path}: {section} must be a [section] table of fields (e.g. [sensor] "
+                             "max_range = 8), got a value")
+        for key, value in values.items():
+            if isinstance(value, dict):
+                raise UsageError(f"{option} {path}: {section}.{key} is a table; config sections hold fields")
+    return data
+
+
+def merge_assignments(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Later layers win, field by field."""
+    out: dict[str, dict[str, Any]] = {}
+    for layer in layers:
+        for section, values in layer.items():
+            out.setdefault(section, {}).update(values)
+    return out

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -38,12 +38,24 @@ from bench.executors import (
     ray_available,
 )
 from bench.files import versions
-from bench.parse import check_name, parse_int, parse_list, parse_seed
-from bench.store import RunFolder, read_table
+from bench.parse import (
+    check_name,
+    merge_assignments,
+    parse_aliases,
+    parse_assignments,
+    parse_int,
+    parse_list,
+    parse_seed,
+    read_config_file,
+    toml_value,
+)
+from bench.store import RunFolder, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
-from bench.worker import PluginError, load_plugins
-from explore.config import PROFILES, Config, make_config
-from explore.registry import make_policy, policy_names, policy_source
+from bench.worker import PluginError, load_plugins, note_stop
+from explore.config import PROFILES, Config, make_config, override
+from explore.policies import sees_simulator
+from explore.registry import check_name as check_policy_name
+from explore.registry import describe_source, make_policy, policy_names, policy_source
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
@@ -70,6 +82,8 @@ class RunPlan:
     em_mode: str | None = None
     address: str | None = None
     reserved: bool = False  # the run folder was created empty by plan_run (an automatic name)
+    changes: dict[str, dict[str, Any]] = field(default_factory=dict)  # config overrides over the profile
+    policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator
 
     @property
     def path(self) -> Path:
@@ -88,11 +102,13 @@ class RunPlan:
             args += ["--address", self.address]
         if not self.record:
             args.append("--no-record")
-        any_cfg = next(iter(self.configs.values()))
-        if self.em_mode is not None:
-            args += ["--em-mode", any_cfg.em.mode]
-        if any_cfg.graph.weights is not None:
-            args += ["--weights", any_cfg.graph.weights]
+        for p, d in sorted(self.request.definitions.items()):
+            if d.get("factory", p) != p:
+                args += ["--policy-alias", f"{p}={d['factory']}"]
+            for k, v in sorted(d.get("args", {}).items()):
+                args += ["--policy-arg", f"{p}.{k}={toml_value(v)}"]
+        for section, values in sorted(self.changes.items()):  # --config, --set, --em-mode and --weights, resolved
+            args += [a for k, v in sorted(values.items()) for a in ("--set", f"{section}.{k}={toml_value(v)}")]
         return shlex.join(args)
 
     def config_dicts(self) -> dict[str, Any]:
@@ -128,25 +144,70 @@ def check_writable(out: Path) -> None:
         raise UsageError(f"--out {out} cannot be written: {exc.strerror or exc}") from None
 
 
-def policy_problem(name: str, configs: dict[float, Config]) -> str | None:
-    """Why the policy cannot be built for these configs (missing or unusable weights, ...), or None.
-    Building a policy is cheap; doing it here turns a bad weight file into bad input (exit 2)
-    instead of a run in which every trial of that policy fails."""
+def build_policy(name: str, request: RunRequest, cfg: Config) -> Any:
+    """The policy ``name`` of the run, built as its trials build it (factory, arguments)."""
+    factory, args = request.definition(name)
+    return make_policy(factory, cfg, np.random.default_rng(0), **args)
+
+
+def policy_problem(name: str, request: RunRequest, configs: dict[float, Config]) -> tuple[str | None, bool]:
+    """(why the policy cannot be built for these configs, or None; whether it reads the true
+    simulator). Building a policy is cheap; doing it here turns a bad weight file or a bad
+    ``--policy-arg`` into bad input (exit 2) instead of a run in which every trial of it fails."""
+    sees = False
     for cfg in configs.values():
         try:
-            make_policy(name, cfg, np.random.default_rng(0))
+            sees = sees or sees_simulator(build_policy(name, request, cfg))
         except Exception as exc:  # any construction failure is reported the same way
-            return f"{type(exc).__name__}: {exc}".splitlines()[0]
-    return None
+            return f"{type(exc).__name__}: {exc}".splitlines()[0], False
+        except SystemExit as exc:  # a plugin's factory calling sys.exit
+            return f"its factory called sys.exit({exc.code!r})", False
+    return None, sees
+
+
+def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[str, dict[str, Any]]
+                     ) -> tuple[list[str], dict[str, dict[str, Any]]]:
+    """The run's policy names (``--policies``, default every registered one plus the aliases) and
+    the definitions of those built otherwise than by their own name without arguments."""
+    known = policy_names()
+    for alias, target in aliases.items():
+        try:
+            check_policy_name(alias)
+        except ValueError as exc:
+            raise UsageError(f"--policy-alias {alias}: {exc}") from None
+        if alias in known:
+            raise UsageError(f"--policy-alias {alias}={target}: {alias!r} is a registered policy "
+                             f"({describe_source(alias)}); choose another name")
+        if target not in known:
+            raise UsageError(f"--policy-alias {alias}={target}: unknown policy {target!r}; known: {', '.join(known)}")
+    chosen = list(dict.fromkeys(parse_list(policies, "--policies") if policies is not None
+                                else known + list(aliases)))
+    for p in chosen:
+        if p not in known and p not in aliases:
+            raise UsageError(f"unknown policy {p!r}; known: {', '.join(known + list(aliases))}")
+    for p in args:
+        if p not in chosen:
+            raise UsageError(f"--policy-arg {p}.{next(iter(args[p]))}: policy {p!r} is not in this run "
+                             f"(policies: {', '.join(chosen)})")
+    defs = {p: {"factory": aliases.get(p, p), "args": dict(args.get(p, {}))} for p in chosen
+            if p in aliases or args.get(p)}
+    return chosen, defs
 
 
 def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
              seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
              workers: str | int | None = None, executor: str = "local", record: bool = True,
-             em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None) -> RunPlan:
+             em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None,
+             policy_args: list[str] | None = None, policy_aliases: list[str] | None = None,
+             sets: list[str] | None = None, config_file: str | Path | None = None) -> RunPlan:
     """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
     UsageError before writing anything, except creating ``out`` when it is missing. The plugins
-    (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then known)."""
+    (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then known).
+    ``sets`` (``SECTION.FIELD=VALUE``) override ``config_file`` (TOML sections), which overrides
+    the profile; ``policy_args`` (``NAME.KEY=VALUE``) go to the factory of policy NAME;
+    ``policy_aliases`` (``ALIAS=POLICY``) add a name built by another policy's factory. A run
+    folder of the same name that this request grows (more trials, map sizes or policies, all else
+    equal) is grown, with a note."""
     try:
         load_plugins()
     except PluginError as exc:  # a plugin that cannot be loaded is bad input
@@ -154,11 +215,8 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     if profile not in PROFILES:
         raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     n_trials = parse_int(trials, "--trials", 1, MAX_TRIALS)
-    known = policy_names()
-    chosen = parse_list(policies, "--policies") if policies is not None else list(known)
-    for p in chosen:
-        if p not in known:
-            raise UsageError(f"unknown policy {p!r}; known: {', '.join(known)}")
+    chosen, definitions = resolve_policies(policies, parse_aliases(policy_aliases),
+                                           parse_assignments(policy_args, "--policy-arg", "NAME"))
     sizes: list[float] = []
     for item in parse_list(map_sizes, "--map-sizes"):
         try:
@@ -170,7 +228,6 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         if size > MAX_MAP_SIZE:
             raise UsageError(f"--map-sizes must be at most {MAX_MAP_SIZE:g} m, got {item}")
         sizes.append(size)
-    check_size_labels(sizes)
     root = parse_seed(seed)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
@@ -194,48 +251,110 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
                 raise UsageError(str(exc)) from None
     if em_mode is not None and em_mode not in ("belief", "oracle"):
         raise UsageError(f"--em-mode must be belief or oracle, got {em_mode!r}")
-    try:
-        configs = {float(s): make_config(profile, float(s)) for s in sorted(set(sizes))}
-        if em_mode is not None:
-            mode: Literal["belief", "oracle"] = "oracle" if em_mode == "oracle" else "belief"
-            configs = {s: replace(c, em=replace(c.em, mode=mode)) for s, c in configs.items()}
-        if weights is not None:
-            wpath = str(Path(weights).resolve())
-            configs = {s: replace(c, graph=replace(c.graph, weights=wpath)) for s, c in configs.items()}
-    except ValueError as exc:
-        raise UsageError(f"invalid configuration: {exc}") from None
-    usable, notes = [], []
-    for p in dict.fromkeys(chosen):
-        problem = policy_problem(p, configs)
+    layers = []
+    if config_file is not None:
+        layers.append(read_config_file(config_file))
+        try:  # the file's own keys first, so that a bad one is named with the file
+            override(make_config(profile, sizes[0]), layers[0])
+        except ValueError as exc:
+            raise UsageError(f"--config {config_file}: {exc}") from None
+    layers.append(parse_assignments(sets, "--set", "SECTION"))
+    if em_mode is not None:
+        layers.append({"em": {"mode": em_mode}})
+    if weights is not None:
+        layers.append({"graph": {"weights": str(Path(weights).resolve())}})
+    changes = merge_assignments(*layers)
+    if name is not None:
+        check_name(name)
+    out = Path(out)
+    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(chosen)), root, definitions)
+    notes: list[str] = []
+    existing = read_manifest(out / name) if name is not None else None
+    grown_from: RunRequest | None = None
+    if existing is not None:  # the same run (resume) or one this request grows: plan the union
+        grown_from, request = _union(existing.request, request)
+    check_size_labels(list(request.map_sizes))
+    configs = make_configs(profile, request.map_sizes, changes)
+    usable, info = [], {}
+    for p in request.policies:
+        problem, sees = policy_problem(p, request, configs)
         if problem is None:
             usable.append(p)
-        elif policies is None and not (p == "gcn" and weights is not None):
+            factory, args = request.definition(p)
+            info[p] = {**policy_source(factory), **({"factory": factory} if factory != p else {}),
+                       **({"args": args} if args else {}), "simulator": sees}
+        elif (policies is None and p not in definitions and p not in (grown_from.policies if grown_from else ())
+              and not (weights is not None and p in LEARNED and _fits_any_learned(request, configs, weights))):
             # the default "every policy": skip what cannot run here, and say so (but weights the user
-            # named must work)
+            # named must fit one of the learned policies)
             notes.append(f"skipping policy {p!r}: {problem}")
         else:
             raise UsageError(f"policy {p!r} cannot run: {problem}")
     if not usable:
         raise UsageError("no registered policy can run: " + "; ".join(notes))
-    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(usable)), root)
-    n_specs = len(request.map_sizes) * n_trials * len(usable)
+    request = replace(request, policies=tuple(usable))
+    n_specs = len(request.map_sizes) * request.trials * len(usable)
     if n_specs > MAX_SPECS:
         raise UsageError(f"the request has {n_specs} trials in all (map sizes x trials x policies); at most "
                          f"{MAX_SPECS} in one run")
     if n_workers is not None and executor != "ray" and n_workers > available_cores():
         notes.append(f"--workers {n_workers} is more than the {available_cores()} cores here: trials share "
                      "cores (their wall times grow)")
-    if name is not None:
-        check_name(name)
-    out = Path(out)
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, em_mode, address)
+    plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, em_mode, address,
+                   changes=changes, policy_info=info)
     if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
+        if grown_from is not None and grown_from != request:
+            notes.insert(0, _growth_line(name, grown_from, request))
     else:
         plan.name = reserve_default_name(out)
         plan.reserved = True
     return plan
+
+
+#: The learned policies that take ``--weights``.
+LEARNED = ("gcn", "gnn")
+
+
+def _fits_any_learned(request: RunRequest, configs: dict[float, Config], weights: str | Path) -> bool:
+    """Whether the ``--weights`` file fits one of the learned policies (else it is bad input)."""
+    return any(policy_problem(p, request, configs)[0] is None for p in LEARNED if p in request.policies)
+
+
+def make_configs(profile: str, sizes: tuple[float, ...], changes: dict[str, dict[str, Any]]) -> dict[float, Config]:
+    """The resolved config of every map size: the profile with ``changes`` (UsageError naming a bad
+    key or value)."""
+    try:
+        return {float(s): override(make_config(profile, float(s)), changes) for s in sorted(set(sizes))}
+    except ValueError as exc:
+        raise UsageError(f"invalid configuration: {exc}") from None
+
+
+def _union(theirs: dict[str, Any], asked: RunRequest) -> tuple[RunRequest, RunRequest]:
+    """(the run folder's request, the union of it and the asked one): more trials, map sizes and
+    policies join; everything else is the asked request's (``RunFolder.check`` refuses what differs)."""
+    try:
+        old = RunRequest.from_dict(theirs)
+    except (KeyError, TypeError, ValueError):
+        return asked, asked  # an unreadable request: RunFolder.check names the difference
+    return old, replace(asked, map_sizes=tuple(sorted(set(old.map_sizes) | set(asked.map_sizes))),
+                        trials=max(old.trials, asked.trials),
+                        policies=tuple(sorted(set(old.policies) | set(asked.policies))),
+                        definitions={**old.definitions, **asked.definitions})
+
+
+def _growth_line(name: str, old: RunRequest, new: RunRequest) -> str:
+    """One line saying what a grown run adds."""
+    added = len(set(new.specs()) - set(old.specs()))
+    parts = []
+    if new.trials > old.trials:
+        parts.append(f"trials {old.trials} -> {new.trials}")
+    if set(new.map_sizes) - set(old.map_sizes):
+        parts.append("map sizes + " + ",".join(f"{s:g}" for s in sorted(set(new.map_sizes) - set(old.map_sizes))))
+    if set(new.policies) - set(old.policies):
+        parts.append("policies + " + ",".join(sorted(set(new.policies) - set(old.policies))))
+    return f"run {name} grows by {added} trials ({'; '.join(parts)}); its {len(old.specs())} trials are kept"
 
 
 def check_size_labels(sizes: list[float]) -> None:
@@ -306,12 +425,15 @@ def stop_signals(command: str) -> Iterator[None]:
     def handler(signum: int, frame: Any) -> None:
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)
-        raise Interrupted(signum, f"interrupted by {signal.Signals(signum).name}; resume with: {command}")
+        stop = Interrupted(signum, f"interrupted by {signal.Signals(signum).name}; resume with: {command}")
+        note_stop(stop)  # a trial running here (serial) re-raises it, even if C code turned it into another error
+        raise stop
 
     old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
         yield
     finally:
+        note_stop(None)
         for s, h in old.items():
             signal.signal(s, h)
 
@@ -338,7 +460,7 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
     vers = versions()
     session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
                "executor": plan.executor, "workers": plan.workers, "pid": os.getpid(),
-               "policies": {p: policy_source(p) for p in plan.request.policies}}
+               "policies": plan.policy_info or {p: policy_source(p) for p in plan.request.policies}}
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()
@@ -354,7 +476,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
             on_plan(len(specs), len(outcome.skipped))
         jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
                          properties={"config": plan.configs[s.map_size].to_dict(), "versions": vers,
-                                     "run": {"name": plan.name, "command": plan.command()}})
+                                     "run": {"name": plan.name, "command": plan.command()}},
+                         factory=plan.request.definition(s.policy)[0], policy_args=plan.request.definition(s.policy)[1])
                 for s in todo]
 
         def event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:

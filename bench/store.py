@@ -138,6 +138,9 @@ class Manifest:
     created: str = field(default_factory=_now)
     updated: str = field(default_factory=_now)
     sessions: list[dict[str, Any]] = field(default_factory=list)
+    policies: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per policy of the run: where it comes from (built-in, or the plugin's distribution, version
+    and module), its factory and arguments, and ``simulator``: whether it read the true simulator."""
     format: str = FORMAT
 
     @property
@@ -163,12 +166,14 @@ class Manifest:
         return cls(name=d["name"], request=d["request"], config=d["config"], command=d.get("command", ""),
                    argv=list(d.get("argv", [])), versions=dict(d.get("versions", {})),
                    trials=[TrialEntry.from_json(e) for e in d["trials"]], status=d.get("status", "running"),
-                   created=d.get("created", ""), updated=d.get("updated", ""), sessions=list(d.get("sessions", [])))
+                   created=d.get("created", ""), updated=d.get("updated", ""), sessions=list(d.get("sessions", [])),
+                   policies=dict(d.get("policies", {})))
 
     def to_json(self) -> dict[str, Any]:
         return {"format": self.format, "name": self.name, "created": self.created, "updated": self.updated,
                 "status": self.status, "root_seed": self.root_seed, "request": self.request, "config": self.config,
-                "command": self.command, "argv": self.argv, "versions": self.versions, "sessions": self.sessions,
+                "command": self.command, "argv": self.argv, "versions": self.versions, "policies": self.policies,
+                "sessions": self.sessions,
                 "counts": self.counts(), "trials": [e.to_json() for e in self.trials]}
 
 
@@ -193,19 +198,49 @@ def read_manifest(path: Path) -> Manifest | None:
         raise RunConflict(f"{mpath} cannot be read as a run manifest: {exc}".splitlines()[0]) from None
 
 
-def _first_difference(a: Any, b: Any, where: str = "") -> str:
+def first_difference(a: Any, b: Any, where: str = "", there: str = "there", here: str = "asked") -> str:
+    """The first field in which two JSON values differ, as "a.b.c: <a's> there, <b's> asked"."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
             if k not in a or k not in b:
                 return f"{where}{k} differs"
             if a[k] != b[k]:
-                return _first_difference(a[k], b[k], f"{where}{k}.")
+                return first_difference(a[k], b[k], f"{where}{k}.", there, here)
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
         for i, (x, y) in enumerate(zip(a, b)):
             if x != y:
-                return _first_difference(x, y, f"{where}{i}.")
+                return first_difference(x, y, f"{where}{i}.", there, here)
     w = where.rstrip(".") or "value"
-    return f"{w}: {json.dumps(a)[:60]} there, {json.dumps(b)[:60]} asked"
+    return f"{w}: {json.dumps(a)[:60]} {there}, {json.dumps(b)[:60]} {here}"
+
+
+#: Request fields in which a run may grow (``run`` with more trials, map sizes or policies).
+GROWABLE = ("trials", "map_sizes", "policies", "policy_definitions")
+
+
+def growth_conflict(theirs: dict[str, Any], mine: dict[str, Any]) -> str | None:
+    """Why the identity ``mine`` ({"request", "config"}) is not the run ``theirs`` grown (more
+    trials, map sizes or policies, everything else equal), or None if it is."""
+    tr, mr = theirs["request"], mine["request"]
+    for k in sorted((set(tr) | set(mr)) - set(GROWABLE)):
+        if tr.get(k) != mr.get(k):
+            return first_difference({k: tr.get(k)}, {k: mr.get(k)})
+    if int(mr["trials"]) < int(tr["trials"]):
+        return f"trials: {tr['trials']} there, {mr['trials']} asked (a run grows, it never shrinks)"
+    for k in ("map_sizes", "policies"):
+        gone = sorted(set(tr[k]) - set(mr[k]))
+        if gone:
+            return f"{k}: {', '.join(map(str, gone))} there, not asked"
+    default = lambda p: {"factory": p, "args": {}}
+    for p in tr["policies"]:
+        a = tr.get("policy_definitions", {}).get(p, default(p))
+        b = mr.get("policy_definitions", {}).get(p, default(p))
+        if a != b:
+            return first_difference(a, b, f"policy {p}: ")
+    for size, cfg in theirs["config"].items():
+        if mine["config"].get(size) != cfg:
+            return first_difference(cfg, mine["config"].get(size), f"config of {size} m: ")
+    return None
 
 
 def _parquet_bytes(table: pa.Table) -> bytes:
@@ -232,24 +267,27 @@ class RunFolder:
 
     @classmethod
     def check(cls, path: Path, request: dict[str, Any], configs: dict[str, Any]) -> Manifest | None:
-        """Without touching anything: the existing manifest if ``path`` holds the same run, None if
-        the folder is absent or empty; raises RunConflict if it holds anything else."""
+        """Without touching anything: the existing manifest if ``path`` holds the same run or one
+        that this request grows (``growth_conflict``), None if the folder is absent or empty; raises
+        RunConflict naming the first difference if it holds anything else."""
         manifest = read_manifest(path)
         if manifest is None:
             return None
         mine = cls.identity(request, configs)
         theirs = _json_roundtrip(manifest.identity())
         if mine != theirs:
-            raise RunConflict(f"{path} holds a different run ({_first_difference(theirs, mine)}); "
-                              "choose another --name")
+            problem = growth_conflict(theirs, mine)
+            if problem is not None:
+                raise RunConflict(f"{path} holds a different run ({problem}); choose another --name")
         return manifest
 
     @classmethod
     def open(cls, path: Path, *, name: str, request: dict[str, Any], configs: dict[str, Any],
              specs: list[TrialSpec], session: dict[str, Any]) -> RunFolder:
-        """Create the folder (or resume the same run in it), take its lock and write the manifest.
-        A trial that is not done (pending, running when interrupted, failed), or whose files are
-        missing or damaged, is set back to pending."""
+        """Create the folder (or resume the same run in it, or grow it: the request and config
+        become the new ones and the new specs are added as pending), take its lock and write the
+        manifest. A trial that is not done (pending, running when interrupted, failed), or whose
+        files are missing or damaged, is set back to pending."""
         existing = cls.check(path, request, configs)
         path.mkdir(parents=True, exist_ok=True)
         manifest = existing or Manifest(name=name, request=_json_roundtrip(request), config=_json_roundtrip(configs),
@@ -259,6 +297,12 @@ class RunFolder:
         folder._lock()
         try:
             remove_temporaries(path)
+            if existing is not None:  # grown (a no-op for the same run): new specs join as pending
+                manifest.request, manifest.config = _json_roundtrip(request), _json_roundtrip(configs)
+                have = {e.key for e in manifest.trials}
+                manifest.trials += [TrialEntry.of(s) for s in specs if s.label not in have]
+                manifest.trials.sort(key=lambda e: (e.map_size, e.trial, e.policy))
+            manifest.policies.update(_json_roundtrip(session.get("policies", {})))
             manifest.status = "running"
             manifest.command, manifest.argv = session["command"], session["argv"]
             manifest.versions = session["versions"]

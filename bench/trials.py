@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from explore.config import Config, make_config
+from explore.config import Config
 from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord, TrialSeeds, run_trial
 
 #: Namespace of the deterministic recording ids (uuid5).
@@ -59,9 +59,6 @@ class TrialSpec:
     def seeds(self) -> TrialSeeds:
         return TrialSeeds(self.seed, self.map_size, self.trial)
 
-    def config(self) -> Config:
-        return make_config(self.profile, self.map_size)
-
     def recording_id(self, run_name: str) -> str:
         """Deterministic Rerun recording id: the same run name and spec give the same id; two runs
         with different names never share one (the viewer would merge them)."""
@@ -82,6 +79,9 @@ class RunRequest:
     trials: int
     policies: tuple[str, ...]
     seed: int
+    definitions: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """How a policy of the run is built when not simply by its own name without arguments: name ->
+    {"factory": registered name, "args": {key: value}} (``--policy-alias``, ``--policy-arg``)."""
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -96,24 +96,38 @@ class RunRequest:
         if self.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
 
+    def definition(self, policy: str) -> tuple[str, dict[str, Any]]:
+        """(registered factory, keyword arguments) of one policy of the run."""
+        d = self.definitions.get(policy, {})
+        return str(d.get("factory", policy)), dict(d.get("args", {}))
+
     def specs(self) -> list[TrialSpec]:
         """Every (map size, trial, policy), sorted by key. Map sizes and policies are deduplicated."""
         specs = {TrialSpec(self.profile, float(size), k, policy, self.seed)
                  for size in self.map_sizes for k in range(self.trials) for policy in self.policies}
         return sorted(specs, key=lambda s: s.key)
 
-    def configs(self) -> dict[float, Config]:
-        """The resolved config of every map size (raises ValueError naming a bad field)."""
-        return {float(s): make_config(self.profile, float(s)) for s in sorted(set(self.map_sizes))}
-
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "profile": self.profile,
             "map_sizes": sorted({float(s) for s in self.map_sizes}),
             "trials": self.trials,
             "policies": sorted(set(self.policies)),
             "seed": self.seed,
         }
+        defs = {}
+        for p in sorted(set(self.policies)):
+            factory, args = self.definition(p)
+            if factory != p or args:
+                defs[p] = {"factory": factory, "args": dict(sorted(args.items()))}
+        if defs:  # absent when every policy is built by its name alone (run folders of before keep their identity)
+            d["policy_definitions"] = defs
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunRequest:
+        return cls(str(d["profile"]), tuple(float(s) for s in d["map_sizes"]), int(d["trials"]),
+                   tuple(d["policies"]), int(d["seed"]), dict(d.get("policy_definitions", {})))
 
 
 class StepReporter:
@@ -196,6 +210,8 @@ class TrialJob:
     run_name: str
     record: bool = True
     properties: dict[str, dict[str, Any]] = field(default_factory=dict)
+    factory: str | None = None  # the registered policy that builds spec.policy (an alias names another)
+    policy_args: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> TrialSpec:
@@ -236,9 +252,10 @@ def run_job(job: TrialJob) -> TrialResult:
     the failure comes back as a result with status "failed" (and the partial recording, if any, is
     still written, ending with an ERROR log line). The recording is verified before the trial
     counts as done."""
-    from bench.errors import is_disk_full, one_line
+    from bench.errors import Interrupted, is_disk_full, one_line
     from bench.recorder import Recorder
     from bench.tables import RowCollector, summary_values
+    from bench.worker import pending_stop
 
     spec = job.spec
     rows = RowCollector({"map_size": spec.map_size, "trial": spec.trial, "policy": spec.policy})
@@ -251,9 +268,13 @@ def run_job(job: TrialJob) -> TrialResult:
         observers.append(recorder)
     t0 = time.perf_counter()
     try:
-        summary = run_trial(job.cfg, spec.seed, spec.trial, spec.policy, Tee(*observers))
+        summary = run_trial(job.cfg, spec.seed, spec.trial, spec.policy, Tee(*observers), factory=job.factory,
+                            **job.policy_args)
         digest = recorder.finish() if recorder is not None else None
-    except Exception as exc:  # a failing trial is a result, not a crash of the run
+    except (Exception, SystemExit) as exc:  # a failing trial is a result, not a crash of the run (sys.exit too)
+        stop = pending_stop()
+        if isinstance(exc, Interrupted) or stop is not None:  # a stop signal here (serial): the run stops
+            raise (stop or exc) from None
         tb = traceback.format_exc()
         wrote = None
         if recorder is not None and not recorder.closed:

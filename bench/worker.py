@@ -21,6 +21,7 @@ import importlib
 import multiprocessing as mp
 import os
 import signal
+import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, Protocol
@@ -206,7 +207,37 @@ def init_worker(progress: ProgressChannel | None = None) -> None:
         signal.signal(s, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, DRIVER_SIGNALS)
     _die_with_parent()
-    warm()
+    _warm_or_remember()
+
+
+#: The stop signal that hit this process while a job ran in it (the serial executor), so that the job
+#: re-raises it whatever C code (numba, GTSAM) made of the exception the signal handler raised.
+_STOP: BaseException | None = None
+
+
+def note_stop(exc: BaseException | None) -> None:
+    """Record (or, with None, clear) the stop the driver's signal handler is raising."""
+    global _STOP
+    _STOP = exc
+
+
+def pending_stop() -> BaseException | None:
+    return _STOP
+
+
+#: Why this worker could not warm up (a plugin that fails only in workers, say): (line, traceback).
+#: Its jobs then fail with that reason instead of the pool breaking with no word of the cause.
+_WARM_FAILURE: tuple[str, str] | None = None
+
+
+def _warm_or_remember() -> None:
+    global _WARM_FAILURE
+    try:
+        warm()
+    except (Exception, SystemExit) as exc:  # SystemExit: a plugin calling sys.exit at import
+        from bench.errors import one_line
+
+        _WARM_FAILURE = (f"the worker could not start: {one_line(exc)}", traceback.format_exc())
 
 
 def warm() -> None:
@@ -227,6 +258,8 @@ def peak_rss_mb() -> float:
 
 def run_job(job: Job) -> Any:
     """The task a pool worker runs."""
+    if _WARM_FAILURE is not None:
+        return job.failed(*_WARM_FAILURE)
     return job.run()
 
 
@@ -237,6 +270,8 @@ def run_detached(job: Any) -> tuple[Any, dict[str, bytes]]:
     """The task a Ray worker runs: warm up once per worker process, then the job's detached run."""
     global _DETACHED_WARM
     if not _DETACHED_WARM:
-        warm()
+        _warm_or_remember()
         _DETACHED_WARM = True
+    if _WARM_FAILURE is not None:
+        return job.failed(*_WARM_FAILURE), {}
     return job.run_detached()

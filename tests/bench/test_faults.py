@@ -114,6 +114,32 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, sig, to_group):
     assert (path / "trials.parquet").is_file()
 
 
+def test_a_signal_stops_a_serial_run_too(tmp_path):
+    """With --executor serial the trial runs in the driver, where the stop signal lands inside the
+    trial's own code: it must stop the run, not count as that trial failing (the run would go on)."""
+    args = ["run", "--trials", "4", "--policies", "nearest", "--map-sizes", "80", "--executor", "serial",
+            "--no-record"]
+    proc = _start(args, tmp_path, "r")
+    path = tmp_path / "r"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            if any(e["status"] == "running" for e in _manifest(path)["trials"]):
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.2)
+    time.sleep(1.0)  # well inside the trial
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    m = _manifest(path)
+    assert m["status"] == "interrupted"
+    assert {e["status"] for e in m["trials"]} <= {"done", "pending"}, m["trials"]  # none "failed"
+    assert not any(e.get("error") for e in m["trials"])
+
+
 def test_a_second_sigint_during_the_clean_up_changes_nothing(tmp_path):
     proc = _start(SLOW_ARGS, tmp_path, "r")
     _wait_until_running(proc, tmp_path / "r")

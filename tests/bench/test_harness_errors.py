@@ -100,10 +100,12 @@ def test_unwritable_out(tmp_path):
 
 
 def test_name_holding_a_different_run_is_refused(base_copy):
+    """What differs in more than trials, map sizes or policies (those grow the run) is refused."""
     before = _snapshot(base_copy)
     out = str(base_copy.parent)
-    for change in (["--trials", "3"], ["--seed", "1"], ["--policies", "nearest"], ["--profile", "lab"],
-                   ["--map-sizes", "60"]):
+    for change in (["--seed", "1"], ["--profile", "lab"], ["--set", "sensor.max_range=6"],
+                   ["--config", str(_toml(base_copy.parent.parent, "[world]\nborder = 4\n"))],
+                   ["--policy-arg", "nearest.x=1"]):
         args = [*BASE_ARGS, "--out", out, "--name", "base"]
         for i in range(0, len(change), 2):
             if change[i] in args:
@@ -111,8 +113,60 @@ def test_name_holding_a_different_run_is_refused(base_copy):
             else:
                 args += change[i:i + 2]
         run = invoke(*args)
-        _assert_usage_error(run, "holds a different run", "choose another --name")
+        if change[0] == "--policy-arg":  # refused before the folder is looked at: nearest takes no arguments
+            _assert_usage_error(run, "policy 'nearest' cannot run", "takes no arguments, got x")
+        else:
+            _assert_usage_error(run, "holds a different run", "choose another --name")
+    run = invoke(*BASE_ARGS, "--out", out, "--name", "base", "--set", "sensor.max_range=6")
+    assert "(config of 40 m: sensor.max_range: 5.0 there, 6.0 asked)" in run.stderr
     assert _snapshot(base_copy) == before
+
+
+def _toml(folder: Path, text: str) -> Path:
+    path = folder / "conditions.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--set", "sensor.range=8"], ["unknown config key 'sensor.range'", "max_range"]),
+    (["--set", "sensors.max_range=8"], ["unknown config section 'sensors'", "sensor"]),
+    (["--set", "sensor.max_range=far"], ["sensor.max_range must be a finite number, got 'far'"]),
+    (["--set", "sensor.max_range=-2"], ["sensor.max_range must be a positive number"]),
+    (["--set", "termination.max_steps=1.5"], ["termination.max_steps must be an integer"]),
+    (["--set", "world.map_size=60"], ["world.map_size cannot be set here", "--map-sizes"]),
+    (["--set", "sensor.max_range"], ["--set must look like SECTION.KEY=VALUE"]),
+    (["--set", "sensor.max_range=5", "--set", "sensor.max_range=6"], ["--set sensor.max_range is given twice"]),
+    (["--policy-arg", "em.alpha=3", "--policies", "em"], ["policy 'em' cannot run", "unknown config key 'em.alpha'"]),
+    (["--policy-arg", "em.alpha_start=high", "--policies", "em"], ["em.alpha_start must be a finite number"]),
+    (["--policy-arg", "random.p=1", "--policies", "nearest"], ["--policy-arg random.p", "not in this run"]),
+    (["--policy-arg", "alpha_start=3"], ["--policy-arg must look like NAME.KEY=VALUE"]),
+    (["--policy-alias", "em=nearest"], ["'em' is a registered policy (built-in)"]),
+    (["--policy-alias", "Fast=nearest"], ["--policy-alias Fast", "lowercase letters"]),
+    (["--policy-alias", "fast=telepathy"], ["unknown policy 'telepathy'"]),
+    (["--policy-alias", "fast"], ["--policy-alias must look like ALIAS=POLICY"]),
+    (["--policy-alias", "fast=nearest", "--policies", "fast,slow"], ["unknown policy 'slow'", "fast"]),
+])
+def test_bad_policy_arguments_and_conditions(tmp_path, args, needles):
+    run = invoke("run", "--trials", "1", "--out", str(tmp_path / "o"), *args)
+    _assert_usage_error(run, *needles)
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+@pytest.mark.parametrize("text, needles", [
+    ("[sensor\nmax_range = 8\n", ["is not TOML"]),
+    ("max_range = 8\n", ["max_range must be a [section] table"]),
+    ("[sensor]\nmax_range = 'far'\n", ["sensor.max_range must be a finite number"]),
+    ("[world.inner]\nx = 1\n", ["world.inner is a table"]),
+    (None, ["cannot be read"]),
+])
+def test_bad_config_file(tmp_path, text, needles):
+    path = tmp_path / "c.toml"
+    if text is not None:
+        path.write_text(text)
+    run = invoke("run", "--trials", "1", "--out", str(tmp_path / "o"), "--config", str(path))
+    _assert_usage_error(run, "--config", *needles)
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
 
 
 def test_name_holding_other_files_is_refused(tmp_path):

@@ -308,3 +308,27 @@ def test_compare_with_tolerances_and_version_notes(base_run, base_copy):
     (unreadable / "trials.parquet").write_bytes(b"not parquet")
     bad = invoke("compare", str(base_run.path), str(unreadable))
     assert bad.exit_code == 2 and bad.stderr.startswith("explore-bench: error: cannot read the tables")
+
+
+def test_a_run_grows_by_the_missing_trials_only(base_run, base_copy, tmp_path):
+    """`run --trials 3` under the name of a 2-trial run adds trial 2 of each policy, leaves the
+    finished trials' files alone, and gives the tables of a fresh 3-trial run; asking for fewer
+    afterwards keeps all of them."""
+    before = {k: v for k, v in _mtimes(base_copy).items() if "/trial2/" not in k}
+    args = ["run", "--trials", "3", "--policies", "nearest,random", "--map-sizes", "40", "--executor", "serial"]
+    run = invoke(*args, "--out", str(base_copy.parent), "--name", "base")
+    assert run.exit_code == 0, run.stderr
+    assert "run base grows by 2 trials (trials 2 -> 3); its 4 trials are kept" in run.stderr
+    assert "4 of 6 trials already done" in run.stderr
+    after = _mtimes(base_copy)
+    assert {k: after[k] for k in before} == before
+    m = json.loads((base_copy / "manifest.json").read_text())
+    assert m["request"]["trials"] == 3 and [e["status"] for e in m["trials"]] == ["done"] * 6
+    assert "--trials 3" in m["command"]
+    fresh = invoke(*args, "--out", str(tmp_path), "--name", "fresh")
+    assert fresh.exit_code == 0, fresh.stderr
+    assert compare_runs(fresh.path, base_copy) == []
+    again = invoke(*BASE_ARGS, "--out", str(base_copy.parent), "--name", "base", "--executor", "serial")
+    assert again.exit_code == 0, again.stderr
+    assert "6 of 6 trials already done" in again.stderr and "grows by" not in again.stderr
+    assert compare_runs(fresh.path, base_copy) == []

@@ -4,8 +4,10 @@ and where each policy came from (listed by `policies`, recorded in the manifest)
 from __future__ import annotations
 
 import json
+import os
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -24,8 +26,16 @@ def installed_plugin(tmp_path, monkeypatch):
         class Toy(NearestFrontier):
             name = "toy"
 
-        def factory(cfg, rng, **kwargs):
-            return Toy(cfg, rng)
+            def decide(self, state):
+                assert (state.simulator is not None) == self.uses_simulator
+                return super().decide(state)
+
+        def factory(cfg, rng, peek=False):
+            if not isinstance(peek, bool):
+                raise ValueError(f"peek must be true or false, got {peek!r}")
+            toy = Toy(cfg, rng)
+            toy.uses_simulator = peek
+            return toy
     '''))
     info = tmp_path / "toyplugin-0.3.1.dist-info"
     info.mkdir()
@@ -46,14 +56,24 @@ def test_an_entry_point_plugin_is_listed_runs_and_is_recorded(installed_plugin, 
     assert listed.exit_code == 0, listed.stderr
     assert "toy      plugin toyplugin:factory (toyplugin 0.3.1)" in listed.stdout
     assert "nearest  built-in" in listed.stdout
-    run = invoke("run", "--trials", "1", "--policies", "toy,nearest", "--no-record", "--out", str(tmp_path / "o"),
-                 "--name", "r", "--executor", "local", "--workers", "2")  # spawned workers find it too
+    run = invoke("run", "--trials", "1", "--policies", "toy,toy-peek,nearest", "--no-record", "--out",
+                 str(tmp_path / "o"), "--name", "r", "--executor", "local", "--workers", "2",  # workers find it too
+                 "--policy-alias", "toy-peek=toy", "--policy-arg", "toy-peek.peek=true")
     assert run.exit_code == 0, run.stderr
     m = json.loads((tmp_path / "o" / "r" / "manifest.json").read_text())
-    assert m["sessions"][-1]["policies"] == {
-        "nearest": {"kind": "built-in"},
-        "toy": {"kind": "plugin", "module": "toyplugin:factory", "distribution": "toyplugin", "version": "0.3.1"}}
+    toy = {"kind": "plugin", "module": "toyplugin:factory", "distribution": "toyplugin", "version": "0.3.1"}
+    assert m["policies"] == m["sessions"][-1]["policies"] == {
+        "nearest": {"kind": "built-in", "simulator": False},
+        "toy": {**toy, "simulator": False},
+        "toy-peek": {**toy, "factory": "toy", "args": {"peek": True}, "simulator": True}}
+    assert m["request"]["policy_definitions"] == {"toy-peek": {"factory": "toy", "args": {"peek": True}}}
     assert {e["status"] for e in m["trials"]} == {"done"}
+    assert "--policy-alias toy-peek=toy --policy-arg toy-peek.peek=true" in m["command"]
+    bad = invoke("run", "--trials", "1", "--policies", "toy", "--out", str(tmp_path / "o2"),
+                 "--policy-arg", "toy.peek=3")
+    assert bad.exit_code == 2 and bad.stderr.strip() == ("explore-bench: error: policy 'toy' cannot run: ValueError: "
+                                                         "peek must be true or false, got 3")
+    assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
 
 
 def test_a_broken_entry_point_is_one_line(installed_plugin, tmp_path):
@@ -81,3 +101,49 @@ def test_names_are_checked_and_a_taken_name_is_not_replaced_silently():
     finally:
         registry.unregister("mine")
     assert registry.policy_source("em") == {"kind": "built-in"}
+
+
+WORKER_PLUGIN = '''
+import multiprocessing, os, sys
+from explore.policies import NearestFrontier
+from explore.registry import register
+
+if multiprocessing.parent_process() is not None and os.environ.get("WPLUG") == "import":
+    raise RuntimeError("wplug cannot be imported in a worker")
+
+
+class Exiting(NearestFrontier):
+    name = "exiting"
+
+    def decide(self, state):
+        sys.exit(3)
+
+
+register("exiting", lambda cfg, rng, **kw: Exiting(cfg, rng))
+'''
+
+
+@pytest.mark.parametrize("mode, executor", [("import", "local"), ("exit", "local"), ("exit", "serial")])
+def test_a_plugin_that_fails_in_workers_or_exits_shows_its_own_error(tmp_path, monkeypatch, mode, executor):
+    """A plugin that imports in the driver but not in a worker, or a policy calling sys.exit, fails
+    its trials with its own reason (exit 1, the other trials' results kept), never "BrokenProcessPool"
+    and never a silent exit with the plugin's code."""
+    import subprocess
+
+    (tmp_path / "wplug.py").write_text(WORKER_PLUGIN)
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}:{repo}", EXPLORE_BENCH_PLUGINS="wplug", WPLUG=mode,
+               OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "bench.cli", "run", "--trials", "1", "--policies",
+                           "exiting,nearest", "--no-record", "--executor", executor, "--workers", "1",
+                           "--out", str(tmp_path / "o"), "--name", "r"], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    m = json.loads((tmp_path / "o" / "r" / "manifest.json").read_text())
+    errors = {e["policy"]: e.get("error") for e in m["trials"]}
+    assert "BrokenProcessPool" not in proc.stderr and "Traceback" not in proc.stderr
+    if mode == "import":
+        assert all("RuntimeError: wplug cannot be imported in a worker" in e for e in errors.values()), errors
+    else:
+        assert errors == {"exiting": "SystemExit: sys.exit(3) was called", "nearest": None}
+        assert "failed: 40m/trial0/exiting: SystemExit: sys.exit(3) was called" in proc.stderr
