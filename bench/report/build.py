@@ -32,15 +32,17 @@ class ReportResult:
 
 def build_report(run_dirs: Sequence[Path | str], out: Path | str | None = None, *, rrd: bool = True,
                  progress: Callable[[str], None] | None = None, figure_width: float = Style.width_in,
-                 font_size: float = Style.font_size) -> ReportResult:
+                 font_size: float = Style.font_size, reference: str | None = None) -> ReportResult:
     """Read the run folders (validated before anything is written) and write the report into
     ``out`` (default: ``<first run folder>/report``); figures ``figure_width`` inches wide with
-    ``font_size`` point text."""
+    ``font_size`` point text; paired comparisons against ``reference`` (default: EM when the runs
+    have it, else the first policy)."""
     try:
         style = Style(float(figure_width), float(font_size))
     except (TypeError, ValueError) as exc:
         raise ReportError(str(exc)) from None
     data = load_runs(run_dirs)
+    ref = data.reference(reference)
     out = Path(out) if out is not None else Path(run_dirs[0]) / "report"
     if out.exists() and not out.is_dir():
         raise ReportError(f"--out {out} is not a folder")
@@ -49,13 +51,14 @@ def build_report(run_dirs: Sequence[Path | str], out: Path | str | None = None, 
     except OSError as exc:
         raise ReportError(f"--out {out} cannot be created: {exc.strerror or exc}") from None
     try:
-        return _build(data, out, rrd, progress or (lambda _s: None), style)
+        return _build(data, out, rrd, progress or (lambda _s: None), style, ref)
     except OSError as exc:  # a full disk, a folder made read-only meanwhile
         raise ReportError(f"cannot write the report into {out}: {exc.strerror or exc} (files already there "
                           "are whole: each is written to a temporary name and renamed)") from None
 
 
-def _build(data: ReportData, out: Path, rrd: bool, step: Callable[[str], None], style: Style) -> ReportResult:
+def _build(data: ReportData, out: Path, rrd: bool, step: Callable[[str], None], style: Style,
+           reference: str) -> ReportResult:
     notes = list(data.notes)
     files: list[Path] = []
     figures: list[Path] = []
@@ -83,11 +86,11 @@ def _build(data: ReportData, out: Path, rrd: bool, step: Callable[[str], None], 
     notes += n
     step("statistics")
     rows = summarize(data)
-    pairs, n = paired_all(data)
+    pairs, n = paired_all(data, reference)
     notes += n
     files += figures
     step("tables")
-    files += write_tables(data, rows, pairs, notes, out, figures, rrd)
+    files += write_tables(data, rows, pairs, notes, out, figures, rrd, reference)
     if rrd:
         step("report.rrd")
         write_rrd(data, out / "report.rrd")

@@ -79,13 +79,13 @@ def _letter(ax, letter: str) -> None:
     ax.set_title(f"({letter})", loc="left", fontweight="bold")
 
 
-def _line(ax, cv: Curve, pol: str) -> None:
+def _line(ax, cv: Curve, pol: str, name: str) -> None:
     """Mean and band while trials run: solid while at least half of them do, dashed after."""
     half = cv.running >= cv.n / 2
     solid = np.where(half, cv.mean, np.nan)
     dashed = np.where(~half | np.r_[False, ~half[:-1]] | np.r_[~half[1:], False], cv.mean, np.nan)
     c = color(pol)
-    ax.plot(cv.axis, solid, color=c, label=f"{pol} (n={cv.n})")
+    ax.plot(cv.axis, solid, color=c, label=f"{name} (n={cv.n})")
     ax.plot(cv.axis, dashed, color=c, ls="--", lw=0.9)
     ax.fill_between(cv.axis, cv.low, cv.high, where=np.isfinite(cv.mean), color=c, alpha=0.18, lw=0)
 
@@ -109,7 +109,7 @@ def fig_curves(data: ReportData, size: float, out: Path, stem: str, title: str,
             for pol in pols:
                 cv = curve(data, size, pol, metric, by, grid)
                 if cv is not None:
-                    _line(ax, cv, pol)
+                    _line(ax, cv, pol, data.label(pol))
             ax.set_xlabel("step" if by == "step" else "travel distance (m)")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
@@ -153,7 +153,7 @@ def fig_decision_time(data: ReportData, out: Path, style: Style = Style()) -> tu
     ax = axes[0, 0]
     for pol, xs, ms, los, his in lines:
         ax.errorbar(xs, ms, yerr=[np.minimum(los, np.asarray(ms) * 0.999), his], marker="o", ms=3, capsize=2,
-                    color=color(pol), label=pol)
+                    color=color(pol), label=data.label(pol))
     ax.set_yscale("log")
     ax.legend()
     ax.set_xticks(sorted({x for _, xs, *_ in lines for x in xs}))
@@ -201,7 +201,7 @@ def fig_entropy_sizes(data: ReportData, out: Path, examples: dict[float, Example
         for pol in pols:
             cv = curve(data, size, pol, "map_entropy", "distance", grid)
             if cv is not None:
-                _line(ax, cv, pol)
+                _line(ax, cv, pol, data.label(pol))
         ax.set_xlabel("travel distance (m)")
         ax.set_ylabel("map entropy (nats)")
         ax.grid(alpha=0.3)
@@ -246,7 +246,7 @@ def fig_uncertainty_sizes(data: ReportData, out: Path, style: Style = Style()) -
                 pts = np.asarray([v for v in vals.values() if math.isfinite(v)])
                 ax.plot(np.full(pts.size, x), pts, ".", color="k", ms=1.5, alpha=0.4)
         handles = [plt.Rectangle((0, 0), 1, 1, color=color(p)) for p in pols]
-        ax.legend(handles, pols)
+        ax.legend(handles, [data.label(p) for p in pols])
         ax.set_xticks(range(len(sizes)))
         ax.set_xticklabels([f"{s:g} m" for s in sizes])
         ax.set_ylabel(label)

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 
 from bench.errors import RunConflict, UsageError
-from bench.report.spec import CURVES, POLICY_ORDER, POLICY_SECTIONS
+from bench.report.spec import CURVES, POLICY_ORDER, POLICY_SECTIONS, REFERENCE
 from bench.report.stats import first_crossing
-from bench.store import Manifest, read_manifest, read_table
+from bench.store import Manifest, first_difference, read_manifest, read_table
 from bench.tables import DECISIONS_SCHEMA, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA
 
 
@@ -40,6 +40,23 @@ class ReportData:
     decision_times: dict[tuple[float, int, str], np.ndarray]     # per done trial, in decision order
     targets: dict[float, float]                                  # explored target per map size
     notes: list[str] = field(default_factory=list)
+    simulator: frozenset[str] = frozenset()                      # policies that read the true simulator
+
+    def label(self, policy: str) -> str:
+        """The policy's name as figures and tables show it: "[sim]" after one that read the true
+        simulator (docs/policies.md)."""
+        return f"{policy} [sim]" if policy in self.simulator else policy
+
+    def reference(self, asked: str | None = None) -> str:
+        """The policy of the paired comparisons: ``asked`` (ReportError unless the runs have it),
+        else EM when present, else the first policy."""
+        pols = self.policies()
+        if asked is not None:
+            if asked not in pols:
+                raise ReportError(f"--reference {asked}: no finished trial of {asked!r} in these runs "
+                                  f"(policies: {', '.join(pols)})")
+            return asked
+        return REFERENCE if REFERENCE in pols else pols[0]
 
     @property
     def sizes(self) -> list[float]:
@@ -130,6 +147,8 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
     manifests = [(p, _check_run_dir(p)) for p in paths]
 
     identities: dict[float, tuple[Path, Any]] = {}
+    definitions: dict[str, tuple[Path, Any]] = {}
+    simulator: set[str] = set()
     trials: dict[tuple[float, int, str], dict[str, Any]] = {}
     failed: dict[tuple[float, int, str], dict[str, Any]] = {}
     traces: dict[tuple[float, int, str], Trace] = {}
@@ -151,10 +170,21 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
             size = key[0]
             ident = _world_identity(man, f"{size:g}")
             if size in identities and identities[size][1] != ident:
-                other = identities[size][0]
-                raise ReportError(f"{path} and {other} ran different {size:g} m worlds (profile, root seed or "
-                                  "config differ), so their trials cannot be paired; report them separately")
+                other, theirs = identities[size]
+                diff = first_difference(theirs, ident, there=f"in {other.name}", here=f"in {path.name}")
+                raise ReportError(f"{path} and {other} ran different {size:g} m worlds ({diff}), so their "
+                                  "trials cannot be paired; report them separately")
             identities.setdefault(size, (path, ident))
+            definition = _definition(man, key[2])
+            if key[2] in definitions and definitions[key[2]][1] != definition:
+                other = definitions[key[2]][0]
+                diff = first_difference(definitions[key[2]][1], definition, there=f"in {other.name}",
+                                        here=f"in {path.name}")
+                raise ReportError(f"{path} and {other} ran policy {key[2]!r} with different settings ({diff}); "
+                                  "give one of them another name (--policy-alias)")
+            definitions.setdefault(key[2], (path, definition))
+            if _sees_simulator(man, key[2], f"{size:g}"):
+                simulator.add(key[2])
             cfg = man.config.get(f"{size:g}", {})
             targets.setdefault(size, float(cfg.get("termination", {}).get("explored_target", 0.85)))
             row["run"] = path.name
@@ -193,7 +223,22 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
     for key, row in sorted(failed.items()):
         notes.append(f"{key[0]:g} m trial {key[1]} {key[2]}: {row['status']} ({row.get('error') or 'no reason'}); "
                      "left out")
-    return ReportData(runs, trials, failed, traces, times, targets, notes)
+    return ReportData(runs, trials, failed, traces, times, targets, notes, frozenset(simulator))
+
+
+def _definition(manifest: Manifest, policy: str) -> dict[str, Any]:
+    """How the run built ``policy``: its factory and arguments."""
+    d = manifest.request.get("policy_definitions", {}).get(policy, {})
+    return {"factory": d.get("factory", policy), "args": d.get("args", {})}
+
+
+def _sees_simulator(manifest: Manifest, policy: str, size_key: str) -> bool:
+    """Whether ``policy`` read the true simulator in this run: the manifest's record, or, for a run
+    made before it was kept, EM in oracle mode (the only policy then that did)."""
+    info = manifest.policies.get(policy)
+    if info is not None and "simulator" in info:
+        return bool(info["simulator"])
+    return policy == "em" and manifest.config.get(size_key, {}).get("em", {}).get("mode") == "oracle"
 
 
 def _py(v: Any) -> Any:

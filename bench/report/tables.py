@@ -33,7 +33,7 @@ def _p(p: float) -> str:
 
 
 def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], notes: list[str],
-                 out: Path, figures: list[Path], rrd: bool = False) -> list[Path]:
+                 out: Path, figures: list[Path], rrd: bool = False, reference: str = REFERENCE) -> list[Path]:
     label = dict(FINALS)
     with atomic_path(out / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
@@ -81,12 +81,13 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
         for r in [r for r in rows if r.map_size == size]:
             reasons = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
             failed = f" (+{r.n_failed} failed)" if r.n_failed else ""
-            md.append(f"| {r.policy} | {r.n_done}{failed} | " + " | ".join(_ci(r.stats[c]) for c in cols) +
+            md.append(f"| {data.label(r.policy)} | {r.n_done}{failed} | " + " | ".join(_ci(r.stats[c]) for c in cols) +
                       f" | {r.reached}/{r.n_done} | {_f(1e3 * r.decision_median_s, 3)} / "
                       f"{_f(1e3 * r.decision_p90_s, 3)} | {reasons} |")
         mine = [p for p in pairs if p.map_size == size]
         if mine:
-            md += ["", f"Paired differences against {REFERENCE} (policy − {REFERENCE}, same trial index): mean with "
+            md += ["", f"Paired differences against {data.label(reference)} (policy − {reference}, same trial index): "
+                   "mean with "
                    "the paired t 95 % interval; paired t-test and Wilcoxon signed-rank p-values, each also "
                    f"Holm-adjusted across all {len(pairs)} comparisons of this report (adj.).", ""]
             if any(p.n < FEW_PAIRS for p in mine):
@@ -96,11 +97,14 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
                       "| left out |")
             md.append("|---|---|---|---|---|---|---|")
             for p in mine:
-                md.append(f"| {p.policy} | {label[p.quantity]} | {p.n} | {_f(p.mean)} "
+                md.append(f"| {data.label(p.policy)} | {label[p.quantity]} | {p.n} | {_f(p.mean)} "
                           f"[{_f(p.ci_low)}, {_f(p.ci_high)}] | {_p(p.p_t)} ({_p(p.p_t_holm)}) | "
                           f"{_p(p.p_wilcoxon)} ({_p(p.p_wilcoxon_holm)}) | "
                           f"{_ranges(p.left_out) if p.left_out else '–'} |")
         md.append("")
+    if data.simulator:
+        md += [f"[sim]: {', '.join(sorted(data.simulator))} read the true simulator (the ground truth), not only "
+               "the belief (docs/policies.md).", ""]
     if notes:
         md += ["## Notes (missing data)", ""] + [f"- {n}" for n in notes] + [""]
     md += ["## Files", ""] + [f"- [{p.name}]({p.name})" for p in figures] + \

@@ -303,3 +303,60 @@ def test_bad_figure_sizes_are_one_line(tiny_runs, tmp_path):
     assert "--font-size" in _bad(str(run40), "--font-size", "100", "--out", str(tmp_path / "r"))
     assert "Invalid value for '--font-size'" in _bad(str(run40), "--font-size", "x", "--out", str(tmp_path / "r"))
     assert not (tmp_path / "r").exists()
+
+
+def test_the_reference_of_the_paired_comparisons_is_chosen(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    data = R.load_runs([run40])
+    assert data.reference() == "em" and data.reference("nearest") == "nearest"
+    pairs, _ = R.paired_all(data, data.reference("nearest"))
+    assert {p.policy for p in pairs} == {"random", "em"} and {p.reference for p in pairs} == {"nearest"}
+    out = tmp_path / "tables"
+    out.mkdir()
+    R.write_tables(data, R.summarize(data), pairs, [], out, [], reference="nearest")
+    assert "Paired differences against nearest (policy − nearest" in (out / "summary.md").read_text()
+    assert {r["reference"] for r in _csv(out / "paired.csv")} == {"nearest"}
+    assert "--reference telepathy: no finished trial of 'telepathy'" in _bad(
+        str(run40), "--reference", "telepathy", "--out", str(tmp_path / "r"))
+    assert not (tmp_path / "r").exists()
+    # without EM the first policy is the reference
+    assert R.load_runs([tiny_runs[1]]).reference() == "nearest"
+
+
+def test_a_policy_that_read_the_simulator_is_marked(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    marked = tmp_path / "marked"
+    shutil.copytree(run40, marked)
+    m = json.loads((marked / "manifest.json").read_text())
+    assert m["policies"]["em"]["simulator"] is False  # the paper profile's EM predicts from the belief
+    m["policies"]["em"]["simulator"] = True
+    (marked / "manifest.json").write_text(json.dumps(m))
+    data = R.load_runs([marked])
+    assert data.simulator == {"em"} and data.label("em") == "em [sim]" and data.label("nearest") == "nearest"
+    _, _ = _stats([marked], tmp_path / "t")
+    text = (tmp_path / "t" / "summary.md").read_text()
+    assert "| em [sim] |" in text and "[sim]: em read the true simulator" in text
+    assert R.load_runs([run40]).simulator == frozenset()
+
+
+def test_runs_of_other_worlds_or_other_policy_settings_name_the_field(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    ranged = tmp_path / "ranged"
+    shutil.copytree(run40, ranged)
+    m = json.loads((ranged / "manifest.json").read_text())
+    m["config"]["40"]["sensor"]["max_range"] = 8.0
+    (ranged / "manifest.json").write_text(json.dumps(m))
+    msg = _bad(str(run40), str(ranged), "--out", str(tmp_path / "r1"))
+    assert "ran different 40 m worlds (config.sensor.max_range: 5.0 in tiny40, 8.0 in ranged)" in msg
+    # the same policy name built with other arguments in the two runs
+    other = tmp_path / "other"
+    shutil.copytree(run40, other)
+    m = json.loads((other / "manifest.json").read_text())
+    m["request"]["policy_definitions"] = {"em": {"factory": "em", "args": {"alpha_start": 3}}}
+    for e in m["trials"]:
+        e["trial"] += 10  # other trial indices, so only the settings clash
+    (other / "manifest.json").write_text(json.dumps(m))
+    _rewrite(other, "trials", lambda t: t.set_column(t.schema.get_field_index("trial"), "trial",
+                                                     pc.add(t.column("trial"), 10)))
+    msg = _bad(str(run40), str(other), "--out", str(tmp_path / "r2"))
+    assert "ran policy 'em' with different settings (args.alpha_start differs)" in msg
