@@ -242,13 +242,16 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
 @app.command()
 def dataset(
     out: Path = typer.Argument(Path("recordings/datasets/paper40"), help="Dataset folder (created; resumed)."),
-    maps: str = typer.Option("500", "--maps", metavar="N", help="Training maps (EM-teacher trials), N >= 1."),
+    maps: int = typer.Option(500, "--maps", metavar="N", min=1, max=1_000_000,
+                             help="Training maps (EM-teacher trials)."),
     map_size: float = typer.Option(40.0, "--map-size", help="Map side, metres."),
-    profile: str = typer.Option("paper", "--profile", help="Constants profile: paper or lab."),
-    seed: str = typer.Option("0", "--seed", help="Root seed of the training domain (never an evaluation seed)."),
-    workers: Optional[str] = typer.Option(None, "--workers", metavar="K", help="Worker processes (default: cores)."),
-    executor: Optional[str] = typer.Option(None, "--executor",
-                                           help="serial, local or ray (default: serial for one worker, else local)."),
+    profile: Profile = typer.Option(Profile.paper, "--profile", help="Constants profile (explore/config.py)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1,
+                             help="Root seed of the training domain (never an evaluation seed)."),
+    workers: Optional[int] = typer.Option(None, "--workers", metavar="K", min=1,
+                                          help="Worker processes (default: cores)."),
+    executor: Optional[ExecutorName] = typer.Option(None, "--executor",
+                                                    help="Executor (default: serial for one worker, else local)."),
     address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
                                           help="Ray cluster for --executor ray (default: start a local Ray)."),
 ) -> None:
@@ -256,18 +259,16 @@ def dataset(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.dataset import DatasetSpec, generate
-    from bench.executors import EXECUTORS, RAY_MISSING, available_cores, check_address, ray_available
-    from bench.parse import parse_int, parse_seed
-    from explore.config import PROFILES, make_config
+    from bench.executors import RAY_MISSING, available_cores, check_address, ray_available
+    from bench.parse import parse_int
+    from explore.config import make_config
 
-    n_maps = parse_int(maps, "--maps", 1, 1_000_000)
-    root = parse_seed(seed)
+    n_maps, root, profile_name = maps, seed, profile.value
     n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
-    if executor is not None and executor not in EXECUTORS:
-        _fail(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if address is not None and executor != "ray":
-        _fail(f"--address is for --executor ray, not {executor or 'the default'}")
-    if executor == "ray":
+    executor_name = executor.value if executor is not None else None
+    if address is not None and executor_name != "ray":
+        _fail(f"--address is for --executor ray, not {executor_name or 'the default'}")
+    if executor_name == "ray":
         if not ray_available():
             _fail(RAY_MISSING)
         if address is not None:
@@ -275,10 +276,8 @@ def dataset(
                 check_address(address)
             except ValueError as exc:
                 _fail(str(exc))
-    if profile not in PROFILES:
-        _fail(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     try:
-        make_config(profile, map_size)
+        make_config(profile_name, map_size)
     except ValueError as exc:
         _fail(f"invalid configuration: {exc}")
     err = Console(stderr=True)
@@ -291,8 +290,8 @@ def dataset(
             progress.update(task, completed=done, decisions=decisions)
 
         try:
-            summary = generate(out, n_maps, DatasetSpec(profile, map_size, root), n_workers, prog, executor,
-                               address)
+            summary = generate(out, n_maps, DatasetSpec(profile_name, map_size, root), n_workers, prog,
+                               executor_name, address)
         except ValueError as exc:
             _fail(str(exc))
         except OSError as exc:
@@ -471,16 +470,17 @@ def report(
 @app.command()
 def view(
     run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder (made by `explore-bench run`)."),
-    map_size: Optional[str] = typer.Option(None, "--map-size", metavar="M",
-                                           help="Map side, metres (default: the run's smallest)."),
-    trial: Optional[str] = typer.Option(None, "--trial", metavar="K", help="Trial index (default: the lowest)."),
+    map_size: Optional[float] = typer.Option(None, "--map-size", metavar="M",
+                                             help="Map side, metres (default: the run's smallest)."),
+    trial: Optional[int] = typer.Option(None, "--trial", metavar="K", min=0,
+                                        help="Trial index (default: the lowest)."),
     policy: Optional[list[str]] = typer.Option(None, "--policy", metavar="P",
                                                help="A policy to open (repeat, or comma-separate) "
                                                     "(default: every policy of the trial)."),
     web: bool = typer.Option(False, "--web", help="Serve the web viewer even where a native one could start."),
-    web_port: Optional[str] = typer.Option(None, "--web-port", metavar="P",
+    web_port: Optional[int] = typer.Option(None, "--web-port", metavar="P", min=1, max=65535,
                                            help="Web viewer page port (default: 9090 if free, else any)."),
-    grpc_port: Optional[str] = typer.Option(None, "--grpc-port", metavar="Q",
+    grpc_port: Optional[int] = typer.Option(None, "--grpc-port", metavar="Q", min=1, max=65535,
                                             help="Port the recordings are served on "
                                                  "(default: 9876 if free, else any)."),
     screenshot: Optional[Path] = typer.Option(None, "--screenshot", metavar="PNG",
@@ -489,11 +489,9 @@ def view(
 ) -> None:
     """Open one trial's recordings in the Rerun viewer (native, or the web viewer on 127.0.0.1)."""
     from bench import viewer
-    from bench.parse import parse_int
 
     sel = viewer.select(run_dir, map_size, trial, policy)
-    ports = {name: None if value is None else parse_int(value, name, 1, 65535) for name, value in
-             (("--web-port", web_port), ("--grpc-port", grpc_port))}
+    ports = {"--web-port": web_port, "--grpc-port": grpc_port}
     for name, port in ports.items():
         if port is not None and not viewer.port_is_free(port):
             _fail(f"{name} {port} is not a free port on {viewer.HOST}")

@@ -157,4 +157,4 @@ def test_train_and_dataset_bad_input(tmp_path):
     res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "0"])
     assert res.exit_code == 2 and "--maps" in res.stderr
     res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "1", "--profile", "nope"])
-    assert res.exit_code == 2 and "unknown profile" in res.stderr
+    assert res.exit_code == 2 and "Invalid value for '--profile'" in res.stderr

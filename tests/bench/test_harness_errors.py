@@ -73,8 +73,11 @@ def test_usage_errors_of_every_command_are_one_line(tmp_path):
     for args, needle in ((["nope"], "No such command 'nope'"), (["report"], "Missing argument"),
                          (["compare", str(tmp_path)], "Missing argument"),
                          (["view", str(tmp_path)], "holds no recordings"),
-                         (["dataset", str(tmp_path / "d"), "--maps", "0"], "--maps must be at least 1"),
-                         (["dataset", str(tmp_path / "d"), "--seed", str(2**63)], "--seed must be at most"),
+                         (["dataset", str(tmp_path / "d"), "--maps", "0"], "Invalid value for '--maps'"),
+                         (["dataset", str(tmp_path / "d"), "--seed", str(2**63)], "Invalid value for '--seed'"),
+                         (["dataset", str(tmp_path / "d"), "--executor", "grid"], "'serial', 'local', 'ray'"),
+                         (["view", str(tmp_path), "--trial", "-1"], "Invalid value for '--trial'"),
+                         (["view", str(tmp_path), "--web-port", "70000"], "Invalid value for '--web-port'"),
                          (["train", str(tmp_path)], "is not a dataset folder"),
                          (["policies", "extra"], "unexpected extra argument")):
         run = invoke(*args)

@@ -97,17 +97,22 @@ def _tree(path: Path) -> dict[str, tuple[int, int]]:
     (["{empty}"], "{empty} holds no recordings (rrd/<size>m/trial<k>/<policy>.rrd); was it run with "
                   "--no-record, or not yet finished?"),
     (["{run}", "--trial", "7"], "no recordings for trial 7 at 40 m in {run} (trials recorded: 0, 1)"),
-    (["{run}", "--trial", "one"], "--trial must be a whole number, got 'one'"),
+    (["{run}", "--trial", "one"], "Invalid value for '--trial': Input should be a valid integer, unable to parse "
+                                  "string as an integer (see explore-bench view --help)"),
     (["{run}", "--map-size", "60"], "no recordings for map size 60 m in {run} (map sizes recorded: 40)"),
-    (["{run}", "--map-size", "big"], "--map-size must be a number of metres, got 'big'"),
+    (["{run}", "--map-size", "big"], "Invalid value for '--map-size': Input should be a valid number, unable to "
+                                     "parse string as a number (see explore-bench view --help)"),
     (["{run}", "--policy", "em"], "no recording of policy 'em' for trial 0 at 40 m in {run} "
                                   "(policies recorded: nearest, random)"),
     (["{run}", "--policy", "nearest,gcn"], "no recording of policy 'gcn' for trial 0 at 40 m in {run} "
                                            "(policies recorded: nearest, random)"),
     (["{run}", "--screenshot", "{empty}/shot.jpg"], "--screenshot must name a .png file, got {empty}/shot.jpg"),
-    (["{run}", "--web-port", "0"], "--web-port must be at least 1, got 0"),
-    (["{run}", "--grpc-port", "x"], "--grpc-port must be an integer, got 'x'"),
-    (["{run}", "--web-port", "70000"], "--web-port must be at most 65535, got 70000"),
+    (["{run}", "--web-port", "0"], "Invalid value for '--web-port': Input should be greater than or equal to 1 "
+                                   "(see explore-bench view --help)"),
+    (["{run}", "--grpc-port", "x"], "Invalid value for '--grpc-port': Input should be a valid integer, unable to "
+                                    "parse string as an integer (see explore-bench view --help)"),
+    (["{run}", "--web-port", "70000"], "Invalid value for '--web-port': Input should be less than or equal to "
+                                       "65535 (see explore-bench view --help)"),
     (["{run}", "--web-port", "{busy}"], "--web-port {busy} is not a free port on 127.0.0.1"),
 ])
 def test_view_bad_input_is_one_line_and_exit_2(base_run, tmp_path, args, message):
