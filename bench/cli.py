@@ -308,8 +308,11 @@ def dataset(
 def train(
     data: Path = typer.Argument(..., help="A dataset folder made by `explore-bench dataset`."),
     model: str = typer.Option("gcn", "--model", help="gcn (the paper's GCN) or gnn (message passing + DAgger)."),
-    out: Optional[Path] = typer.Option(None, "--out",
-                                       help="Weight file to write (default recordings/<model>/<model>.pt)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", metavar="FILE.pt",
+                                           help="Weight file to write (default recordings/<model>/<model>.pt); "
+                                                "`run --weights` reads it."),
+    old_out: Optional[Path] = typer.Option(None, "--out", hidden=True,
+                                           help="The former name of --weights (a file, unlike every other --out)."),
     rounds: int = typer.Option(20, "--rounds", help="gcn: rounds, a new random batch of graphs each."),
     batch_graphs: Optional[int] = typer.Option(None, "--batch-graphs",
                                                help="Graphs (decisions) per batch (gcn 32, gnn 64)."),
@@ -336,9 +339,14 @@ def train(
     by default; gnn: a teacher fit and DAgger rounds, resumed from <out stem>.dagger/ when run again)."""
     if model not in ("gcn", "gnn"):
         _fail(f"--model must be gcn or gnn, got {model!r}")
-    out = out if out is not None else Path(f"recordings/{model}/{model}.pt")
+    if old_out is not None:
+        if weights is not None:
+            _fail("--out is the former name of --weights; give only --weights")
+        typer.echo("note: train --out is now --weights (--out names a folder in every other command)", err=True)
+        weights = old_out
+    out = weights if weights is not None else Path(f"recordings/{model}/{model}.pt")
     if out.exists() and out.is_dir():
-        _fail(f"--out {out} is a folder; give a file name")
+        _fail(f"--weights {out} is a folder; give a file name")
     if not (data / "dataset.json").is_file():
         _fail(f"{data} is not a dataset folder (no dataset.json)")
     if not (0 <= heldout < 1):

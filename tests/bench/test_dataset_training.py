@@ -30,7 +30,7 @@ def test_a_truncated_map_file_is_one_line_and_exit_2(tiny_dataset, tmp_path):
     shutil.copytree(tiny_dataset, bad)
     f = map_path(bad, 1)
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-    run = invoke("train", str(bad), "--out", str(tmp_path / "w.pt"), "--rounds", "1", "--epochs", "1")
+    run = invoke("train", str(bad), "--weights", str(tmp_path / "w.pt"), "--rounds", "1", "--epochs", "1")
     assert run.exit_code == 2, run.stderr
     lines = run.stderr.strip().splitlines()
     assert lines[-1].startswith(f"explore-bench: error: {f} cannot be read as a dataset map: ")
@@ -152,7 +152,7 @@ def test_train_and_dataset_bad_input(tmp_path):
     from bench.cli import app
 
     r = CliRunner()
-    res = r.invoke(app, ["train", str(tmp_path), "--out", str(tmp_path / "w.pt")])
+    res = r.invoke(app, ["train", str(tmp_path), "--weights", str(tmp_path / "w.pt")])
     assert res.exit_code == 2 and "not a dataset folder" in res.stderr
     res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "0"])
     assert res.exit_code == 2 and "--maps" in res.stderr
