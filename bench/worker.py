@@ -104,6 +104,7 @@ def load_plugins() -> list[str]:
     PluginError (one line) for a missing module, an import error or a name that is taken."""
     from importlib import metadata
 
+    from bench.errors import one_line
     from explore import registry
 
     loaded = []
@@ -113,8 +114,8 @@ def load_plugins() -> list[str]:
             continue
         try:
             factory = ep.load()
-        except Exception as exc:  # the module is missing or raises on import
-            raise PluginError(f"{where}: {type(exc).__name__}: {exc}".splitlines()[0]) from None
+        except (Exception, SystemExit) as exc:  # the module is missing, raises or calls sys.exit on import
+            raise PluginError(f"{where}: {one_line(exc)}") from None
         dist = getattr(ep, "dist", None)
         source = {"kind": "plugin", "module": ep.value, "distribution": dist.name if dist else "",
                   "version": dist.version if dist else ""}
@@ -127,9 +128,8 @@ def load_plugins() -> list[str]:
     for name in [n.strip() for n in os.environ.get(PLUGINS_ENV, "").split(",") if n.strip()]:
         try:
             importlib.import_module(name)
-        except Exception as exc:
-            raise PluginError(f"module {name} of ${PLUGINS_ENV}: {type(exc).__name__}: {exc}".splitlines()[0]) \
-                from None
+        except (Exception, SystemExit) as exc:
+            raise PluginError(f"module {name} of ${PLUGINS_ENV}: {one_line(exc)}") from None
         loaded.append(name)
     return loaded
 

@@ -147,3 +147,27 @@ def test_a_plugin_that_fails_in_workers_or_exits_shows_its_own_error(tmp_path, m
     else:
         assert errors == {"exiting": "SystemExit: sys.exit(3) was called", "nearest": None}
         assert "failed: 40m/trial0/exiting: SystemExit: sys.exit(3) was called" in proc.stderr
+
+
+@pytest.mark.parametrize("entry, module, message", [
+    ("toy = missingmod:factory", None, "entry point toy = 'missingmod:factory': ModuleNotFoundError: No module named "
+                                       "'missingmod'"),
+    ("toy = toyplugin:nofactory", "x = 1\n", "entry point toy = 'toyplugin:nofactory': AttributeError"),
+    ("em = toyplugin:factory", "def factory(cfg, rng):\n    pass\n",
+     "entry point em = 'toyplugin:factory': policy 'em' is already registered (built-in)"),
+    ("Toy = toyplugin:factory", "def factory(cfg, rng):\n    pass\n", "policy name 'Toy' must be 1-40 lowercase"),
+    ("toy = toyplugin:factory", "import sys\nsys.exit(4)\n",
+     "entry point toy = 'toyplugin:factory': SystemExit: sys.exit(4) was called"),
+])
+def test_bad_entry_points_are_one_line_and_nothing_is_written(installed_plugin, tmp_path, entry, module, message):
+    info = installed_plugin / "toyplugin-0.3.1.dist-info"
+    (info / "entry_points.txt").write_text(f"[explore_bench.policies]\n{entry}\n")
+    if module is not None:
+        (installed_plugin / "toyplugin.py").write_text(module)
+    run = invoke("run", "--trials", "1", "--policies", "nearest", "--out", str(tmp_path / "o"))
+    assert run.exit_code == 2, (run.stdout, run.stderr)
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("explore-bench: error: cannot load a plugin: "), run.stderr
+    assert message in lines[0]
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+    assert registry.policy_source("em") == {"kind": "built-in"}
