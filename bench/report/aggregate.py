@@ -115,9 +115,13 @@ def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paire
             if p.left_out:
                 notes.append(f"{size:g} m {pol} vs {reference}: trials {_ranges(p.left_out)} finished for only one "
                              f"of them, left out of the pairs ({p.n} pairs)")
-    few = sorted({(p.map_size, p.n) for p in out if p.n < FEW_PAIRS})
-    if few:
-        where = ", ".join(f"{s:g} m ({n} pairs)" for s, n in few)
+    few: dict[float, set[int]] = {}
+    for p in out:
+        if p.n < FEW_PAIRS:
+            few.setdefault(p.map_size, set()).add(p.n)
+    if few:  # per size the fewest and the most pairs of its comparisons (a quantity "to target" may have fewer)
+        where = ", ".join(f"{s:g} m ({min(ns)}{'' if len(ns) == 1 else f'-{max(ns)}'} pairs)"
+                          for s, ns in sorted(few.items()))
         notes.append(f"fewer than {FEW_PAIRS} pairs at {where}: intervals and p-values there are rough")
     return adjust(out), notes
 
