@@ -189,23 +189,46 @@ def _fmt(v: float, digits: int = 3) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}g}"
 
 
+def _compact(v: float, sig: int = 3) -> str:
+    """``sig`` significant digits without an exponent (220, 15.2, 0.0939)."""
+    if v is None or not math.isfinite(v):
+        return "-"
+    if v == 0:
+        return "0"
+    mag = math.floor(math.log10(abs(v)))
+    return f"{v:.0f}" if mag >= sig - 1 else f"{v:.{sig - 1 - mag}f}"
+
+
+def _pm(row: dict, key: str) -> str:
+    """mean±half-width of its 95 % interval (the mean alone under two trials)."""
+    hw = row.get(f"{key}_ci")
+    if hw is None or not math.isfinite(hw):
+        return _compact(row[key])
+    return f"{_compact(row[key])}±{_compact(hw, 2)}"
+
+
 def _print_summary(run_dir: Path) -> None:
-    """The table per map size and policy, compact enough for an 80-column terminal."""
+    """The table per map size and policy (the report's order), means with their 95 % t
+    half-widths, compact enough for an 80-column terminal."""
     from rich import box
     from rich.table import Table
 
     from bench.runner import policy_summary
 
     table = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
-    for col in ("map", "policy", "done", "steps", "dist", "explored", "lm err", "lm unc", "pose unc", "dec ms"):
+    for col in ("map", "policy", "done", "steps", "dist", "expl", "lm err", "lm unc", "pose unc", "dec ms"):
         table.add_column(col, justify="left" if col == "policy" else "right", no_wrap=col == "policy")
+    last = None
     for r in policy_summary(run_dir):
-        table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", _fmt(r["steps"], 4),
-                      _fmt(r["distance"], 4), _fmt(r["explored"]), _fmt(r["landmark_error"]),
-                      _fmt(r["landmark_uncertainty"]), _fmt(r["max_pose_uncertainty"]), _fmt(r["decision_ms"]))
+        if last is not None and r["map_size"] != last:
+            table.add_section()
+        last = r["map_size"]
+        table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", _compact(r["steps"]),
+                      _pm(r, "distance"), _fmt(r["explored"], 2), _compact(r["landmark_error"], 2),
+                      _pm(r, "landmark_uncertainty"), _pm(r, "max_pose_uncertainty"), _compact(r["decision_ms"], 2))
     console = Console()
-    console.print("Means over finished trials of the final values (map, dist, lm err in m; dec: decision time)",
-                  soft_wrap=False, markup=False, highlight=False)
+    console.print("Final values over the finished trials: mean±95 % t half-width. map, dist, lm err: m; lm unc: "
+                  "m²; pose unc: m² + rad²; dec: decision time, ms", soft_wrap=False, markup=False, highlight=False)
     console.print(table)
 
 

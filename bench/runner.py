@@ -530,25 +530,29 @@ def _finalize_quietly(folder: RunFolder, status: str) -> None:
 
 
 def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
-    """One row per (map size, policy): trials done / total, means over done trials of steps,
-    distance, the final metrics, and the mean decision time."""
+    """One row per (map size, policy), sizes ascending and policies in the report's order: trials
+    done / total, means over done trials of steps, distance, the final metrics, and the mean
+    decision time; ``<key>_ci`` the half-width of each mean's 95 % Student-t interval (NaN under
+    two trials)."""
+    from bench.report.load import order_policies
+    from bench.report.stats import t_interval
+
     trials = read_table(run_dir, "trials").to_pylist()
     decisions = read_table(run_dir, "decisions", columns=["map_size", "policy", "decision_time_s"]).to_pylist()
     rows = []
-    for size, policy in sorted({(t["map_size"], t["policy"]) for t in trials}):
-        mine = [t for t in trials if t["policy"] == policy and t["map_size"] == size]
-        done = [t for t in mine if t["status"] == "done"]
-        times = [d["decision_time_s"] for d in decisions if d["policy"] == policy and d["map_size"] == size]
-
-        def mean(key: str, done: list[dict[str, Any]] = done) -> float:
-            vals = [t[key] for t in done if t[key] is not None]
-            return sum(vals) / len(vals) if vals else float("nan")
-
-        rows.append({
-            "map_size": size, "policy": policy, "done": len(done), "total": len(mine), "steps": mean("steps"),
-            "distance": mean("distance"), "explored": mean("final_explored"),
-            "landmark_error": mean("final_landmark_error"), "landmark_uncertainty": mean("final_landmark_uncertainty"),
-            "max_pose_uncertainty": mean("final_max_pose_uncertainty"),
-            "decision_ms": 1e3 * sum(times) / len(times) if times else float("nan"),
-        })
+    sizes = sorted({t["map_size"] for t in trials})
+    for size in sizes:
+        for policy in order_policies({t["policy"] for t in trials if t["map_size"] == size}):
+            mine = [t for t in trials if t["policy"] == policy and t["map_size"] == size]
+            done = [t for t in mine if t["status"] == "done"]
+            times = [d["decision_time_s"] for d in decisions if d["policy"] == policy and d["map_size"] == size]
+            row: dict[str, Any] = {"map_size": size, "policy": policy, "done": len(done), "total": len(mine)}
+            for name, key in (("steps", "steps"), ("distance", "distance"), ("explored", "final_explored"),
+                              ("landmark_error", "final_landmark_error"),
+                              ("landmark_uncertainty", "final_landmark_uncertainty"),
+                              ("max_pose_uncertainty", "final_max_pose_uncertainty")):
+                m, lo, hi, _ = t_interval(t[key] for t in done if t[key] is not None)
+                row[name], row[f"{name}_ci"] = m, (hi - lo) / 2
+            row["decision_ms"] = 1e3 * sum(times) / len(times) if times else float("nan")
+            rows.append(row)
     return rows

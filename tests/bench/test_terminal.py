@@ -46,3 +46,20 @@ def test_status_reads_a_run_folder_without_touching_it(tmp_path):
     assert "resume with: explore-bench run --trials 2 --policies nearest" in st.stdout
     bad = invoke("status", str(tmp_path / "nothing"))
     assert bad.exit_code == 2 and bad.stderr.startswith("explore-bench: error: ")
+
+
+def test_the_final_table_has_spread_units_the_report_order_and_fits_80_columns(tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    run = invoke("run", "--trials", "2", "--policies", "em,nearest", "--map-sizes", "40", "--no-record",
+                 "--out", str(tmp_path), "--name", "r", "--executor", "serial")
+    assert run.exit_code == 0, run.stderr
+    lines = run.stdout.splitlines()
+    assert all(len(line) <= 80 for line in lines), [len(line) for line in lines]
+    assert "mean±95 % t half-width" in run.stdout and "lm unc: m²" in run.stdout
+    rows = [line.split() for line in lines if line.strip().startswith("40 ")]
+    assert [r[1] for r in rows] == ["nearest", "em"]  # the report's order, whatever was asked
+    assert all("±" in r[4] and "±" in r[7] and "±" in r[8] for r in rows), rows
+    from bench.runner import policy_summary
+
+    (near, _) = policy_summary(run.path)
+    assert near["policy"] == "nearest" and near["distance_ci"] > 0 and near["max_pose_uncertainty_ci"] > 0
