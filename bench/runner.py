@@ -283,13 +283,15 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             factory, args = request.definition(p)
             info[p] = {**policy_source(factory), **({"factory": factory} if factory != p else {}),
                        **({"args": args} if args else {}), "simulator": sees}
-        elif (policies is None and p not in definitions and p not in (grown_from.policies if grown_from else ())
-              and not (weights is not None and p in LEARNED and _fits_any_learned(request, configs, weights))):
-            # the default "every policy": skip what cannot run here, and say so (but weights the user
-            # named must fit one of the learned policies)
-            notes.append(f"skipping policy {p!r}: {problem}")
         else:
-            raise UsageError(f"policy {p!r} cannot run: {problem}")
+            # the default "every policy": skip what cannot run here, and say so; but not a policy the
+            # run holds already, nor one with arguments, and --weights must fit one learned policy
+            skip = policies is None and p not in definitions and p not in (grown_from.policies if grown_from else ())
+            if skip and weights is not None and p in LEARNED:
+                skip = _fits_any_learned(request, configs)
+            if not skip:
+                raise UsageError(f"policy {p!r} cannot run: {problem}")
+            notes.append(f"skipping policy {p!r}: {problem}")
     if not usable:
         raise UsageError("no registered policy can run: " + "; ".join(notes))
     request = replace(request, policies=tuple(usable))
@@ -317,8 +319,8 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
 LEARNED = ("gcn", "gnn")
 
 
-def _fits_any_learned(request: RunRequest, configs: dict[float, Config], weights: str | Path) -> bool:
-    """Whether the ``--weights`` file fits one of the learned policies (else it is bad input)."""
+def _fits_any_learned(request: RunRequest, configs: dict[float, Config]) -> bool:
+    """Whether the run's ``--weights`` file fits one of the learned policies (else it is bad input)."""
     return any(policy_problem(p, request, configs)[0] is None for p in LEARNED if p in request.policies)
 
 
