@@ -139,7 +139,7 @@ def run(
                                              help="Change one config field over the profile (repeatable), e.g. "
                                                   "sensor.max_range=8 (explore/config.py; angles in radians)."),
     config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
-                                               help="Config sections over the profile ([sensor] max_range = 8); "
+                                               help="Config sections over the profile (\\[sensor] max_range = 8); "
                                                     "--set wins."),
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
