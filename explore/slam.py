@@ -436,6 +436,7 @@ class Slam:
     def __init__(self, cfg: Config, prior_pose: np.ndarray, first: Measurements, incremental: bool = True) -> None:
         self.cfg = cfg
         self.incremental = incremental
+        self._qr = False  # iSAM2 factorises by Cholesky until a step needs QR (_rebuild_with_qr)
         self._inc: IncrementalState | None = None
         self._inc_owned = True
         self._pending: _Pending | None = None
@@ -502,14 +503,18 @@ class Slam:
 
     def _update(self, graph, values, n_poses: int) -> None:
         known = set(self.landmark_ids.tolist())
+        rebuilt = False
         try:
             result = self.isam.update(graph, values)
             est = self.isam.calculateEstimate()
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
-            raise SlamError(
-                f"gtsam iSAM2 update failed at pose {n_poses - 1} "
-                f"({n_poses} poses, {self.n_landmarks} landmarks): {exc}"
-            ) from exc
+            if "Indeterminate" not in str(exc) or self._qr or not hasattr(self, "_estimate"):
+                raise SlamError(
+                    f"gtsam iSAM2 update failed at pose {n_poses - 1} "
+                    f"({n_poses} poses, {self.n_landmarks} landmarks): {exc}"
+                ) from exc
+            result, est = self._rebuild_with_qr(values, n_poses, exc)
+            rebuilt = True
         self._estimate = est
         self.poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
         self.landmarks = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
@@ -521,8 +526,40 @@ class Slam:
         self.landmark_ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
         self._marginals = None
         new_ids = frozenset(j for j in self.landmark_ids.tolist() if j not in known)
-        self._pending = _Pending(graph, new_ids, result.getVariablesRelinearized() > 0)
+        self._pending = _Pending(graph, new_ids, rebuilt or result.getVariablesRelinearized() > 0)
         self._unchecked.append(values)
+
+    def _rebuild_with_qr(self, values: gtsam.Values, n_poses: int, exc: Exception):
+        """The fallback when iSAM2's Cholesky factorisation finds the system indeterminate (a rare
+        ill-conditioned step; seen once in 300 large-map trials): the whole problem (prior, every
+        odometry and bearing-range factor, from this object's own records) goes into a fresh iSAM2
+        that factorises by QR, linearised at the last estimate plus the new variables, and this
+        trial keeps QR from here on. The incremental marginal state is recomputed from scratch at
+        the next marginals (the linearisation point moved). Returns (update result, estimate)."""
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(self._prior_factor)
+        for f in self._odo_factors:
+            graph.add(f)
+        for i, j, b, r in zip(self.meas_pose, self.meas_landmark, self.meas_bearing, self.meas_range):
+            graph.add(gtsam.BearingRangeFactor2D(X(i), L(j), gtsam.Rot2(b), r, self._meas_noise))
+        start = gtsam.Values(self._estimate)
+        start.insert(values)
+        params = gtsam.ISAM2Params()
+        params.setFactorization("QR")
+        self.isam, self._qr = gtsam.ISAM2(params), True
+        try:
+            result = self.isam.update(graph, start)
+            est = self.isam.calculateEstimate()
+        except RuntimeError as exc2:
+            raise SlamError(
+                f"gtsam iSAM2 update failed at pose {n_poses - 1} ({n_poses} poses, {self.n_landmarks} "
+                f"landmarks), with Cholesky and again with QR: {exc2}"
+            ) from exc
+        # every cached linearisation is stale: recompute the marginal state and the odometry Jacobians
+        self._inc, self._inc_owned = None, True
+        self._odo_ok[:] = False
+        self._lin_ref = (np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty((0, 2)))
+        return result, est
 
     def step(self, u: np.ndarray, meas: Measurements) -> None:
         """Add the odometry factor for command u (3,), the measurement factors, one iSAM2 update."""

@@ -292,3 +292,37 @@ def test_recompute_from_cached_jacobians_matches_gtsams_linearisation():
     for x, y in ((a.D, b.D), (a.Gx, b.Gx), (a.GL, b.GL), (a.H, b.H)):
         np.testing.assert_allclose(x, y, rtol=RTOL, atol=ATOL * 1e3 * np.abs(y).max())
     assert a.order == b.order == slam.landmark_ids.tolist()
+
+
+def test_an_indeterminate_cholesky_step_falls_back_to_qr_and_the_marginals_stay_exact():
+    """gtsam's Cholesky can call a step's system indeterminate (seen on 80 m, seed 0, trial 12 of
+    gcn: "Indeterminate linear system detected while working near variable l4"). The step is then
+    redone on the whole problem in a QR iSAM2 and the trial goes on; the marginals after it must
+    still be the exact ones at the new linearisation point, incremental steps after it included."""
+    cfg = make_config("paper", 60)
+    state = {"steps": 0, "after": 0}
+
+    class Failing:
+        """The real iSAM2, except that its next update raises gtsam's error."""
+
+        def __init__(self, real):
+            self.real = real
+
+        def update(self, *args):
+            raise RuntimeError("\nIndeterminate linear system detected while working near variable\n(Symbol: l4).")
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    def on_step(slam):
+        state["steps"] += 1
+        if state["steps"] == 150:
+            slam.isam = Failing(slam.isam)
+        if slam._qr:
+            state["after"] += 1
+            if state["after"] in (1, 2, 7, 40):  # right after the rebuild, and incremental steps later
+                assert_same(slam.marginals(), slam.exact_marginals())
+
+    slam = drive_random(cfg, TrialSeeds(5, 60, 1), 300, on_step)
+    assert slam._qr and state["after"] >= 40 and slam.n_poses >= 250
+    assert isinstance(slam.isam, gtsam.ISAM2)
