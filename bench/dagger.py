@@ -193,8 +193,9 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         raise ValueError(f"{data} has no training decisions")
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
-    # critical_weight 1 (unweighted) is left out, so that work folders made before the option resume
-    train_spec = {k: v for k, v in asdict(tc).items() if not (k == "critical_weight" and v == 1.0)}
+    # critical_weight 1 (unweighted) and lr_decay 1 (constant) are left out, so that work folders made
+    # before these options resume with them
+    train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)}
     spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
             "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
     spec_path = work / "spec.json"
@@ -293,6 +294,11 @@ def _row(name: str, m: dict | None) -> str:
             f"{recall} ({m['critical_decisions']}) |")
 
 
+def _decay(s: dict) -> str:
+    d = s.get("lr_decay", 1.0)
+    return "" if d == 1.0 else f" annealed (cosine) to {s['lr'] * d:g} within every fit"
+
+
 def card_markdown(card: dict, name: str) -> str:
     d, s, g = card["dataset"], card["schedule"], card["dagger"]
     lines = [
@@ -310,9 +316,10 @@ def card_markdown(card: dict, name: str) -> str:
          + "; decisions per round " + ", ".join(str(r["decisions"]) for r in g["rounds_detail"])
          + " (critical fraction " + ", ".join(f"{r['critical_fraction']:.2f}" for r in g["rounds_detail"])
          + f"); {g['total_decisions']} decisions in the last fit."),
-        f"- Schedule: Adam lr {s['lr']}, weight decay {s['weight_decay']}, {s['batch_decisions']} decisions per "
-        f"batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all data after each "
-        f"round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}; seed {s['seed']}.",
+        f"- Schedule: Adam lr {s['lr']}{_decay(s)}, weight decay {s['weight_decay']}, {s['batch_decisions']} "
+        f"decisions per batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all "
+        f"data after each round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}; "
+        f"seed {s['seed']}.",
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]

@@ -28,6 +28,7 @@ graph constants, checked on load.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -281,6 +282,10 @@ class GnnTrainConfig:
     tau: float = 0.05
     critical_weight: float = 1.0
     """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
+    lr_decay: float = 1.0
+    """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
+    the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
+    shipped weights) keeps it constant. Tried at 0.1 (docs/gcn.md): no better in trials."""
     seed: int = 0
 
 
@@ -301,14 +306,16 @@ def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
 def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray], tc: GnnTrainConfig, epochs: int,
         seed: int, progress: Callable[[int, int, float], None] | None = None,
         weights: Sequence[float] | None = None) -> list[float]:
-    """Adam on shuffled mini-batches of decisions (``weights``: one loss weight per decision);
-    returns the mean loss of every epoch. The order comes from ``numpy.random.default_rng(seed)``:
-    the same call gives the same weights."""
+    """Adam on shuffled mini-batches of decisions (``weights``: one loss weight per decision), the
+    learning rate annealed from ``tc.lr`` to ``tc.lr * tc.lr_decay`` over the fit (cosine; constant
+    when ``lr_decay`` is 1); returns the mean loss of every epoch. The order comes from
+    ``numpy.random.default_rng(seed)``: the same call gives the same weights."""
     w_all = None if weights is None else torch.as_tensor(np.asarray(weights, dtype=np.float32))
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     n = len(inputs)
     per_epoch = -(-n // tc.batch_decisions)
+    steps, low = epochs * per_epoch, tc.lr * tc.lr_decay
     losses = []
     model.train()
     for ep in range(epochs):
@@ -317,6 +324,10 @@ def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray]
         for i in range(per_epoch):
             pick = order[i * tc.batch_decisions:(i + 1) * tc.batch_decisions]
             b = collate([inputs[j] for j in pick], [targets[j] for j in pick])
+            if tc.lr_decay != 1.0 and steps > 1:
+                t = (ep * per_epoch + i) / (steps - 1)
+                for group in opt.param_groups:
+                    group["lr"] = low + 0.5 * (tc.lr - low) * (1.0 + math.cos(math.pi * t))
             opt.zero_grad()
             loss = listwise_loss(model(b), b, len(pick), None if w_all is None else w_all[torch.as_tensor(pick)])
             loss.backward()

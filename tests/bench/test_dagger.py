@@ -1,6 +1,7 @@
 """DAgger training of the gnn on a real tiny dataset: rounds, resume, reproducibility, measures, CLI."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -60,6 +61,11 @@ def test_training_resumes_and_is_reproducible(tiny, tmp_path):
         assert np.array_equal(x.numpy(), y.numpy())
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, out, GnnTrainConfig(hidden=8, epochs=3, epochs_warm=1, batch_decisions=16, seed=2), DC)
+    # the learning-rate schedule is part of the settings; the constant rate (lr_decay 1, the default)
+    # is left out of spec.json, so work folders made before the option resume
+    assert "lr_decay" not in json.loads((work / "spec.json").read_text())["train"]
+    with pytest.raises(ValueError, match="other settings"):
+        train_gnn(data, out, replace(TC, lr_decay=0.1), DC)
 
 
 def test_rollout_folder_refuses_another_learner(tiny, tmp_path):

@@ -158,6 +158,30 @@ def test_training_is_reproducible_and_learns():
     assert hits > 0.8  # chance is about 0.25
 
 
+
+def test_learning_rate_is_annealed_within_a_fit(monkeypatch):
+    """Cosine from lr to lr * lr_decay over the fit's steps; lr_decay 1 keeps it constant."""
+    samples = synthetic_samples(20, 3)
+    inputs = [graph_inputs(s.graph) for s in samples]
+    seen: list[float] = []
+    step = torch.optim.Adam.step
+
+    def spy(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    for decay in (0.1, 1.0):
+        tc = GnnTrainConfig(hidden=8, lr=1e-2, batch_decisions=8, lr_decay=decay, seed=1)
+        targets = [target_distribution(s.rewards, tc.tau) for s in samples]
+        seen.clear()
+        fit(new_model(tc, inputs), inputs, targets, tc, 3, seed=1)
+        assert len(seen) == 9  # 3 epochs of 3 batches
+        assert seen[0] == pytest.approx(1e-2) and seen[-1] == pytest.approx(1e-2 * decay)
+        assert all(a >= b - 1e-15 for a, b in zip(seen, seen[1:]))
+        if decay == 0.1:
+            assert seen[4] == pytest.approx(1e-3 + 0.5 * 9e-3)  # half way: the mean of the two ends
+
 def test_weight_files_round_trip_and_refuse_what_does_not_fit(tmp_path):
     paper = make_config("paper")
     model = GNN(hidden=8, layers=3)
