@@ -41,7 +41,7 @@ from __future__ import annotations
 from bench.report.aggregate import Curve, SummaryRow, axis_grid, curve, paired_all, summarize
 from bench.report.build import ReportResult, build_report
 from bench.report.figures import fig_curves, fig_decision_time, fig_entropy_sizes, fig_uncertainty_sizes
-from bench.report.load import ReportData, ReportError, Trace, load_runs, order_policies
+from bench.report.load import ReportData, ReportError, Trace, load_runs, order_policies, ranges
 from bench.report.rrd import write_rrd
 from bench.report.spec import (
     APPLICATION_ID,
@@ -79,6 +79,6 @@ __all__ = [
     "PAIRED", "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE", "Curve", "Paired", "ReportData",
     "ReportError", "ReportResult", "SummaryRow", "Trace", "adjust", "axis_grid", "band", "build_report", "color",
     "curve", "fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_uncertainty_sizes", "first_crossing",
-    "hold_resample", "holm", "load_runs", "order_policies", "paired_all", "paired_difference", "paired_t",
+    "hold_resample", "holm", "load_runs", "order_policies", "paired_all", "paired_difference", "paired_t", "ranges",
     "summarize", "t_interval", "wilcoxon_p", "write_rrd", "write_tables",
 ]

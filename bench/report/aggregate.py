@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from bench.report.load import ReportData
+from bench.report.load import ranges as _ranges
 from bench.report.spec import FINALS, GRID_POINTS, PAIRED, RANGES, REFERENCE
 from bench.report.stats import (
     FEW_PAIRS,
@@ -126,13 +126,3 @@ def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paire
     return adjust(out), notes
 
 
-def _ranges(ks: Sequence[int]) -> str:
-    ks = sorted(ks)
-    parts, i = [], 0
-    while i < len(ks):
-        j = i
-        while j + 1 < len(ks) and ks[j + 1] == ks[j] + 1:
-            j += 1
-        parts.append(str(ks[i]) if i == j else f"{ks[i]}-{ks[j]}")
-        i = j + 1
-    return ",".join(parts)

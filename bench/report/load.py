@@ -220,9 +220,15 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
             times.setdefault(key, np.zeros(0))
     if not trials:
         raise ReportError("no finished trial in " + ", ".join(str(p) for p in paths))
+    not_run: dict[tuple[float, str], list[int]] = {}
     for key, row in sorted(failed.items()):
+        if row["status"] in ("pending", "running"):  # an interrupted run: one note per size and policy
+            not_run.setdefault((key[0], key[2]), []).append(key[1])
+            continue
         notes.append(f"{key[0]:g} m trial {key[1]} {key[2]}: {row['status']} ({row.get('error') or 'no reason'}); "
                      "left out")
+    for (size, policy), ks in sorted(not_run.items()):
+        notes.append(f"{size:g} m {policy}: trials {ranges(ks)} not run yet (the run was interrupted); left out")
     return ReportData(runs, trials, failed, traces, times, targets, notes, frozenset(simulator))
 
 
@@ -239,6 +245,19 @@ def _sees_simulator(manifest: Manifest, policy: str, size_key: str) -> bool:
     if info is not None and "simulator" in info:
         return bool(info["simulator"])
     return policy == "em" and manifest.config.get(size_key, {}).get("em", {}).get("mode") == "oracle"
+
+
+def ranges(ks: Sequence[int]) -> str:
+    """Trial indices as runs: [0, 1, 2, 5] -> "0-2,5"."""
+    ks = sorted(ks)
+    parts, i = [], 0
+    while i < len(ks):
+        j = i
+        while j + 1 < len(ks) and ks[j + 1] == ks[j] + 1:
+            j += 1
+        parts.append(str(ks[i]) if i == j else f"{ks[i]}-{ks[j]}")
+        i = j + 1
+    return ",".join(parts)
 
 
 def _py(v: Any) -> Any:

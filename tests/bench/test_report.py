@@ -360,3 +360,17 @@ def test_runs_of_other_worlds_or_other_policy_settings_name_the_field(tiny_runs,
                                                      pc.add(t.column("trial"), 10)))
     msg = _bad(str(run40), str(other), "--out", str(tmp_path / "r2"))
     assert "ran policy 'em' with different settings (args.alpha_start differs)" in msg
+
+
+def test_trials_an_interrupted_run_has_not_run_are_one_note_per_size_and_policy(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    cut = tmp_path / "cut"
+    shutil.copytree(run40, cut)
+    _rewrite(cut, "trials", lambda t: t.set_column(
+        t.schema.get_field_index("status"), "status",
+        pa.array([("pending" if (p == "random") else s) for p, s in
+                  zip(t.column("policy").to_pylist(), t.column("status").to_pylist())])))
+    data = R.load_runs([cut])
+    assert "40 m random: trials 0-1 not run yet (the run was interrupted); left out" in data.notes
+    assert not any("random" in n and "pending" in n for n in data.notes)
+    assert R.ranges([5, 0, 1, 2, 9, 10]) == "0-2,5,9-10"
