@@ -185,10 +185,6 @@ def run(
         raise typer.Exit(1)
 
 
-def _fmt(v: float, digits: int = 3) -> str:
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}g}"
-
-
 def _compact(v: float, sig: int = 3) -> str:
     """``sig`` significant digits without an exponent (220, 15.2, 0.0939)."""
     if v is None or not math.isfinite(v):
@@ -224,7 +220,7 @@ def _print_summary(run_dir: Path) -> None:
             table.add_section()
         last = r["map_size"]
         table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", _compact(r["steps"]),
-                      _pm(r, "distance"), _fmt(r["explored"], 2), _compact(r["landmark_error"], 2),
+                      _pm(r, "distance"), _compact(r["explored"], 2), _compact(r["landmark_error"], 2),
                       _pm(r, "landmark_uncertainty"), _pm(r, "max_pose_uncertainty"), _compact(r["decision_ms"], 2))
     console = Console()
     console.print("Final values over the finished trials: mean±95 % t half-width. map, dist, lm err: m; lm unc: "
@@ -286,7 +282,7 @@ def dataset(
     from bench.parse import parse_int
     from explore.config import make_config
 
-    n_maps, root, profile_name = maps, seed, profile.value
+    profile_name = profile.value
     n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
     executor_name = executor.value if executor is not None else None
     if address is not None and executor_name != "ray":
@@ -307,13 +303,13 @@ def dataset(
     columns = (TextColumn("[bold]maps"), BarColumn(), MofNCompleteColumn(),
                TextColumn("decisions {task.fields[decisions]}"), TimeElapsedColumn())
     with Progress(*columns, console=err) as progress:
-        task = progress.add_task("maps", total=n_maps, decisions=0)
+        task = progress.add_task("maps", total=maps, decisions=0)
 
         def prog(done: int, total: int, decisions: int) -> None:
             progress.update(task, completed=done, decisions=decisions)
 
         try:
-            summary = generate(out, n_maps, DatasetSpec(profile_name, map_size, root), n_workers, prog,
+            summary = generate(out, maps, DatasetSpec(profile_name, map_size, seed), n_workers, prog,
                                executor_name, address)
         except ValueError as exc:
             _fail(str(exc))

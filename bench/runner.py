@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.errors import DiskFull, Interrupted, UsageError, is_disk_full
+from bench.errors import DiskFull, Interrupted, UsageError, is_disk_full, one_line
 from bench.executors import (
     EXECUTORS,
     RAY_MISSING,
@@ -79,7 +79,6 @@ class RunPlan:
     workers: int | None  # None: every CPU of the Ray cluster
     record: bool = True
     notes: list[str] = field(default_factory=list)
-    em_mode: str | None = None
     address: str | None = None
     reserved: bool = False  # the run folder was created empty by plan_run (an automatic name)
     changes: dict[str, dict[str, Any]] = field(default_factory=dict)  # config overrides over the profile
@@ -158,10 +157,8 @@ def policy_problem(name: str, request: RunRequest, configs: dict[float, Config])
     for cfg in configs.values():
         try:
             sees = sees or sees_simulator(build_policy(name, request, cfg))
-        except Exception as exc:  # any construction failure is reported the same way
-            return f"{type(exc).__name__}: {exc}".splitlines()[0], False
-        except SystemExit as exc:  # a plugin's factory calling sys.exit
-            return f"its factory called sys.exit({exc.code!r})", False
+        except (Exception, SystemExit) as exc:  # any construction failure (a plugin's sys.exit too), one line
+            return one_line(exc), False
     return None, sees
 
 
@@ -276,8 +273,9 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     check_size_labels(list(request.map_sizes))
     configs = make_configs(profile, request.map_sizes, changes)
     usable, info = [], {}
-    for p in request.policies:
-        problem, sees = policy_problem(p, request, configs)
+    problems = {p: policy_problem(p, request, configs) for p in request.policies}
+    weights_fit = any(problems[p][0] is None for p in LEARNED if p in problems)
+    for p, (problem, sees) in problems.items():
         if problem is None:
             usable.append(p)
             factory, args = request.definition(p)
@@ -288,7 +286,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             # run holds already, nor one with arguments, and --weights must fit one learned policy
             skip = policies is None and p not in definitions and p not in (grown_from.policies if grown_from else ())
             if skip and weights is not None and p in LEARNED:
-                skip = _fits_any_learned(request, configs)
+                skip = weights_fit
             if not skip:
                 raise UsageError(f"policy {p!r} cannot run: {problem}")
             notes.append(f"skipping policy {p!r}: {problem}")
@@ -303,10 +301,10 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         notes.append(f"--workers {n_workers} is more than the {available_cores()} cores here: trials share "
                      "cores (their wall times grow)")
     check_writable(out)
-    plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, em_mode, address,
+    plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, address,
                    changes=changes, policy_info=info)
     if name is not None:
-        RunFolder.check(plan.path, request.to_dict(), plan.config_dicts())
+        RunFolder.check(plan.path, request.to_dict(), plan.config_dicts(), manifest=existing)
         if grown_from is not None and grown_from != request:
             notes.insert(0, _growth_line(name, grown_from, request))
     else:
@@ -317,11 +315,6 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
 
 #: The learned policies that take ``--weights``.
 LEARNED = ("gcn", "gnn")
-
-
-def _fits_any_learned(request: RunRequest, configs: dict[float, Config]) -> bool:
-    """Whether the run's ``--weights`` file fits one of the learned policies (else it is bad input)."""
-    return any(policy_problem(p, request, configs)[0] is None for p in LEARNED if p in request.policies)
 
 
 def make_configs(profile: str, sizes: tuple[float, ...], changes: dict[str, dict[str, Any]]) -> dict[float, Config]:
@@ -462,7 +455,7 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
     vers = versions()
     session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
                "executor": plan.executor, "workers": plan.workers, "pid": os.getpid(),
-               "policies": plan.policy_info or {p: policy_source(p) for p in plan.request.policies}}
+               "policies": plan.policy_info}
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()
@@ -479,8 +472,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
         jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
                          properties={"config": plan.configs[s.map_size].to_dict(), "versions": vers,
                                      "run": {"name": plan.name, "command": plan.command()}},
-                         factory=plan.request.definition(s.policy)[0], policy_args=plan.request.definition(s.policy)[1])
-                for s in todo]
+                         factory=factory, policy_args=args)
+                for s in todo for factory, args in [plan.request.definition(s.policy)]]
 
         def event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
             if kind == "start":

@@ -39,7 +39,7 @@ import pyarrow.parquet as pq
 from bench.errors import RunConflict
 from bench.files import atomic_write_bytes, atomic_write_json, atomic_write_table, remove_temporaries, sha256_file
 from bench.tables import DECISIONS_SCHEMA, ORDER, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA, conform
-from bench.trials import TrialResult, TrialSpec
+from bench.trials import RunRequest, TrialResult, TrialSpec
 
 FORMAT = "explore-bench-run/1"
 PART_TABLES = ("steps", "decisions")
@@ -231,12 +231,14 @@ def growth_conflict(theirs: dict[str, Any], mine: dict[str, Any]) -> str | None:
         gone = sorted(set(tr[k]) - set(mr[k]))
         if gone:
             return f"{k}: {', '.join(map(str, gone))} there, not asked"
-    default = lambda p: {"factory": p, "args": {}}
+    try:
+        old, new = RunRequest.from_dict(tr), RunRequest.from_dict(mr)
+    except (KeyError, TypeError, ValueError) as exc:
+        return f"its request cannot be read: {exc}"
     for p in tr["policies"]:
-        a = tr.get("policy_definitions", {}).get(p, default(p))
-        b = mr.get("policy_definitions", {}).get(p, default(p))
+        a, b = old.definition(p), new.definition(p)
         if a != b:
-            return first_difference(a, b, f"policy {p}: ")
+            return first_difference({"factory": a[0], "args": a[1]}, {"factory": b[0], "args": b[1]}, f"policy {p}: ")
     for size, cfg in theirs["config"].items():
         if mine["config"].get(size) != cfg:
             return first_difference(cfg, mine["config"].get(size), f"config of {size} m: ")
@@ -266,11 +268,14 @@ class RunFolder:
         return _json_roundtrip({"request": request, "config": configs})
 
     @classmethod
-    def check(cls, path: Path, request: dict[str, Any], configs: dict[str, Any]) -> Manifest | None:
+    def check(cls, path: Path, request: dict[str, Any], configs: dict[str, Any],
+              manifest: Manifest | None = None) -> Manifest | None:
         """Without touching anything: the existing manifest if ``path`` holds the same run or one
         that this request grows (``growth_conflict``), None if the folder is absent or empty; raises
-        RunConflict naming the first difference if it holds anything else."""
-        manifest = read_manifest(path)
+        RunConflict naming the first difference if it holds anything else. ``manifest``: the
+        folder's, when the caller has just read it."""
+        if manifest is None:
+            manifest = read_manifest(path)
         if manifest is None:
             return None
         mine = cls.identity(request, configs)

@@ -252,7 +252,7 @@ def run_job(job: TrialJob) -> TrialResult:
     the failure comes back as a result with status "failed" (and the partial recording, if any, is
     still written, ending with an ERROR log line). The recording is verified before the trial
     counts as done."""
-    from bench.errors import Interrupted, is_disk_full, one_line
+    from bench.errors import is_disk_full, one_line
     from bench.recorder import Recorder
     from bench.tables import RowCollector, summary_values
     from bench.worker import pending_stop
@@ -273,8 +273,8 @@ def run_job(job: TrialJob) -> TrialResult:
         digest = recorder.finish() if recorder is not None else None
     except (Exception, SystemExit) as exc:  # a failing trial is a result, not a crash of the run (sys.exit too)
         stop = pending_stop()
-        if isinstance(exc, Interrupted) or stop is not None:  # a stop signal here (serial): the run stops
-            raise (stop or exc) from None
+        if stop is not None:  # a stop signal here (serial): the run stops, whatever C code made of it
+            raise stop from None
         tb = traceback.format_exc()
         wrote = None
         if recorder is not None and not recorder.closed:
