@@ -269,6 +269,12 @@ def em_rewards(state: DecisionState, exact: bool = False, mode: str | None = Non
     return Rewards(raw, normalise(raw), util, alpha, cost, u0)
 
 
+def needs_simulator(cfg: Config) -> bool:
+    """Whether EM under ``cfg`` reads the true simulator (oracle mode, quirk Q4): the policies that
+    run it set ``uses_simulator`` from this."""
+    return cfg.em.mode == "oracle"
+
+
 class EMPolicy:
     """Arg-max of r_a over the candidates; exact ties broken by the policy's own Generator."""
 
@@ -281,7 +287,7 @@ class EMPolicy:
         if not isinstance(exact, bool):
             raise ValueError(f"exact must be true or false, got {exact!r}")
         self.cfg, self.rng, self.exact = (override(cfg, {"em": em}) if em else cfg), rng, exact
-        self.uses_simulator = self.cfg.em.mode == "oracle"
+        self.uses_simulator = needs_simulator(self.cfg)
 
     def decide(self, state: DecisionState) -> Decision:
         if state.cfg is not self.cfg:

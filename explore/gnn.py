@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from explore.config import Config
-from explore.em import em_rewards, labels, normalise
+from explore.em import em_rewards, labels, needs_simulator, normalise
 from explore.gcn import Sample
 from explore.graph import ExplorationGraph, build_graph
 from explore.policies import Decision, DecisionState
@@ -484,7 +484,7 @@ class DaggerPolicy:
 
     def __init__(self, cfg: Config, rng: np.random.Generator, learner=None, beta: float = 0.0) -> None:
         self.cfg, self.rng, self.learner, self.beta = cfg, rng, learner, float(beta)
-        self.uses_simulator = cfg.em.mode == "oracle"  # the oracle teacher reads the true simulator
+        self.uses_simulator = needs_simulator(cfg)  # the oracle teacher reads the true simulator
         self.samples: list[Sample] = []
         self.learner_acted: list[bool] = []
 
