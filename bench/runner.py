@@ -532,15 +532,18 @@ def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
     from bench.report.load import order_policies
     from bench.report.stats import t_interval
 
-    trials = read_table(run_dir, "trials").to_pylist()
-    decisions = read_table(run_dir, "decisions", columns=["map_size", "policy", "decision_time_s"]).to_pylist()
+    by_group: dict[tuple[float, str], list[dict[str, Any]]] = {}
+    for t in read_table(run_dir, "trials").to_pylist():
+        by_group.setdefault((t["map_size"], t["policy"]), []).append(t)
+    times_of: dict[tuple[float, str], list[float]] = {}
+    for d in read_table(run_dir, "decisions", columns=["map_size", "policy", "decision_time_s"]).to_pylist():
+        times_of.setdefault((d["map_size"], d["policy"]), []).append(d["decision_time_s"])
     rows = []
-    sizes = sorted({t["map_size"] for t in trials})
-    for size in sizes:
-        for policy in order_policies({t["policy"] for t in trials if t["map_size"] == size}):
-            mine = [t for t in trials if t["policy"] == policy and t["map_size"] == size]
+    for size in sorted({size for size, _ in by_group}):
+        for policy in order_policies({p for s, p in by_group if s == size}):
+            mine = by_group[(size, policy)]
             done = [t for t in mine if t["status"] == "done"]
-            times = [d["decision_time_s"] for d in decisions if d["policy"] == policy and d["map_size"] == size]
+            times = times_of.get((size, policy), [])
             row: dict[str, Any] = {"map_size": size, "policy": policy, "done": len(done), "total": len(mine)}
             for name, key in (("steps", "steps"), ("distance", "distance"), ("explored", "final_explored"),
                               ("landmark_error", "final_landmark_error"),
