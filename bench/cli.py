@@ -348,6 +348,9 @@ def train(
     critical_weight: float = typer.Option(1.0, "--critical-weight",
                                           help="gnn: loss weight of a decision in which EM rejects the nearest "
                                                "frontier."),
+    stake_weight: float = typer.Option(0.0, "--stake-weight",
+                                       help="gnn: weigh a decision by 1 + this x (what the nearest frontier "
+                                            "loses there) / (median reward span); 0: all alike."),
     tau: float = typer.Option(0.05, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / tau)."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
                                           help="gnn: rollout processes (default: cores)."),
@@ -372,7 +375,7 @@ def train(
         _fail("--heldout must be in [0, 1)")
     if model == "gnn":
         _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers,
-                   heldout, seed, critical_weight, tau)
+                   heldout, seed, critical_weight, tau, stake_weight)
         return
     from bench.training import train_from_dataset
     from explore.gcn import TrainConfig
@@ -409,7 +412,7 @@ def train(
 
 def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: int, dagger_maps: int, beta: float,
                epochs_warm: int, workers, heldout: float, seed: int, critical_weight: float = 1.0,
-               tau: float = 0.05) -> None:
+               tau: float = 0.05, stake_weight: float = 0.0) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.dagger import DaggerConfig, train_gnn
@@ -421,11 +424,12 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: 
     d = GnnTrainConfig()
     tc = GnnTrainConfig(hidden=hidden or d.hidden, lr=lr or d.lr, batch_decisions=batch or d.batch_decisions,
                         epochs=epochs or d.epochs, epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight,
-                        seed=seed)
+                        stake_weight=stake_weight, seed=seed)
     if (min(tc.hidden, tc.epochs, tc.batch_decisions, dagger_maps) < 1 or min(dagger_rounds, epochs_warm) < 0
-            or tc.lr <= 0 or not (0 <= beta <= 1) or not (tau > 0) or not (critical_weight > 0)):
+            or tc.lr <= 0 or not (0 <= beta <= 1) or not (tau > 0) or not (critical_weight > 0)
+            or not (stake_weight >= 0)):
         _fail("--hidden, --epochs, --batch-graphs, --dagger-maps must be >= 1, --dagger-rounds, --epochs-warm >= 0, "
-              "--lr > 0, --beta in [0, 1], --tau and --critical-weight > 0")
+              "--lr > 0, --beta in [0, 1], --tau and --critical-weight > 0, --stake-weight >= 0")
     n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
     dc = DaggerConfig(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, heldout_fraction=heldout,
                       workers=n_workers)

@@ -152,14 +152,13 @@ def _gcn_chooser(cfg, weights: Path):
     return lambda g: int(np.argmax(learner.score_graph(g)))
 
 
-def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | None, stage: str) -> list[float]:
-    from explore.gnn import fit, graph_inputs, target_distribution
+def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | None, stage: str,
+               scale: float = 1.0) -> list[float]:
+    from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
     inputs = [graph_inputs(s.graph) for s in samples]
     targets = [target_distribution(s.rewards, tc.tau) for s in samples]
-    weights = None
-    if tc.critical_weight != 1.0:
-        weights = [tc.critical_weight if s.labels[0] == 0 else 1.0 for s in samples]
+    weights = decision_weights(samples, tc, scale)
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
     return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
 
@@ -180,7 +179,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     import torch
 
     from explore.gcn import shipped_weights as gcn_shipped
-    from explore.gnn import graph_inputs, load_weights, new_model, weights_meta
+    from explore.gnn import graph_inputs, load_weights, new_model, reward_scale, weights_meta
     from explore.weights import WeightsError
 
     set_torch_threads(torch)
@@ -195,7 +194,10 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted) and lr_decay 1 (constant) are left out, so that work folders made
     # before these options resume with them
-    train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)}
+    # stake_weight 0 likewise
+    train_spec = {k: v for k, v in asdict(tc).items()
+                  if not ((k in ("critical_weight", "lr_decay") and v == 1.0) or (k == "stake_weight" and v == 0.0))}
+    scale = reward_scale(data_samples)
     spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
             "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
     spec_path = work / "spec.json"
@@ -216,7 +218,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     else:
         t0 = time.perf_counter()
         model = new_model(tc, [graph_inputs(s.graph) for s in samples])
-        losses["0"] = _fit_round(model, samples, tc, tc.epochs, tc.seed, progress, "fit 0")
+        losses["0"] = _fit_round(model, samples, tc, tc.epochs, tc.seed, progress, "fit 0", scale)
         times["fit_0_s"] = time.perf_counter() - t0
         _atomic_save(model, {**base_meta, "losses": losses["0"]}, model_path)
     for k in range(1, dc.rounds + 1):
@@ -235,7 +237,8 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
             losses[str(k)] = m.get("losses", [])
         else:
             t0 = time.perf_counter()
-            losses[str(k)] = _fit_round(model, samples, tc, tc.epochs_warm, tc.seed + k, progress, f"fit {k}")
+            losses[str(k)] = _fit_round(model, samples, tc, tc.epochs_warm, tc.seed + k, progress, f"fit {k}",
+                                         scale)
             times[f"fit_{k}_s"] = time.perf_counter() - t0
             _atomic_save(model, {**base_meta, "losses": losses[str(k)]}, model_path)
     train_time = time.perf_counter() - t_start

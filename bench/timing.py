@@ -6,7 +6,10 @@ Run ``explore-bench timing`` or ``python -m bench.timing`` (``--help`` for optio
 * the median time per step split into SLAM update, marginal recovery, virtual-map rebuild and
   metrics, bucketed by the number of poses, for one long trial per map size;
 * with ``--gcn``: the GCN decision time split into graph build and forward pass (frontier outputs,
-  2-hop), beside the full-graph torch forward on the same graphs, at the given map sizes.
+  2-hop), beside the full-graph torch forward on the same graphs, at the given map sizes;
+* with ``--gnn``: the same for the ``gnn`` policy (issue 12's target: graph build + forward at most
+  2 ms, median, at 100 m), the policy's own numpy/numba forward beside the torch forward on the
+  same graphs.
 
 For a 100 m random split it also prints issue 13's targets at 4500-4900 poses (the median
 marginal recovery per step against the median SLAM update per step of the same run, and the
@@ -178,6 +181,51 @@ def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     return lines
 
 
+def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
+    """Median and 90th percentile of the ``gnn`` policy's decision split (its own ``graph_s`` and
+    ``forward_s``) over every decision of ``trials`` seeded trials per size, with the torch forward
+    (``explore.gnn.scores``) of the same graphs beside it."""
+    import torch  # loaded first, so that pin_threads sets its thread count
+
+    from explore.episode import TrialSeeds, run_episode
+    from explore.gnn import GNNPolicy, scores
+    from explore.graph import build_graph
+
+    pin_threads()
+
+    class Timed(GNNPolicy):
+        def __init__(self, cfg, rng):
+            super().__init__(cfg, rng, weights=weights)
+            self.rows: list[tuple[float, ...]] = []
+
+        def decide(self, state):
+            d = super().decide(state)
+            g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
+            t0 = time.perf_counter()
+            scores(self.model, g)
+            torch_s = time.perf_counter() - t0
+            self.rows.append((g.n_nodes, d.timings["graph_s"], d.timings["forward_s"],
+                              d.timings["graph_s"] + d.timings["forward_s"], torch_s))
+            return d
+
+    lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms | graph + forward ms (p90) | "
+             "torch forward ms |", "|---|---|---|---|---|---|---|"]
+    for size in sizes:
+        cfg = make_config(profile, size)
+        rows = []
+        for k in range(trials):
+            seeds = TrialSeeds(seed, size, k)
+            pol = Timed(cfg, seeds.policy_rng("gnn"))
+            run_episode(cfg, seeds, pol)
+            rows += pol.rows
+        a = np.array(rows)
+        med = np.median(a, axis=0)
+        lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
+                     f"{med[2] * 1e3:.2f} | {med[3] * 1e3:.2f} ({np.percentile(a[:, 3], 90) * 1e3:.2f}) | "
+                     f"{med[4] * 1e3:.2f} |")
+    return lines
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line and exit 2, like ``run``, not argparse's usage block
         raise UsageError(message)
@@ -224,8 +272,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bucket", default="500")
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON to FILE")
     ap.add_argument("--gcn", default=None, help="map sizes for the GCN decision-time split, e.g. 40,100")
-    ap.add_argument("--gcn-trials", default="2")
-    ap.add_argument("--weights", default=None, help="GCN weights [default: the shipped ones]")
+    ap.add_argument("--gcn-trials", default="2", help="trials per map size of --gcn and --gnn")
+    ap.add_argument("--gnn", default=None, help="map sizes for the gnn decision-time split, e.g. 40,100")
+    ap.add_argument("--weights", default=None, help="GCN or gnn weights [default: the shipped ones]")
     args = ap.parse_args(argv)
     if args.profile not in PROFILES:
         raise UsageError(f"unknown profile {args.profile!r}; known: {', '.join(PROFILES)}")
@@ -234,11 +283,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.bucket = _positive_int(args.bucket, "--bucket")
     args.gcn_trials = _positive_int(args.gcn_trials, "--gcn-trials")
     args.split = parse_split(args.split)
-    if args.gcn:
-        try:
-            args.gcn = [float(x) for x in args.gcn.split(",")]
-        except ValueError:
-            raise UsageError(f"--gcn must be comma-separated map sizes, got {args.gcn!r}") from None
+    for name in ("gcn", "gnn"):
+        text = getattr(args, name)
+        if text:
+            try:
+                setattr(args, name, [float(x) for x in text.split(",")])
+            except ValueError:
+                raise UsageError(f"--{name} must be comma-separated map sizes, got {text!r}") from None
     if args.json is not None:
         parent = Path(args.json).resolve().parent
         if not parent.is_dir():
@@ -249,8 +300,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> dict:
     """The timings of ``args`` (printed as they come); returns the JSON document."""
     doc: dict = {"profile": args.profile, "seed": args.seed, "bucket": args.bucket}
-    if args.gcn:
-        print("\n".join(gcn_split(args.profile, args.gcn, args.gcn_trials, args.seed, args.weights)))
+    if args.gcn or args.gnn:
+        if args.gcn:
+            print("\n".join(gcn_split(args.profile, args.gcn, args.gcn_trials, args.seed, args.weights)))
+        if args.gnn:
+            print("\n".join(gnn_split(args.profile, args.gnn, args.gcn_trials, args.seed, args.weights)))
         return doc
     run_trial(make_config(args.profile, 40), args.seed, 0, "nearest")  # warm the numba cache
     walls, steps = whole_trials(args.profile, 40, "nearest", args.trials, args.seed)

@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 import torch
 from torch import nn
@@ -282,11 +283,40 @@ class GnnTrainConfig:
     tau: float = 0.05
     critical_weight: float = 1.0
     """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
+    stake_weight: float = 0.0
+    """Weight a decision by what the nearest frontier would cost there: 1 + stake_weight * (r_max - r_nearest)
+    / S (raw EM rewards; S the median reward span r_max - r_min of the teacher decisions), times the critical
+    weight. 0 (the default) weighs every decision alike. See ``decision_weights``."""
     lr_decay: float = 1.0
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
     shipped weights) keeps it constant. Tried at 0.1 (docs/gcn.md): no better in trials."""
     seed: int = 0
+
+
+def reward_scale(samples: Sequence[Sample]) -> float:
+    """S of ``GnnTrainConfig.stake_weight``: the median reward span r_max - r_min over decisions with
+    more than one candidate (1 when there is none)."""
+    spans = [float(np.ptp(s.rewards)) for s in samples if np.size(s.rewards) > 1]
+    m = float(np.median(spans)) if spans else 0.0
+    return m if m > 0 else 1.0
+
+
+def decision_weights(samples: Sequence[Sample], tc: GnnTrainConfig, scale: float) -> list[float] | None:
+    """One loss weight per decision: ``critical_weight`` for a critical decision (EM rejects the
+    nearest frontier, candidate 0), times 1 + ``stake_weight`` * (r_max - r_nearest) / ``scale``.
+    The listwise loss sees normalised rewards only, so without the stake a decision in which the
+    nearest frontier loses 1 % of the span weighs as much as one in which it loses all of it; on the
+    learner's own states the few decisions with a large stake carry most of the regret (docs/gcn.md).
+    None when every weight is 1."""
+    if tc.critical_weight == 1.0 and tc.stake_weight == 0.0:
+        return None
+    out = []
+    for s in samples:
+        r = np.asarray(s.rewards, dtype=float)
+        w = tc.critical_weight if s.labels[0] == 0 else 1.0
+        out.append(w * (1.0 + tc.stake_weight * float(r.max() - r[0]) / scale))
+    return out
 
 
 def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
@@ -358,10 +388,42 @@ def receptive_field(gi: GraphInputs, hops: int) -> GraphInputs:
     return GraphInputs(gi.x[nodes], gi.ctx, pos[gi.src[sel]], pos[gi.dst[sel]], gi.e[sel], pos[gi.frontier_nodes])
 
 
+@numba.njit(cache=True)
+def _aggregate(hw, e, we, be, src, ptr, mean, mx):  # pragma: no cover - compiled
+    """One layer's messages and their mean and max, fused: for every node v and its incoming edges j
+    (``ptr[v]:ptr[v+1]`` of the dst-sorted edges), m_j = max(hw[src[j]] + e[j] @ we + be, 0);
+    ``mean[v]`` and ``mx[v]`` (zeros in, float32) receive the mean and the max of the m_j (0 for no
+    edge, as in ``GNN.forward``). Edge inputs are mostly one-hot, so their zero entries are skipped."""
+    n, h = mean.shape
+    nf = e.shape[1]
+    row = np.empty(h, dtype=np.float32)
+    for v in range(n):
+        a, b = ptr[v], ptr[v + 1]
+        if b == a:
+            continue
+        for j in range(a, b):
+            s = src[j]
+            for k in range(h):
+                row[k] = hw[s, k] + be[k]
+            for f in range(nf):
+                ef = e[j, f]
+                if ef != 0.0:
+                    for k in range(h):
+                        row[k] += ef * we[f, k]
+            for k in range(h):
+                val = max(row[k], np.float32(0.0))
+                mean[v, k] += val
+                mx[v, k] = max(mx[v, k], val)
+        inv = np.float32(1.0) / np.float32(b - a)
+        for k in range(h):
+            mean[v, k] *= inv
+
+
 class NumpyScorer:
     """The forward pass of a trained ``GNN`` in numpy (float32) for one graph: the same arithmetic as
     ``GNN.forward`` (checked in a test) without torch's per-operation cost, which dominates on
-    graphs of a few hundred nodes. Evaluated on the frontiers' receptive field."""
+    graphs of a few hundred nodes. Evaluated on the frontiers' receptive field. The messages and their
+    mean / max are one compiled loop per layer (``_aggregate``)."""
 
     def __init__(self, model: GNN) -> None:
         def wb(lin: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -378,34 +440,33 @@ class NumpyScorer:
         self.upd = []
         for u in model.upd:
             w, b = wb(u)
-            self.upd.append((w[:h], w[h:2 * h], w[2 * h:3 * h], w[3 * h:], b))
+            self.upd.append((np.ascontiguousarray(w[:3 * h]), w[3 * h:], b))  # [h, mean, max] rows; context rows
         w, self.b_o1 = wb(model.out1)
         self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:]
         w2, b2 = wb(model.out2)
         self.w_o2, self.b_o2 = w2[:, 0], float(b2[0])
+        # load (or compile, the first time on a machine) the kernel now, not in the first decision
+        z = np.zeros((1, h), dtype=np.float32)
+        _aggregate(z, np.zeros((1, N_EDGE), dtype=np.float32), self.msg_e[0][0], self.b_in, np.zeros(1, dtype=np.int64),
+                   np.array([0, 1], dtype=np.int64), z.copy(), z.copy())
 
     def __call__(self, g: ExplorationGraph) -> np.ndarray:
         gi = receptive_field(graph_inputs(g), self.layers)
-        n = gi.n_nodes
+        n, hid = gi.n_nodes, self.h
         x = (gi.x - self.xm) / self.xs
         c = (gi.ctx - self.cm) / self.cs
         order = np.argsort(gi.dst, kind="stable")
-        src, dst, e = gi.src[order], gi.dst[order], gi.e[order]
-        deg = np.bincount(dst, minlength=n)
-        has = deg > 0
-        starts = (np.cumsum(deg) - deg)[has]
-        inv = (1.0 / deg[has]).astype(np.float32)[:, None]
+        src, e = gi.src[order], np.ascontiguousarray(gi.e[order])
+        ptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(gi.dst, minlength=n), out=ptr[1:])
         h = np.maximum(x @ self.w_in_x + (c @ self.w_in_c + self.b_in), 0.0)
         for k in range(self.layers):
             (wm, bm), (we, be) = self.msg[k], self.msg_e[k]
-            u_h, u_mean, u_max, u_c, u_b = self.upd[k]
-            mean = np.zeros_like(h)
-            mx = np.zeros_like(h)
-            if src.size:
-                m = np.maximum((h @ wm + bm)[src] + (e @ we + be), 0.0)
-                mean[has] = np.add.reduceat(m, starts, axis=0) * inv
-                mx[has] = np.maximum.reduceat(m, starts, axis=0)
-            h = h + np.maximum(h @ u_h + mean @ u_mean + mx @ u_max + (c @ u_c + u_b), 0.0)
+            u_hmm, u_c, u_b = self.upd[k]
+            mean = np.zeros((n, hid), dtype=np.float32)
+            mx = np.zeros((n, hid), dtype=np.float32)
+            _aggregate(h @ wm, e, we, bm + be, src, ptr, mean, mx)
+            h = h + np.maximum(np.concatenate([h, mean, mx], 1) @ u_hmm + (c @ u_c + u_b), 0.0)
         f = gi.frontier_nodes
         z = np.maximum(h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1), 0.0)
         return (z @ self.w_o2 + self.b_o2).astype(float)

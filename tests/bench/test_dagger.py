@@ -66,6 +66,9 @@ def test_training_resumes_and_is_reproducible(tiny, tmp_path):
     assert "lr_decay" not in json.loads((work / "spec.json").read_text())["train"]
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, out, replace(TC, lr_decay=0.1), DC)
+    assert "stake_weight" not in json.loads((work / "spec.json").read_text())["train"]  # likewise
+    with pytest.raises(ValueError, match="other settings"):
+        train_gnn(data, out, replace(TC, stake_weight=2.0), DC)
 
 
 def test_rollout_folder_refuses_another_learner(tiny, tmp_path):
@@ -91,6 +94,22 @@ def test_decision_measures_by_hand():
     assert near["critical_recall"] == 0.0 and near["top1_label_rate"] == 0.5
     rand = decision_measures(s, None)
     assert rand["top1_label_rate"] == pytest.approx((1 / 3 + 1 / 3) / 2)
+
+
+def test_decision_weights_by_hand():
+    from explore.gnn import decision_weights, reward_scale
+    from explore.graph import ExplorationGraph
+
+    g = ExplorationGraph(np.zeros((3, 5), np.float32), np.zeros((0, 2), np.int64), np.zeros(0, np.float32),
+                         np.arange(3), 0, 0)
+    s = [Sample(g, np.array([0.0, 10.0, 4.0]), np.array([0, 1, 0], np.int8)),  # critical, nearest loses 10
+         Sample(g, np.array([5.0, 1.0, 0.0]), np.array([1, 0, 0], np.int8)),  # nearest is best
+         Sample(g, np.array([2.0, 1.0, 0.0]), np.array([1, 0, 0], np.int8))]
+    assert reward_scale(s) == 5.0  # the median of the spans 10, 5, 2
+    assert decision_weights(s, GnnTrainConfig(), 5.0) is None  # every weight 1
+    assert decision_weights(s, GnnTrainConfig(critical_weight=3.0), 5.0) == [3.0, 1.0, 1.0]
+    assert decision_weights(s, GnnTrainConfig(stake_weight=0.5), 5.0) == [2.0, 1.0, 1.0]
+    assert decision_weights(s, GnnTrainConfig(stake_weight=0.5, critical_weight=3.0), 5.0) == [6.0, 1.0, 1.0]
 
 
 def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
