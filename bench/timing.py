@@ -185,7 +185,7 @@ def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     """Median and 90th percentile of the ``gnn`` policy's decision split (its own ``graph_s`` and
     ``forward_s``) over every decision of ``trials`` seeded trials per size, with the torch forward
     (``explore.gnn.scores``) of the same graphs beside it."""
-    import torch  # loaded first, so that pin_threads sets its thread count
+    import torch  # noqa: F401  (loaded first, so that pin_threads sets its thread count)
 
     from explore.episode import TrialSeeds, run_episode
     from explore.gnn import GNNPolicy, scores
