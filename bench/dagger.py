@@ -275,6 +275,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
                     "heldout_decisions": len(held_teacher)},
         "dagger": {**asdict(dc), "rounds_detail": rounds_info, "total_decisions": len(samples)},
         "schedule": asdict(tc),
+        "reward_scale": scale,
         "training_time_s": round(train_time, 1),
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "losses": losses,
@@ -302,6 +303,14 @@ def _decay(s: dict) -> str:
     return "" if d == 1.0 else f" annealed (cosine) to {s['lr'] * d:g} within every fit"
 
 
+def _stake(card: dict) -> str:
+    w = card["schedule"].get("stake_weight", 0.0)
+    if not w:
+        return ""
+    return (f", every decision by 1 + {w:g} × (r_max − r_nearest) / {card['reward_scale']:.3g} (the median reward "
+            f"span of the teacher decisions)")
+
+
 def card_markdown(card: dict, name: str) -> str:
     d, s, g = card["dataset"], card["schedule"], card["dagger"]
     lines = [
@@ -321,8 +330,8 @@ def card_markdown(card: dict, name: str) -> str:
          + f"); {g['total_decisions']} decisions in the last fit."),
         f"- Schedule: Adam lr {s['lr']}{_decay(s)}, weight decay {s['weight_decay']}, {s['batch_decisions']} "
         f"decisions per batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all "
-        f"data after each round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}; "
-        f"seed {s['seed']}.",
+        f"data after each round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}"
+        f"{_stake(card)}; seed {s['seed']}.",
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]

@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench.dagger import DaggerConfig, decision_measures, rollouts, train_gnn
+from bench.dagger import DaggerConfig, card_markdown, decision_measures, rollouts, train_gnn
 from bench.dataset import DatasetSpec, generate, map_path
 from explore.config import make_config
 from explore.gcn import Sample
@@ -42,6 +42,9 @@ def test_rounds_write_weights_card_and_rollouts(tiny):
     assert "gnn, own states" in md and "critical recall" in md
     _, meta = load_weights(out, make_config("paper", 20))
     assert meta["card"]["dagger"]["rounds"] == 2 and meta["hidden"] == 8
+    assert "r_nearest" not in md  # no stake weight, no stake sentence
+    staked = {**card, "schedule": {**card["schedule"], "stake_weight": 2.0}, "reward_scale": 41.5}
+    assert "every decision by 1 + 2 × (r_max − r_nearest) / 41.5" in card_markdown(staked, "x.pt")
 
 
 def test_training_resumes_and_is_reproducible(tiny, tmp_path):
