@@ -348,7 +348,7 @@ def train(
     critical_weight: float = typer.Option(1.0, "--critical-weight",
                                           help="gnn: loss weight of a decision in which EM rejects the nearest "
                                                "frontier."),
-    stake_weight: float = typer.Option(0.0, "--stake-weight",
+    stake_weight: float = typer.Option(10.0, "--stake-weight",
                                        help="gnn: weigh a decision by 1 + this x (what the nearest frontier "
                                             "loses there) / (median reward span); 0: all alike."),
     tau: float = typer.Option(0.05, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / tau)."),
@@ -412,7 +412,7 @@ def train(
 
 def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: int, dagger_maps: int, beta: float,
                epochs_warm: int, workers, heldout: float, seed: int, critical_weight: float = 1.0,
-               tau: float = 0.05, stake_weight: float = 0.0) -> None:
+               tau: float = 0.05, stake_weight: float = 10.0) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.dagger import DaggerConfig, train_gnn

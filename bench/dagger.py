@@ -194,9 +194,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted) and lr_decay 1 (constant) are left out, so that work folders made
     # before these options resume with them
-    # stake_weight 0 likewise
-    train_spec = {k: v for k, v in asdict(tc).items()
-                  if not ((k in ("critical_weight", "lr_decay") and v == 1.0) or (k == "stake_weight" and v == 0.0))}
+    train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)}
     scale = reward_scale(data_samples)
     spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
             "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}

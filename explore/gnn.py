@@ -283,10 +283,11 @@ class GnnTrainConfig:
     tau: float = 0.05
     critical_weight: float = 1.0
     """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
-    stake_weight: float = 0.0
+    stake_weight: float = 10.0
     """Weight a decision by what the nearest frontier would cost there: 1 + stake_weight * (r_max - r_nearest)
     / S (raw EM rewards; S the median reward span r_max - r_min of the teacher decisions), times the critical
-    weight. 0 (the default) weighs every decision alike. See ``decision_weights``."""
+    weight; 0 weighs every decision alike (the weights shipped before). See ``decision_weights``; the
+    default 10 is the shipped recipe (docs/gcn.md, "Stake-weighted loss")."""
     lr_decay: float = 1.0
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the

@@ -42,9 +42,9 @@ def test_rounds_write_weights_card_and_rollouts(tiny):
     assert "gnn, own states" in md and "critical recall" in md
     _, meta = load_weights(out, make_config("paper", 20))
     assert meta["card"]["dagger"]["rounds"] == 2 and meta["hidden"] == 8
-    assert "r_nearest" not in md  # no stake weight, no stake sentence
-    staked = {**card, "schedule": {**card["schedule"], "stake_weight": 2.0}, "reward_scale": 41.5}
-    assert "every decision by 1 + 2 × (r_max − r_nearest) / 41.5" in card_markdown(staked, "x.pt")
+    assert f"every decision by 1 + 10 × (r_max − r_nearest) / {card['reward_scale']:.3g}" in md
+    plain = {**card, "schedule": {**card["schedule"], "stake_weight": 0.0}}
+    assert "r_nearest" not in card_markdown(plain, "x.pt")  # no stake weight, no stake sentence
 
 
 def test_training_resumes_and_is_reproducible(tiny, tmp_path):
@@ -69,7 +69,7 @@ def test_training_resumes_and_is_reproducible(tiny, tmp_path):
     assert "lr_decay" not in json.loads((work / "spec.json").read_text())["train"]
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, out, replace(TC, lr_decay=0.1), DC)
-    assert "stake_weight" not in json.loads((work / "spec.json").read_text())["train"]  # likewise
+    assert json.loads((work / "spec.json").read_text())["train"]["stake_weight"] == 10.0  # the default
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, out, replace(TC, stake_weight=2.0), DC)
 
@@ -109,8 +109,8 @@ def test_decision_weights_by_hand():
          Sample(g, np.array([5.0, 1.0, 0.0]), np.array([1, 0, 0], np.int8)),  # nearest is best
          Sample(g, np.array([2.0, 1.0, 0.0]), np.array([1, 0, 0], np.int8))]
     assert reward_scale(s) == 5.0  # the median of the spans 10, 5, 2
-    assert decision_weights(s, GnnTrainConfig(), 5.0) is None  # every weight 1
-    assert decision_weights(s, GnnTrainConfig(critical_weight=3.0), 5.0) == [3.0, 1.0, 1.0]
+    assert decision_weights(s, GnnTrainConfig(stake_weight=0.0), 5.0) is None  # every weight 1
+    assert decision_weights(s, GnnTrainConfig(critical_weight=3.0, stake_weight=0.0), 5.0) == [3.0, 1.0, 1.0]
     assert decision_weights(s, GnnTrainConfig(stake_weight=0.5), 5.0) == [2.0, 1.0, 1.0]
     assert decision_weights(s, GnnTrainConfig(stake_weight=0.5, critical_weight=3.0), 5.0) == [6.0, 1.0, 1.0]
 
