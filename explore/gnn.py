@@ -80,77 +80,90 @@ class GraphInputs:
         return int(self.x.shape[0])
 
 
-def graph_inputs(g: ExplorationGraph) -> GraphInputs:
-    """Node, context and edge inputs read off the exploration graph (nothing else is needed)."""
-    n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
-    f = g.features.astype(np.float64)
-    kind = np.zeros(n, dtype=np.int64)  # 0 landmark, 1 pose, 2 frontier
-    kind[n_l:n_l + n_p] = 1
-    kind[n_l + n_p:] = 2
+@numba.njit(cache=True)
+def _fill_inputs(n_l, n_p, a, b, logs1, nearest, x, e, src, dst, deg):  # pragma: no cover - compiled
+    """The combinatorial part of ``graph_inputs`` in one pass over the edges and one over the nodes:
+    edge types and directions, the landmarks' observer statistics, degrees, ages (exact arithmetic
+    only; the logarithms and the angle's cos / sin are numpy's, filled in by the caller)."""
+    n, n_e = x.shape[0], a.size
     cur = n_l + n_p - 1
-    logs1 = np.log(np.maximum(f[:, 0], _EPS))
     lc = logs1[cur]
-    pose_idx = np.full(n, -1, dtype=np.int64)
-    pose_idx[n_l:n_l + n_p] = np.arange(n_p)
-    a, b = g.edges[:, 0], g.edges[:, 1]
-    ka, kb = kind[a], kind[b]
-    # edge types: 0 odometry (pose-pose), 1 measurement (pose-landmark), 2 frontier-pose, 3 frontier-landmark
-    etype = np.where((ka == 1) & (kb == 1), 0,
-                     np.where(((ka == 1) & (kb == 0)) | ((ka == 0) & (kb == 1)), 1,
-                              np.where((ka == 2) & (kb == 1) | (ka == 1) & (kb == 2), 2, 3)))
-    # landmark observer statistics over measurement edges
-    meas = etype == 1
-    lm = np.where(ka[meas] == 0, a[meas], b[meas])
-    ps = np.where(ka[meas] == 0, b[meas], a[meas])
     obs_min = np.full(n, np.inf)
     obs_max = np.full(n, -np.inf)
-    first = np.full(n, np.iinfo(np.int64).max)
+    first = np.full(n, n_p)
     last = np.full(n, -1)
-    np.minimum.at(obs_min, lm, logs1[ps])
-    np.maximum.at(obs_max, lm, logs1[ps])
-    np.minimum.at(first, lm, pose_idx[ps])
-    np.maximum.at(last, lm, pose_idx[ps])
-    seen = np.isfinite(obs_min)
-    deg = np.bincount(np.concatenate([a, b]), minlength=n)
-    x = np.zeros((n, N_NODE))
-    x[:, 0] = kind == 0
-    x[:, 1] = kind == 1
-    x[:, 2] = kind == 2
+    # (kind of a) * 3 + (kind of b) -> edge type; kinds 0 landmark, 1 pose, 2 frontier; types 0 odometry
+    # (pose-pose), 1 measurement (pose-landmark), 2 frontier-pose, 3 frontier-landmark
+    table = np.array([3, 1, 3, 1, 0, 2, 3, 2, 3])
+    for k in range(n_e):
+        u, w = a[k], b[k]
+        ku = 0 if u < n_l else (1 if u < n_l + n_p else 2)
+        kw = 0 if w < n_l else (1 if w < n_l + n_p else 2)
+        t = table[ku * 3 + kw]
+        deg[u] += 1
+        deg[w] += 1
+        src[k], dst[k], src[n_e + k], dst[n_e + k] = u, w, w, u
+        e[k, t] = 1.0
+        e[n_e + k, t] = 1.0
+        if t == 0:
+            d = np.float32(np.sign((w - n_l) - (u - n_l)))
+            e[k, 5] = d
+            e[n_e + k, 5] = -d
+        elif t == 1:
+            lm, ps = (u, w) if ku == 0 else (w, u)
+            v = logs1[ps]
+            obs_min[lm] = min(obs_min[lm], v)
+            obs_max[lm] = max(obs_max[lm], v)
+            first[lm] = min(first[lm], ps - n_l)
+            last[lm] = max(last[lm], ps - n_l)
+    for v in range(n):
+        kv = 0 if v < n_l else (1 if v < n_l + n_p else 2)
+        x[v, kv] = 1.0
+        x[v, 4] = logs1[v]
+        x[v, 5] = logs1[v] - lc
+        if kv == 1:
+            x[v, 10] = (n_p - 1 - (v - n_l)) / 100.0
+        if last[v] >= 0:  # a landmark with an observation
+            x[v, 10] = (n_p - 1 - first[v]) / 100.0
+            x[v, 11] = obs_min[v] - lc
+            x[v, 12] = obs_max[v] - lc
+            x[v, 15] = (n_p - 1 - last[v]) / 100.0
     x[cur, 3] = 1.0
-    x[:, 4] = logs1
-    x[:, 5] = logs1 - lc
+    if nearest >= 0:
+        x[nearest, 14] = 1.0
+
+
+def graph_inputs(g: ExplorationGraph) -> GraphInputs:
+    """Node, context and edge inputs read off the exploration graph (nothing else is needed). The
+    edge and node bookkeeping is one compiled pass (``_fill_inputs``); tests/explore/test_gnn.py
+    checks it against a plain numpy version, value for value."""
+    n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
+    f = g.features.astype(np.float64)
+    logs1 = np.log(np.maximum(f[:, 0], _EPS))
+    edges = np.ascontiguousarray(g.edges, dtype=np.int64)
+    n_e = edges.shape[0]
+    x = np.zeros((n, N_NODE), dtype=np.float32)
+    e = np.zeros((2 * n_e, N_EDGE), dtype=np.float32)
+    src = np.empty(2 * n_e, dtype=np.int64)
+    dst = np.empty(2 * n_e, dtype=np.int64)
+    deg = np.zeros(n, dtype=np.int64)
+    nearest = int(g.frontier_nodes[0]) if g.frontier_nodes.size else -1
+    _fill_inputs(n_l, n_p, edges[:, 0].copy(), edges[:, 1].copy(), logs1, nearest, x, e, src, dst, deg)
     x[:, 6] = np.log1p(f[:, 1])
     x[:, 7] = np.cos(f[:, 2])
     x[:, 8] = np.sin(f[:, 2])
     x[:, 9] = f[:, 3]
-    age = np.zeros(n)
-    age[n_l:n_l + n_p] = (n_p - 1 - np.arange(n_p)) / 100.0
-    age[seen] = (n_p - 1 - first[seen]) / 100.0
-    x[:, 10] = age
-    x[seen, 11] = obs_min[seen] - lc
-    x[seen, 12] = obs_max[seen] - lc
     x[:, 13] = np.log1p(deg)
-    if g.frontier_nodes.size:
-        x[g.frontier_nodes[0], 14] = 1.0
-    x[seen, 15] = (n_p - 1 - last[seen]) / 100.0
+    lw = np.log1p(g.weights)
+    e[:n_e, 4] = lw
+    e[n_e:, 4] = lw
+    lc = logs1[n_l + n_p - 1]
     pl = logs1[n_l:n_l + n_p]
     ll = logs1[:n_l]
     ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
                     np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
                     n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    e1 = np.zeros((a.size, N_EDGE))
-    e1[np.arange(a.size), etype] = 1.0
-    e1[:, 4] = np.log1p(g.weights)
-    fwd = np.zeros(a.size)
-    odo = etype == 0
-    fwd[odo] = np.sign(pose_idx[b[odo]] - pose_idx[a[odo]])
-    e2 = e1.copy()
-    e1[:, 5] = fwd
-    e2[:, 5] = -fwd
-    return GraphInputs(x.astype(np.float32), ctx.astype(np.float32), src.astype(np.int64), dst.astype(np.int64),
-                       np.concatenate([e1, e2]).astype(np.float32), g.frontier_nodes.astype(np.int64))
+    return GraphInputs(x, ctx.astype(np.float32), src, dst, e, g.frontier_nodes.astype(np.int64))
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,7 @@ def build_graph(cfg: Config, grid: Grid, slam: Slam, marginals: Marginals, vmap:
     pos = np.concatenate([slam.landmarks, slam.poses[:, :2], cands.positions]).reshape(-1, 2)
     cur = slam.pose
     # edges
-    odo = np.asarray(slam.odometry, dtype=float).reshape(-1, 3)
+    odo = slam.odometry_array()
     pose_node = n_l + np.arange(n_p)
     e_odo = np.stack([pose_node[:-1], pose_node[1:]], 1)
     w_odo = np.hypot(odo[:, 0], odo[:, 1]) + cfg.graph.odometry_edge_epsilon

@@ -463,6 +463,7 @@ class Slam:
         self.meas_landmark: list[int] = []
         self.meas_bearing: list[float] = []
         self.meas_range: list[float] = []
+        self._arrays: dict[str, np.ndarray] = {}  # read-only array views of the lists above (_as_array)
         self.landmark_ids = np.empty(0, dtype=np.int64)
         self.poses = np.empty((0, 3))
         self.landmarks = np.empty((0, 2))
@@ -602,6 +603,7 @@ class Slam:
         new._odo_J, new._odo_ok = self._odo_J.copy(), self._odo_ok.copy()
         new.meas_pose, new.meas_landmark = list(self.meas_pose), list(self.meas_landmark)
         new.meas_bearing, new.meas_range = list(self.meas_bearing), list(self.meas_range)
+        new._arrays = dict(self._arrays)  # the arrays are read-only, so they can be shared
         return new
 
     def graph(self) -> gtsam.NonlinearFactorGraph:
@@ -690,8 +692,8 @@ class Slam:
             self._odo_ok[k] = True
             self.odometry_relinearised += 1
         Jp = self._prior_factor.linearize(lp).jacobian()[0]
-        mp = np.asarray(self.meas_pose, dtype=np.int64)
-        ml = np.searchsorted(self.landmark_ids, np.asarray(self.meas_landmark, dtype=np.int64))
+        mp, ml_ids, _, _ = self.measurement_arrays()
+        ml = np.searchsorted(self.landmark_ids, ml_ids)
         Jx, Jl = bearing_range_jacobians_whitened(poses[mp], lms[ml], self._meas_weights)
         n_poses, nl = self.n_poses, 2 * self.n_landmarks
         ab = np.zeros((6, 3 * n_poses))
@@ -744,7 +746,30 @@ class Slam:
             inc.update(s_cols, At)
         inc.steps_since_full += 1
 
+    def _as_array(self, name: str, dtype: type, width: int = 0) -> np.ndarray:
+        """The list attribute ``name`` (only ever appended to) as a read-only array, (n,) or (n, width):
+        the rows added since the last call are converted and appended to the cached array, so that a
+        decision does not convert the whole history of a long trial again (np.asarray of a Python list
+        of thousands of items took about 0.1 ms per list at 100 m)."""
+        items = getattr(self, name)
+        n = len(items)
+        old = self._arrays.get(name)
+        if old is not None and old.shape[0] == n:
+            return old
+        m = old.shape[0] if old is not None and old.shape[0] < n else 0
+        tail = np.asarray(items[m:], dtype=dtype)
+        tail = tail.reshape(-1, width) if width else tail.reshape(-1)
+        arr = tail if m == 0 else np.concatenate([old, tail])
+        arr.flags.writeable = False
+        self._arrays[name] = arr
+        return arr
+
+    def odometry_array(self) -> np.ndarray:
+        """Every odometry command, (n_poses - 1, 3), read-only."""
+        return self._as_array("odometry", float, 3)
+
     def measurement_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(pose index, landmark id, bearing, range) of every measurement factor, in order added."""
-        return (np.asarray(self.meas_pose, dtype=np.int64), np.asarray(self.meas_landmark, dtype=np.int64),
-                np.asarray(self.meas_bearing), np.asarray(self.meas_range))
+        """(pose index, landmark id, bearing, range) of every measurement factor, in order added
+        (read-only arrays)."""
+        return (self._as_array("meas_pose", np.int64), self._as_array("meas_landmark", np.int64),
+                self._as_array("meas_bearing", float), self._as_array("meas_range", float))

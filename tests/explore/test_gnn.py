@@ -10,12 +10,15 @@ from explore.config import make_config
 from explore.gcn import GCN, Sample
 from explore.gcn import save_weights as save_gcn
 from explore.gnn import (
+    _EPS,
     GNN,
     N_EDGE,
+    N_NODE,
     NODE_FEATURES,
     DaggerPolicy,
     GNNPolicy,
     GnnTrainConfig,
+    GraphInputs,
     NumpyScorer,
     collate,
     fit,
@@ -92,6 +95,94 @@ def random_graph(rng, n_l=5, n_p=30, n_f=4):
     edges = np.asarray(edges, np.int64)
     return ExplorationGraph(feats, edges, rng.uniform(0.1, 5, len(edges)).astype(np.float32),
                             np.arange(n_l + n_p, n), n_l, n_p)
+
+
+def numpy_graph_inputs(g: ExplorationGraph) -> GraphInputs:
+    """The inputs with numpy alone (the code before ``_fill_inputs``): the reference."""
+    n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
+    f = g.features.astype(np.float64)
+    kind = np.zeros(n, dtype=np.int64)  # 0 landmark, 1 pose, 2 frontier
+    kind[n_l:n_l + n_p] = 1
+    kind[n_l + n_p:] = 2
+    cur = n_l + n_p - 1
+    logs1 = np.log(np.maximum(f[:, 0], _EPS))
+    lc = logs1[cur]
+    pose_idx = np.full(n, -1, dtype=np.int64)
+    pose_idx[n_l:n_l + n_p] = np.arange(n_p)
+    a, b = g.edges[:, 0], g.edges[:, 1]
+    ka, kb = kind[a], kind[b]
+    # edge types: 0 odometry (pose-pose), 1 measurement (pose-landmark), 2 frontier-pose, 3 frontier-landmark
+    etype = np.where((ka == 1) & (kb == 1), 0,
+                     np.where(((ka == 1) & (kb == 0)) | ((ka == 0) & (kb == 1)), 1,
+                              np.where((ka == 2) & (kb == 1) | (ka == 1) & (kb == 2), 2, 3)))
+    # landmark observer statistics over measurement edges
+    meas = etype == 1
+    lm = np.where(ka[meas] == 0, a[meas], b[meas])
+    ps = np.where(ka[meas] == 0, b[meas], a[meas])
+    obs_min = np.full(n, np.inf)
+    obs_max = np.full(n, -np.inf)
+    first = np.full(n, np.iinfo(np.int64).max)
+    last = np.full(n, -1)
+    np.minimum.at(obs_min, lm, logs1[ps])
+    np.maximum.at(obs_max, lm, logs1[ps])
+    np.minimum.at(first, lm, pose_idx[ps])
+    np.maximum.at(last, lm, pose_idx[ps])
+    seen = np.isfinite(obs_min)
+    deg = np.bincount(np.concatenate([a, b]), minlength=n)
+    x = np.zeros((n, N_NODE))
+    x[:, 0] = kind == 0
+    x[:, 1] = kind == 1
+    x[:, 2] = kind == 2
+    x[cur, 3] = 1.0
+    x[:, 4] = logs1
+    x[:, 5] = logs1 - lc
+    x[:, 6] = np.log1p(f[:, 1])
+    x[:, 7] = np.cos(f[:, 2])
+    x[:, 8] = np.sin(f[:, 2])
+    x[:, 9] = f[:, 3]
+    age = np.zeros(n)
+    age[n_l:n_l + n_p] = (n_p - 1 - np.arange(n_p)) / 100.0
+    age[seen] = (n_p - 1 - first[seen]) / 100.0
+    x[:, 10] = age
+    x[seen, 11] = obs_min[seen] - lc
+    x[seen, 12] = obs_max[seen] - lc
+    x[:, 13] = np.log1p(deg)
+    if g.frontier_nodes.size:
+        x[g.frontier_nodes[0], 14] = 1.0
+    x[seen, 15] = (n_p - 1 - last[seen]) / 100.0
+    pl = logs1[n_l:n_l + n_p]
+    ll = logs1[:n_l]
+    ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
+                    np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
+                    n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
+    src = np.concatenate([a, b])
+    dst = np.concatenate([b, a])
+    e1 = np.zeros((a.size, N_EDGE))
+    e1[np.arange(a.size), etype] = 1.0
+    e1[:, 4] = np.log1p(g.weights)
+    fwd = np.zeros(a.size)
+    odo = etype == 0
+    fwd[odo] = np.sign(pose_idx[b[odo]] - pose_idx[a[odo]])
+    e2 = e1.copy()
+    e1[:, 5] = fwd
+    e2[:, 5] = -fwd
+    return GraphInputs(x.astype(np.float32), ctx.astype(np.float32), src.astype(np.int64), dst.astype(np.int64),
+                       np.concatenate([e1, e2]).astype(np.float32), g.frontier_nodes.astype(np.int64))
+
+
+def test_compiled_inputs_equal_the_numpy_reference(mid_trial_state):
+    rng = np.random.default_rng(3)
+    graphs = [random_graph(rng, n_p=60), random_graph(rng, n_l=8, n_p=120, n_f=6),
+              random_graph(rng, n_l=1, n_p=5, n_f=2)]
+    st = mid_trial_state
+    graphs.append(build_graph(st.cfg, st.grid, st.slam, st.marginals, st.vmap, st.candidates()))
+    graphs.append(build_graph(*tiny_state("paper")))
+    for g in graphs:
+        got, want = graph_inputs(g), numpy_graph_inputs(g)
+        for name in ("x", "ctx", "src", "dst", "e", "frontier_nodes"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert a.dtype == b.dtype and a.shape == b.shape, name
+            np.testing.assert_array_equal(a, b, err_msg=name)
 
 
 def test_receptive_field_and_batching_give_the_whole_graph_logits():

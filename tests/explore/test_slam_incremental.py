@@ -326,3 +326,30 @@ def test_an_indeterminate_cholesky_step_falls_back_to_qr_and_the_marginals_stay_
     slam = drive_random(cfg, TrialSeeds(5, 60, 1), 300, on_step)
     assert slam._qr and state["after"] >= 40 and slam.n_poses >= 250
     assert isinstance(slam.isam, gtsam.ISAM2)
+
+
+def test_the_history_arrays_follow_the_lists_across_steps_and_copies():
+    start, ref, seq = _sequence(60)
+    a = _fresh(start, ref)
+
+    def check(s: Slam) -> None:
+        mp, ml, mb, mr = s.measurement_arrays()
+        np.testing.assert_array_equal(mp, np.asarray(s.meas_pose, dtype=np.int64))
+        np.testing.assert_array_equal(ml, np.asarray(s.meas_landmark, dtype=np.int64))
+        np.testing.assert_array_equal(mb, np.asarray(s.meas_bearing))
+        np.testing.assert_array_equal(mr, np.asarray(s.meas_range))
+        np.testing.assert_array_equal(s.odometry_array(), np.asarray(s.odometry, dtype=float).reshape(-1, 3))
+        assert not mp.flags.writeable and not s.odometry_array().flags.writeable
+
+    check(a)  # before any step: empty odometry, the first scan's measurements
+    for u, m in seq[:30]:
+        a.step(u, m)
+        if len(a.odometry) % 7 == 0:
+            check(a)  # taken every few steps, so later calls convert several new rows at once
+    b = a.copy()
+    for u, m in seq[30:]:
+        b.step(u, m)
+    check(b)
+    check(a)  # the copy's longer arrays did not leak into the original
+    a.step(*seq[30])
+    check(a)
