@@ -757,7 +757,7 @@ class Slam:
         if old is not None and old.shape[0] == n:
             return old
         m = old.shape[0] if old is not None and old.shape[0] < n else 0
-        tail = np.asarray(items[m:], dtype=dtype)
+        tail: np.ndarray = np.asarray(items[m:], dtype=dtype)
         tail = tail.reshape(-1, width) if width else tail.reshape(-1)
         arr = tail if m == 0 else np.concatenate([old, tail])
         arr.flags.writeable = False
