@@ -153,7 +153,9 @@ def _gcn_chooser(cfg, weights: Path):
 
 
 def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | None, stage: str,
-               scale: float = 1.0) -> list[float]:
+               scale: float) -> list[float]:
+    """One fit on ``samples``, each decision weighted by ``explore.gnn.decision_weights`` (``scale``:
+    the reward scale S of the teacher decisions, the same in every round)."""
     from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
     inputs = [graph_inputs(s.graph) for s in samples]
