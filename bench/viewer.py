@@ -347,7 +347,7 @@ def start_native(files: Sequence[Path], log: Path, grpc_port: int | None = None,
 
 
 class _Stop(Exception):
-    """SIGTERM or SIGHUP while a viewer runs."""
+    """SIGINT, SIGTERM or SIGHUP while a viewer runs."""
 
 
 def _wait_interruptible(proc: subprocess.Popen) -> int | None:
@@ -355,7 +355,9 @@ def _wait_interruptible(proc: subprocess.Popen) -> int | None:
     def raise_stop(signum, frame):
         raise _Stop()
 
-    old = {s: signal.signal(s, raise_stop) for s in (signal.SIGTERM, signal.SIGHUP)}
+    # SIGINT too, like ``run``: a shell starts background jobs with SIGINT ignored, and Python then
+    # never raises KeyboardInterrupt
+    old = {s: signal.signal(s, raise_stop) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         return proc.wait()
     except (KeyboardInterrupt, _Stop):
