@@ -137,10 +137,24 @@ def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bu
     return split_lines(profile, run_split(profile, size, policy, trial, seed), bucket)
 
 
+def _decision_rows(profile: str, size: float, trials: int, seed: int, name: str, make) -> np.ndarray:
+    """The rows a timed policy (``make(cfg, rng)``, keeping one row per decision in ``rows``) recorded
+    over ``trials`` seeded trials of ``name`` at ``size``."""
+    from explore.episode import TrialSeeds, run_episode
+
+    cfg = make_config(profile, size)
+    rows = []
+    for k in range(trials):
+        seeds = TrialSeeds(seed, size, k)
+        pol = make(cfg, seeds.policy_rng(name))
+        run_episode(cfg, seeds, pol)
+        rows += pol.rows
+    return np.array(rows)
+
+
 def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
     import torch  # loaded first, so that pin_threads sets its thread count
 
-    from explore.episode import TrialSeeds, run_episode
     from explore.gcn import GCNPolicy, make_batch
     from explore.graph import build_graph
 
@@ -167,14 +181,7 @@ def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms (2-hop) | decide ms | "
              "full-graph forward ms |", "|---|---|---|---|---|---|---|"]
     for size in sizes:
-        cfg = make_config(profile, size)
-        rows = []
-        for k in range(trials):
-            seeds = TrialSeeds(seed, size, k)
-            pol = Timed(cfg, seeds.policy_rng("gcn"))
-            run_episode(cfg, seeds, pol)
-            rows += pol.rows
-        a = np.array(rows)
+        a = _decision_rows(profile, size, trials, seed, "gcn", Timed)
         med = np.median(a, axis=0)
         lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
                      f"{med[2] * 1e3:.3f} | {med[3] * 1e3:.2f} | {med[4] * 1e3:.2f} |")
@@ -187,7 +194,6 @@ def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     (``explore.gnn.scores``) of the same graphs beside it."""
     import torch  # noqa: F401  (loaded first, so that pin_threads sets its thread count)
 
-    from explore.episode import TrialSeeds, run_episode
     from explore.gnn import GNNPolicy, scores
     from explore.graph import build_graph
 
@@ -211,14 +217,7 @@ def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
     lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms | graph + forward ms (p90) | "
              "torch forward ms |", "|---|---|---|---|---|---|---|"]
     for size in sizes:
-        cfg = make_config(profile, size)
-        rows = []
-        for k in range(trials):
-            seeds = TrialSeeds(seed, size, k)
-            pol = Timed(cfg, seeds.policy_rng("gnn"))
-            run_episode(cfg, seeds, pol)
-            rows += pol.rows
-        a = np.array(rows)
+        a = _decision_rows(profile, size, trials, seed, "gnn", Timed)
         med = np.median(a, axis=0)
         lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
                      f"{med[2] * 1e3:.2f} | {med[3] * 1e3:.2f} ({np.percentile(a[:, 3], 90) * 1e3:.2f}) | "

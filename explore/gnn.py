@@ -106,7 +106,7 @@ def _fill_inputs(n_l, n_p, a, b, logs1, nearest, x, e, src, dst, deg):  # pragma
         e[k, t] = 1.0
         e[n_e + k, t] = 1.0
         if t == 0:
-            d = np.float32(np.sign((w - n_l) - (u - n_l)))
+            d = np.float32(np.sign(w - u))  # +1 when the edge runs forward in time
             e[k, 5] = d
             e[n_e + k, 5] = -d
         elif t == 1:
@@ -449,8 +449,11 @@ class NumpyScorer:
         h, fn = self.h, N_NODE
         w, self.b_in = wb(model.inp)
         self.w_in_x, self.w_in_c = w[:fn], w[fn:]
-        self.msg = [wb(m) for m in model.msg]
-        self.msg_e = [wb(m) for m in model.msg_e]
+        # per layer: node weights, edge weights, and the two biases summed (they enter every message)
+        self.msg = []
+        for m, me in zip(model.msg, model.msg_e):
+            (wm, bm), (we, be) = wb(m), wb(me)
+            self.msg.append((wm, we, bm + be))
         self.upd = []
         for u in model.upd:
             w, b = wb(u)
@@ -459,10 +462,14 @@ class NumpyScorer:
         self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:]
         w2, b2 = wb(model.out2)
         self.w_o2, self.b_o2 = w2[:, 0], float(b2[0])
-        # load (or compile, the first time on a machine) the kernel now, not in the first decision
+        # load (or compile, the first time on a machine) both kernels now, not in the first decision
         z = np.zeros((1, h), dtype=np.float32)
-        _aggregate(z, np.zeros((1, N_EDGE), dtype=np.float32), self.msg_e[0][0], self.b_in, np.zeros(1, dtype=np.int64),
+        one = np.zeros(1, dtype=np.int64)
+        _aggregate(z, np.zeros((1, N_EDGE), dtype=np.float32), self.msg[0][1], self.b_in, one,
                    np.array([0, 1], dtype=np.int64), z.copy(), z.copy())
+        _fill_inputs(1, 1, one, one, np.zeros(2), -1, np.zeros((2, N_NODE), dtype=np.float32),
+                     np.zeros((2, N_EDGE), dtype=np.float32), np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64),
+                     np.zeros(2, dtype=np.int64))
 
     def __call__(self, g: ExplorationGraph) -> np.ndarray:
         gi = receptive_field(graph_inputs(g), self.layers)
@@ -475,11 +482,11 @@ class NumpyScorer:
         np.cumsum(np.bincount(gi.dst, minlength=n), out=ptr[1:])
         h = np.maximum(x @ self.w_in_x + (c @ self.w_in_c + self.b_in), 0.0)
         for k in range(self.layers):
-            (wm, bm), (we, be) = self.msg[k], self.msg_e[k]
+            wm, we, bias = self.msg[k]
             u_hmm, u_c, u_b = self.upd[k]
             mean = np.zeros((n, hid), dtype=np.float32)
             mx = np.zeros((n, hid), dtype=np.float32)
-            _aggregate(h @ wm, e, we, bm + be, src, ptr, mean, mx)
+            _aggregate(h @ wm, e, we, bias, src, ptr, mean, mx)
             h = h + np.maximum(np.concatenate([h, mean, mx], 1) @ u_hmm + (c @ u_c + u_b), 0.0)
         f = gi.frontier_nodes
         z = np.maximum(h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1), 0.0)

@@ -756,7 +756,7 @@ class Slam:
         old = self._arrays.get(name)
         if old is not None and old.shape[0] == n:
             return old
-        m = old.shape[0] if old is not None and old.shape[0] < n else 0
+        m = 0 if old is None else old.shape[0]  # the lists only grow; a copy keeps its own dict
         tail: np.ndarray = np.asarray(items[m:], dtype=dtype)
         tail = tail.reshape(-1, width) if width else tail.reshape(-1)
         arr = tail if m == 0 else np.concatenate([old, tail])
