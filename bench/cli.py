@@ -236,9 +236,9 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
             ) -> None:
     """Check that two runs have identical tables (every column except wall-clock times). Exit 0
     identical, 1 they differ, 2 a run cannot be read."""
-    from bench.determinism import compare_runs, version_differences
     from bench.store import has_tables
     from bench.tables import WALL_CLOCK_COLUMNS
+    from bench.tools.determinism import compare_runs, version_differences
 
     for p in (run_a, run_b):
         if not has_tables(p):
@@ -277,8 +277,8 @@ def dataset(
     """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from bench.dataset import DatasetSpec, generate
     from bench.executors import RAY_MISSING, available_cores, check_address, ray_available
+    from bench.learn.dataset import DatasetSpec, generate
     from bench.parse import parse_int
     from explore.config import make_config
 
@@ -377,7 +377,7 @@ def train(
         _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers,
                    heldout, seed, critical_weight, tau, stake_weight)
         return
-    from bench.training import train_from_dataset
+    from bench.learn.training import train_from_dataset
     from explore.gcn import TrainConfig
 
     epochs, lr, hidden, batch_graphs = epochs or 500, lr or 1e-3, hidden or 1000, batch_graphs or 32
@@ -415,8 +415,8 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: 
                tau: float = 0.05, stake_weight: float = 10.0) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from bench.dagger import DaggerConfig, train_gnn
     from bench.executors import available_cores
+    from bench.learn.dagger import DaggerConfig, train_gnn
     from bench.parse import parse_int
     from explore.gnn import GnnTrainConfig
     from explore.weights import WeightsError
@@ -552,7 +552,7 @@ def view(
              context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def timing(ctx: typer.Context) -> None:
     """Time the science core: whole trials, the split of a step, the GCN decision (timing --help)."""
-    from bench.timing import main as timing_main
+    from bench.tools.timing import main as timing_main
 
     try:
         timing_main(list(ctx.args))

@@ -42,8 +42,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from bench.files import atomic_path, sha256_file
-from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
+from bench.palette import BLUE, GREEN, GREY, ORANGE, RED, VIRIDIS
 from explore.metrics import StepMetrics
+from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 
 APPLICATION_ID = "explore_bench"
 METRICS = tuple(f.name for f in fields(StepMetrics))
@@ -51,16 +52,6 @@ METRICS = tuple(f.name for f in fields(StepMetrics))
 ELLIPSE_SIGMA = 2.0
 ELLIPSE_SEGMENTS = 24
 
-BLUE = (60, 130, 230)
-GREEN = (40, 180, 80)
-ORANGE = (240, 140, 30)
-RED = (230, 40, 40)
-GREY = (150, 150, 150)
-
-# Viridis, linearly interpolated from five anchors (no matplotlib import in the workers).
-_VIRIDIS_ANCHORS = np.array([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)], float)
-VIRIDIS = np.stack([np.interp(np.linspace(0, 1, 256), np.linspace(0, 1, 5), _VIRIDIS_ANCHORS[:, c])
-                    for c in range(3)], axis=1).round().astype(np.uint8)
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from explore.episode import DecisionRecord, EpisodeSummary, StepRecord
 from explore.metrics import StepMetrics
+from explore.records import DecisionRecord, EpisodeSummary, StepRecord
 
 KEY_FIELDS: tuple[tuple[str, pa.DataType], ...] = (("map_size", pa.float64()), ("trial", pa.int64()),
                                                    ("policy", pa.string()))

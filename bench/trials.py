@@ -2,7 +2,7 @@
 
 A ``TrialSpec`` names one trial of one policy: (profile, map size, trial index, policy, root seed).
 Pairing (docs/design.md "Determinism and pairing"): the seeds of a spec come from
-``explore.episode.TrialSeeds(root seed, map size, trial)``, which does not depend on the policy, so
+``explore.seeds.TrialSeeds(root seed, map size, trial)``, which does not depend on the policy, so
 every policy of one trial index runs on the same world, start pose and noise streams. Specs sort by
 their key (map size, trial, policy); tables and results follow that order, never completion order.
 """
@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from explore.config import Config
-from explore.episode import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord, TrialSeeds, run_trial
+from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
+from explore.seeds import TrialSeeds
 
 #: Namespace of the deterministic recording ids (uuid5).
 RECORDING_NAMESPACE = uuid.UUID("6f1d2b0e-8a4c-5e7b-9c3d-2a1b0c9d8e7f")
@@ -256,6 +257,7 @@ def run_job(job: TrialJob) -> TrialResult:
     from bench.recorder import Recorder
     from bench.tables import RowCollector, summary_values
     from bench.worker import pending_stop
+    from explore.episode import run_trial  # the SLAM stack: loaded where a trial runs, not by specs
 
     spec = job.spec
     rows = RowCollector({"map_size": spec.map_size, "trial": spec.trial, "policy": spec.policy})

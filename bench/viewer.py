@@ -35,7 +35,7 @@ from urllib.parse import quote
 import numpy as np
 
 from bench.errors import UsageError
-from bench.recorder import BLUE, GREEN, ORANGE
+from bench.palette import BLUE, GREEN, ORANGE
 
 #: rerun's own default ports (web page, gRPC proxy): used when free, so that a printed URL and an
 #: ``ssh -L`` forward stay the same from one session to the next.

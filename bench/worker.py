@@ -12,7 +12,7 @@ worker, returns the result), ``failed(error, traceback)`` (the result when its w
 for executors whose workers share no filesystem with the driver (Ray), ``run_detached()`` (returns
 the result and the bytes of the files it made, by path) and ``land(result, files)`` (on the
 driver: write those files, return the result). ``bench.trials.TrialJob`` and
-``bench.dataset.MapJob`` are the two kinds.
+``bench.learn.dataset.MapJob`` are the two kinds.
 """
 
 from __future__ import annotations

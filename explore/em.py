@@ -13,7 +13,7 @@ Modes (``cfg.em.mode``):
   copies of its noise streams, so every candidate sees the same random numbers) drives a copy of
   iSAM2 along the plan.
 
-Belief mode has two implementations that must agree (tests, and ``bench.em_check`` on many states):
+Belief mode has two implementations that must agree (tests, and ``bench.tools.em_check`` on many states):
 
 * ``exact``: copy iSAM2 (``gtsam.ISAM2(isam)``), add the predicted factors step by step, update,
   recover every marginal with ``gtsam.Marginals``, rebuild the whole virtual map. The marginals are

@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import math
 import time
-import zlib
-from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -35,8 +32,18 @@ from explore.metrics import (
 )
 from explore.planner import plan
 from explore.policies import Decision, DecisionState, Policy, sees_simulator
+from explore.records import (
+    DecisionRecord,
+    EpisodeStart,
+    EpisodeSummary,
+    NullObserver,
+    Observer,
+    StepRecord,
+    StepTiming,
+)
 from explore.registry import make_policy
 from explore.robot import Simulator
+from explore.seeds import TrialSeeds
 from explore.slam import Marginals, Slam
 from explore.virtual_map import VirtualMap, build_virtual_map
 from explore.world import World, make_world
@@ -44,137 +51,6 @@ from explore.world import World, make_world
 
 class DegenerateWorld(RuntimeError):
     """Every world attempt mapped nothing in its initial scan."""
-
-
-#: Seed domains: evaluation trials and the GCN's training maps never share a seed tree.
-EVAL, TRAIN = 0, 1
-
-
-@dataclass(frozen=True)
-class TrialSeeds:
-    """Seed tree of one (root seed, map size, trial index) in a domain (EVAL or TRAIN)."""
-
-    root: int
-    map_size: float
-    trial: int
-    domain: int = EVAL
-
-    def _seq(self, *key: int) -> np.random.SeedSequence:
-        spawn_key = (self.domain, int(round(self.map_size * 1000)), self.trial, *key)
-        return np.random.SeedSequence(self.root, spawn_key=spawn_key)
-
-    def streams(self, attempt: int = 0) -> tuple[np.random.Generator, ...]:
-        """(world, start, motion, sensor) generators of one world attempt."""
-        return tuple(np.random.default_rng(s) for s in self._seq(0, attempt).spawn(4))
-
-    def policy_rng(self, name: str) -> np.random.Generator:
-        return np.random.default_rng(self._seq(1, zlib.crc32(name.encode())))
-
-
-@dataclass(frozen=True)
-class EpisodeStart:
-    cfg: Config
-    grid: Grid
-    world: World
-    seeds: TrialSeeds
-    policy: str
-    world_attempt: int
-
-
-@dataclass(frozen=True)
-class StepTiming:
-    """Wall time of the parts of one step, seconds: SLAM update (motion, sensing, iSAM2 update and
-    estimate), marginal recovery, virtual-map rebuild (occupancy + E-step), metrics."""
-
-    slam_s: float
-    marginals_s: float
-    vmap_s: float
-    metrics_s: float
-
-    @property
-    def total_s(self) -> float:
-        return self.slam_s + self.marginals_s + self.vmap_s + self.metrics_s
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """After one executed step. step: pose index (1.. ; the initial scan is steps 1-4);
-    phase: "scan" or "policy"; decision: index of the decision being executed (-1 in the scan).
-    poses (P, 3) estimated trajectory; true_pose (3,); landmark_ids (M,), landmarks (M, 2),
-    landmark_cov (M, 2, 2); pose_cov (P, 3, 3)."""
-
-    step: int
-    phase: str
-    decision: int
-    command: np.ndarray
-    true_pose: np.ndarray
-    poses: np.ndarray
-    pose_cov: np.ndarray
-    landmark_ids: np.ndarray
-    landmarks: np.ndarray
-    landmark_cov: np.ndarray
-    vmap: VirtualMap
-    metrics: StepMetrics
-    timing: StepTiming
-
-    @property
-    def pose(self) -> np.ndarray:
-        return self.poses[-1]
-
-
-@dataclass(frozen=True)
-class DecisionRecord:
-    """One decision: candidates (K, 2) and cells (K,), one score each, the choice, the goal, the
-    wall time of ``policy.decide`` alone, the planned commands (T, 3), any extra per-candidate
-    arrays and any named parts of the decision time."""
-
-    decision: int
-    step: int
-    candidates: np.ndarray
-    candidate_cells: np.ndarray
-    scores: np.ndarray
-    choice: int
-    goal: np.ndarray
-    time_s: float
-    commands: np.ndarray
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
-    timings: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class EpisodeSummary:
-    policy: str
-    reason: str
-    steps: int
-    decisions: int
-    distance: float
-    wall_time_s: float
-    world_attempt: int
-    final: StepMetrics
-
-
-class Observer(Protocol):
-    def on_start(self, start: EpisodeStart) -> None: ...
-
-    def on_step(self, record: StepRecord) -> None: ...
-
-    def on_decision(self, record: DecisionRecord) -> None: ...
-
-    def on_end(self, summary: EpisodeSummary) -> None: ...
-
-
-class NullObserver:
-    def on_start(self, start: EpisodeStart) -> None:
-        pass
-
-    def on_step(self, record: StepRecord) -> None:
-        pass
-
-    def on_decision(self, record: DecisionRecord) -> None:
-        pass
-
-    def on_end(self, summary: EpisodeSummary) -> None:
-        pass
 
 
 class TrialState:

@@ -38,47 +38,36 @@ other. A (map size, trial, policy) finished in two of them is ambiguous and is r
 
 from __future__ import annotations
 
-from bench.report.aggregate import Curve, SummaryRow, axis_grid, curve, paired_all, summarize
-from bench.report.build import ReportResult, build_report
-from bench.report.figures import fig_curves, fig_decision_time, fig_entropy_sizes, fig_uncertainty_sizes
-from bench.report.load import ReportData, ReportError, Trace, load_runs, order_policies, ranges
-from bench.report.rrd import write_rrd
-from bench.report.spec import (
-    APPLICATION_ID,
-    COLORS,
-    CURVES,
-    FIG4D_SIZES,
-    FIG5_SIZES,
-    FINALS,
-    GRID_POINTS,
-    PAIRED,
-    POLICY_ORDER,
-    POLICY_SECTIONS,
-    RANGES,
-    REFERENCE,
-    color,
-)
-from bench.report.stats import (
-    FEW_PAIRS,
-    LEVEL,
-    Paired,
-    adjust,
-    band,
-    first_crossing,
-    hold_resample,
-    holm,
-    paired_difference,
-    paired_t,
-    t_interval,
-    wilcoxon_p,
-)
-from bench.report.tables import write_tables
+import importlib
+from typing import Any
 
-__all__ = [
-    "APPLICATION_ID", "COLORS", "CURVES", "FEW_PAIRS", "FIG4D_SIZES", "FIG5_SIZES", "FINALS", "GRID_POINTS", "LEVEL",
-    "PAIRED", "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE", "Curve", "Paired", "ReportData",
-    "ReportError", "ReportResult", "SummaryRow", "Trace", "adjust", "axis_grid", "band", "build_report", "color",
-    "curve", "fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_uncertainty_sizes", "first_crossing",
-    "hold_resample", "holm", "load_runs", "order_policies", "paired_all", "paired_difference", "paired_t", "ranges",
-    "summarize", "t_interval", "wilcoxon_p", "write_rrd", "write_tables",
-]
+#: Where each public name lives. Importing ``bench.report`` (or ``bench.report.stats``) loads
+#: nothing else: the submodules are imported when a name is first used, so pure statistics never
+#: pay for pyarrow, matplotlib or rerun (issue 23, "light contracts").
+_HOMES = {
+    "aggregate": ("Curve", "SummaryRow", "axis_grid", "curve", "paired_all", "summarize"),
+    "build": ("ReportResult", "build_report"),
+    "figures": ("fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_uncertainty_sizes"),
+    "load": ("ReportData", "ReportError", "Trace", "load_runs", "order_policies", "ranges"),
+    "rrd": ("write_rrd",),
+    "spec": ("APPLICATION_ID", "COLORS", "CURVES", "FIG4D_SIZES", "FIG5_SIZES", "FINALS", "GRID_POINTS", "PAIRED",
+             "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE", "color"),
+    "stats": ("FEW_PAIRS", "LEVEL", "Paired", "adjust", "band", "first_crossing", "hold_resample", "holm",
+              "paired_difference", "paired_t", "t_interval", "wilcoxon_p"),
+    "tables": ("write_tables",),
+}
+_WHERE = {name: module for module, names in _HOMES.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'bench.report' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"bench.report.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from explore.config import Config
-from explore.episode import TrialSeeds
 from explore.policies import NearestFrontier
 from explore.registry import register
+from explore.seeds import TrialSeeds
 
 NAME = "flaky"
 ROOT_SEED = 0

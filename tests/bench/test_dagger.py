@@ -6,8 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench.dagger import DaggerConfig, card_markdown, decision_measures, rollouts, train_gnn
-from bench.dataset import DatasetSpec, generate, map_path
+from bench.learn.dagger import DaggerConfig, card_markdown, decision_measures, rollouts, train_gnn
+from bench.learn.dataset import DatasetSpec, generate, map_path
 from explore.config import make_config
 from explore.gcn import Sample
 from explore.gnn import GnnTrainConfig, load_weights

@@ -5,11 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from bench.dataset import DatasetSpec, generate, load_dataset, map_path, read_samples
-from bench.training import split_maps, train_from_dataset
+from bench.learn.dataset import DatasetSpec, generate, load_dataset, map_path, read_samples
+from bench.learn.training import split_maps, train_from_dataset
 from explore.config import make_config
-from explore.episode import TRAIN, TrialSeeds, run_episode, run_trial
+from explore.episode import run_episode, run_trial
 from explore.gcn import TeacherPolicy, TrainConfig, load_weights
+from explore.seeds import TRAIN, TrialSeeds
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +99,7 @@ def test_train_writes_weights_curve_and_card_and_gcn_runs(tiny_dataset, tmp_path
     model, meta = load_weights(out, make_config("paper", 40))
     assert meta["hidden"] == 32 and meta["profile"] == "paper"
 
-    from explore.episode import NullObserver
+    from explore.records import NullObserver
 
     class Keep(NullObserver):
         def __init__(self):

@@ -153,7 +153,7 @@ def test_a_second_sigint_during_the_clean_up_changes_nothing(tmp_path):
 
 
 def test_an_interrupted_run_resumes_to_the_tables_of_an_uninterrupted_one(tmp_path):
-    from bench.determinism import compare_runs
+    from bench.tools.determinism import compare_runs
 
     args = ["run", "--trials", "3", "--policies", "nearest", "--map-sizes", "60", "--workers", "2"]
     proc = _start(args, tmp_path, "r")
@@ -220,7 +220,7 @@ def _resume(path: Path):
 
 
 def test_a_damaged_part_file_is_redone_on_resume_never_merged(base_run, base_copy):
-    from bench.determinism import compare_runs
+    from bench.tools.determinism import compare_runs
 
     part = base_copy / "parts" / "40m" / "trial1" / "random.steps.parquet"
     data = bytearray(part.read_bytes())

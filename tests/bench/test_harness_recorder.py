@@ -10,10 +10,10 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
+from bench.palette import VIRIDIS
 from bench.recorder import (
     APPLICATION_ID,
     METRICS,
-    VIRIDIS,
     Recorder,
     _Thinned,
     ellipse_strips,

@@ -15,9 +15,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from bench.determinism import compare_runs
 from bench.store import read_tables
 from bench.tables import WALL_CLOCK_COLUMNS
+from bench.tools.determinism import compare_runs
 from explore.policies import NearestFrontier
 from explore.registry import _REGISTRY
 from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd

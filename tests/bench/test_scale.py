@@ -22,11 +22,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from bench.determinism import check_determinism, compare_runs, table_bytes
 from bench.errors import UsageError
 from bench.executors import ray_available
 from bench.store import read_tables
 from bench.tables import TABLES
+from bench.tools.determinism import check_determinism, compare_runs, table_bytes
 from bench.worker import PLUGINS_ENV
 from explore import registry
 from tests.bench import flaky_policy
@@ -384,8 +384,8 @@ def _stop_head(head: subprocess.Popen, port: int) -> None:
 
 # -- the throughput benchmark's command ---------------------------------------------------------------
 def test_throughput_benchmark_runs_and_rejects_bad_input(tmp_path, capsys):
-    """``python -m bench.throughput`` (issue 7's speed benchmark; timings are not checked)."""
-    from bench.throughput import main
+    """``python -m bench.tools.throughput`` (issue 7's speed benchmark; timings are not checked)."""
+    from bench.tools.throughput import main
 
     assert main(["--order", "1,x"]) == 2
     assert "--order must be comma-separated integers" in capsys.readouterr().err

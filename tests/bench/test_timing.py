@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from bench.errors import UsageError
-from bench.timing import BUCKET_KEYS, parse_split
+from bench.tools.timing import BUCKET_KEYS, parse_split
 from tests.bench.harness_helpers import invoke
 
 
@@ -52,9 +52,9 @@ def test_timing_writes_json(tmp_path):
     """The real command once (a subprocess, as a user runs it), on small maps."""
     out = tmp_path / "timing.json"
     root = Path(__file__).resolve().parents[2]
-    proc = subprocess.run([sys.executable, "-m", "bench.timing", "--trials", "1", "--split", "20:nearest,20:random",
-                           "--bucket", "20", "--json", str(out)], cwd=root, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "bench.tools.timing", "--trials", "1",
+                           "--split", "20:nearest,20:random", "--bucket", "20", "--json", str(out)],
+                          cwd=root, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert doc["profile"] == "paper" and doc["bucket"] == 20

@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 
 from bench import viewer
 from bench.cli import app
-from bench.recorder import BLUE, GREEN, ORANGE
+from bench.palette import BLUE, GREEN, ORANGE
 
 EXPLORE_BENCH = str(Path(sys.executable).parent / "explore-bench")
 

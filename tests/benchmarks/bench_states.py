@@ -17,12 +17,13 @@ import numpy as np
 
 from explore.config import make_config
 from explore.em import copy_simulator
-from explore.episode import TrialSeeds, TrialState, start_trial
+from explore.episode import TrialState, start_trial
 from explore.frontiers import Candidates
 from explore.graph import ExplorationGraph, build_graph
 from explore.planner import plan
 from explore.policies import DecisionState
 from explore.robot import Measurements
+from explore.seeds import TrialSeeds
 from explore.virtual_map import build_virtual_map
 
 #: Pose counts of the 100 m snapshots: the SLAM step at ~300 and ~2000 poses, the GCN's ~500-node

@@ -5,9 +5,10 @@ independent of the state it was taken from. Plain tests: they run in the normal 
 import numpy as np
 
 from explore.config import make_config
-from explore.episode import TrialSeeds, start_trial
+from explore.episode import start_trial
 from explore.graph import build_graph
 from explore.planner import plan
+from explore.seeds import TrialSeeds
 from tests.benchmarks.bench_states import drive, nearest, seeded_random, snapshot
 
 

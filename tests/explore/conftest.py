@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from explore.config import make_config
-from explore.episode import TrialSeeds, start_trial
+from explore.episode import start_trial
+from explore.seeds import TrialSeeds
 from tests.explore.helpers import advance
 
 

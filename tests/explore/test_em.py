@@ -14,8 +14,9 @@ from explore.em import (
     normalise,
     predicted_measurements,
 )
-from explore.episode import TrialSeeds, run_trial, start_trial
+from explore.episode import run_trial, start_trial
 from explore.policies import DecisionState
+from explore.seeds import TrialSeeds
 from tests.explore.helpers import advance
 
 
@@ -83,7 +84,7 @@ def test_predicted_measurements_respect_sensor_limits():
 
 # Tolerance: both paths compute the marginals of the same linearised system (the exact one through
 # an iSAM2 copy and gtsam.Marginals), so they differ by round-off only: measured on 247 seeded
-# 40-60 m decision states (python -m bench.em_check agree) at most 7.6e-11 of the reward range.
+# 40-60 m decision states (python -m bench.tools.em_check agree) at most 7.6e-11 of the reward range.
 # We require the same choice and 1e-8 of the range.
 STATES = [("paper", 40, 3, 5), ("paper", 40, 5, 12), ("paper", 60, 2, 15), ("paper", 60, 8, 30)]
 
@@ -121,7 +122,7 @@ def test_oracle_rewards_share_noise_and_leave_state_untouched():
 
 @pytest.mark.parametrize("profile", ["paper", "lab"])
 def test_em_policy_runs_a_trial(profile):
-    from explore.episode import NullObserver
+    from explore.records import NullObserver
 
     class Rec(NullObserver):
         decisions = []

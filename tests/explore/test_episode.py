@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from explore.config import make_config
-from explore.episode import TrialSeeds, run_episode, run_trial, start_trial
+from explore.episode import run_episode, run_trial, start_trial
 from explore.registry import make_policy
+from explore.seeds import TrialSeeds
 
 
 class Collect:

@@ -10,8 +10,9 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from explore.config import make_config
-from explore.episode import TrialSeeds, start_trial
+from explore.episode import start_trial
 from explore.robot import Measurements
+from explore.seeds import TrialSeeds
 from explore.slam import Slam, SlamError
 
 RTOL, ATOL = 1e-6, 1e-12

@@ -22,10 +22,11 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from explore.config import make_config
-from explore.episode import TrialSeeds, start_trial
+from explore.episode import start_trial
 from explore.planner import plan
 from explore.policies import DecisionState, RandomFrontier
 from explore.robot import Measurements
+from explore.seeds import TrialSeeds
 from explore.slam import REFRESH_STEPS, Slam, bearing_range_jacobians_whitened, exact_marginals, scratch_state
 from explore.virtual_map import build_virtual_map
 

@@ -1,10 +1,10 @@
 """EM planner checks that are too long for the unit tests.
 
-``python -m bench.em_check agree``: on every decision of seeded EM trials at 40 m and 60 m, compute
+``python -m bench.tools.em_check agree``: on every decision of seeded EM trials at 40 m and 60 m, compute
 the belief-mode rewards with the fast path and with the exact iSAM2-copy reference; print how often
 they choose the same candidate and how far apart the rewards are (relative to the reward range).
 
-``python -m bench.em_check timing``: the median and 90th percentile of the EM decision time (the
+``python -m bench.tools.em_check timing``: the median and 90th percentile of the EM decision time (the
 policy's ``decide`` alone, fast belief path) over the decisions of seeded trials at 40-100 m.
 """
 
@@ -21,8 +21,10 @@ import numpy as np  # noqa: E402
 
 from explore.config import make_config  # noqa: E402
 from explore.em import EMPolicy, em_rewards  # noqa: E402
-from explore.episode import DecisionRecord, NullObserver, TrialSeeds, run_episode  # noqa: E402
+from explore.episode import run_episode  # noqa: E402
 from explore.policies import Decision, DecisionState  # noqa: E402
+from explore.records import DecisionRecord, NullObserver  # noqa: E402
+from explore.seeds import TrialSeeds  # noqa: E402
 
 
 class CheckedEM(EMPolicy):

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.dataset import load_dataset
 from bench.files import atomic_path, atomic_write_json, atomic_write_text
+from bench.learn.dataset import load_dataset
 from bench.worker import set_torch_threads
 from explore.config import make_config
 from explore.gcn import TrainConfig, evaluate, save_weights, train, weights_meta

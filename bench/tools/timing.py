@@ -1,6 +1,6 @@
 """Timing of the science core: whole trials and the split of one step.
 
-Run ``explore-bench timing`` or ``python -m bench.timing`` (``--help`` for options). It prints
+Run ``explore-bench timing`` or ``python -m bench.tools.timing`` (``--help`` for options). It prints
 
 * the median wall time and step count of whole 40 m nearest-frontier trials;
 * the median time per step split into SLAM update, marginal recovery, virtual-map rebuild and
@@ -40,7 +40,8 @@ import numpy as np  # noqa: E402
 
 from bench.errors import UsageError  # noqa: E402
 from explore.config import PROFILES, make_config  # noqa: E402
-from explore.episode import NullObserver, StepRecord, run_trial  # noqa: E402
+from explore.episode import run_trial  # noqa: E402
+from explore.records import NullObserver, StepRecord  # noqa: E402
 from explore.registry import policy_names  # noqa: E402
 
 #: The pose range of issue 13's per-step targets (100 m random, trial 0).
@@ -140,7 +141,8 @@ def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bu
 def _decision_rows(profile: str, size: float, trials: int, seed: int, name: str, make) -> np.ndarray:
     """The rows a timed policy (``make(cfg, rng)``, keeping one row per decision in ``rows``) recorded
     over ``trials`` seeded trials of ``name`` at ``size``."""
-    from explore.episode import TrialSeeds, run_episode
+    from explore.episode import run_episode
+    from explore.seeds import TrialSeeds
 
     cfg = make_config(profile, size)
     rows = []

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.dataset import DatasetSpec, MapJob, load_dataset, map_path, read_samples, run_maps
 from bench.files import atomic_path, atomic_write_json, atomic_write_text
-from bench.training import split_maps
+from bench.learn.dataset import DatasetSpec, MapJob, load_dataset, map_path, read_samples, run_maps
+from bench.learn.training import split_maps
 from bench.worker import set_torch_threads
 from explore.config import make_config
 
@@ -74,7 +74,7 @@ class _GcnLearner:
 @dataclass(frozen=True)
 class RolloutJob(MapJob):
     """One training map driven by the learner (the EM teacher takes control with probability
-    ``beta``), every visited decision labelled by EM: a map job of bench.dataset, so it runs on the
+    ``beta``), every visited decision labelled by EM: a map job of bench.learn.dataset, so it runs on the
     shared executors."""
 
     kind: str = "gnn"
@@ -84,7 +84,10 @@ class RolloutJob(MapJob):
     def policy(self, cfg, seeds):
         from explore.gnn import DaggerPolicy, GNNPolicy
 
-        learner = GNNPolicy(cfg, None, self.weights) if self.kind == "gnn" else _GcnLearner(cfg, Path(self.weights))
+        if self.kind == "gnn":  # the learner's rng is its own stream, like every policy's (it draws nothing today)
+            learner: GNNPolicy | _GcnLearner = GNNPolicy(cfg, seeds.policy_rng("gnn"), self.weights)
+        else:
+            learner = _GcnLearner(cfg, Path(self.weights))
         return DaggerPolicy(cfg, seeds.policy_rng("dagger"), learner, self.beta)
 
 

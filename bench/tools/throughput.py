@@ -1,6 +1,6 @@
 """Throughput of the executors, side by side in one process (issue 7's speed benchmark).
 
-    python -m bench.throughput --trials 6 --order 1,2,2,1 [--ray] [--out /tmp/throughput]
+    python -m bench.tools.throughput --trials 6 --order 1,2,2,1 [--ray] [--out /tmp/throughput]
 
 runs the same request (``--trials`` 40 m nearest-frontier trials by default) on the local pool
 with the worker counts of ``--order`` (alternating, so that a change of the machine's load hits
@@ -49,7 +49,7 @@ def one_run(out: Path, label: str, executor: str, workers: int, trials: int, pol
         if kind == "done":
             done.append(time.perf_counter())
 
-    outcome = execute(plan, executor=ex, on_event=on_event, argv=["bench.throughput", label])
+    outcome = execute(plan, executor=ex, on_event=on_event, argv=["bench.tools.throughput", label])
     wall = time.perf_counter() - t0
     # steady state: between the first and the last finished trial (no pool start, no warm-up)
     steady = 60 * (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 and done[-1] > done[0] else float("nan")
@@ -63,7 +63,7 @@ def one_run(out: Path, label: str, executor: str, workers: int, trials: int, pol
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.throughput", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.tools.throughput", description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=6, help="trials per run (default 6)")
     ap.add_argument("--order", default="1,2,2,1", help="worker counts of the local runs, in order (default 1,2,2,1)")
     ap.add_argument("--policy", default="nearest")
@@ -74,11 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         order = [int(w) for w in args.order.split(",")]
     except ValueError:
-        print(f"bench.throughput: error: --order must be comma-separated integers, got {args.order!r}",
+        print(f"bench.tools.throughput: error: --order must be comma-separated integers, got {args.order!r}",
               file=sys.stderr)
         return 2
     if args.trials < 1 or not order or min(order) < 1:
-        print("bench.throughput: error: --trials and every --order entry must be at least 1", file=sys.stderr)
+        print("bench.tools.throughput: error: --trials and every --order entry must be at least 1", file=sys.stderr)
         return 2
     pin_threads()
     out = args.out or Path(tempfile.mkdtemp(prefix="explore-throughput-"))

@@ -1,6 +1,6 @@
 """GCN training data: EM-teacher runs on training seeds, stored one compact ``.npz`` per map.
 
-Training maps use the TRAIN seed domain (``explore.episode.TRAIN``), so they never share a seed
+Training maps use the TRAIN seed domain (``explore.seeds.TRAIN``), so they never share a seed
 tree with evaluation trials. A folder holds ``dataset.json`` (profile, map size, root seed, versions)
 and ``map_00000.npz`` ...; generation is parallel and resumable (a map whose file exists is not
 redone; files are written through ``bench.files``). Each map is a ``MapJob`` of ``bench.worker``, so
@@ -125,7 +125,8 @@ class MapJob:
         return TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
 
     def run(self) -> MapResult:
-        from explore.episode import TRAIN, TrialSeeds, run_episode
+        from explore.episode import run_episode
+        from explore.seeds import TRAIN, TrialSeeds
 
         cfg = make_config(self.spec.profile, self.spec.map_size)
         seeds = TrialSeeds(self.spec.seed, self.spec.map_size, self.index, TRAIN)
