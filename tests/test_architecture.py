@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("explore", "bench")
 HEAVY = ("gtsam", "numba", "torch", "pyarrow", "matplotlib", "rerun", "scipy")
@@ -121,3 +123,119 @@ def test_the_cli_loads_heavy_libraries_only_in_the_commands_that_need_them():
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+# --- Stations (docs/design.md "Stations"): the shared floor imports no station; a station reaches
+# another only through that station's declared entry modules; nothing imports the CLI.
+
+#: The shared floor: vocabulary and plumbing every station uses.
+FLOOR = frozenset({"bench", "bench.errors", "bench.files", "bench.parse", "bench.worker", "bench.tables",
+                   "bench.store", "bench.palette", "bench.progress", "bench.trials", "bench.executors",
+                   "bench.recorder"})
+#: station -> (the module prefix it owns, the modules other stations may import).
+STATIONS = {
+    "run": (("bench.runner",), frozenset({"bench.runner"})),
+    "report": (("bench.report",), frozenset({"bench.report", "bench.report.build", "bench.report.load",
+                                             "bench.report.stats"})),
+    "learn": (("bench.learn",), frozenset({"bench.learn.dataset", "bench.learn.training", "bench.learn.dagger"})),
+    "tools": (("bench.tools",), frozenset()),
+    "view": (("bench.viewer",), frozenset({"bench.viewer"})),
+    "export": (("bench.export",), frozenset({"bench.export"})),
+    "cli": (("bench.cli",), frozenset()),
+}
+
+
+def _station(module: str) -> str | None:
+    if module in FLOOR:
+        return None
+    for name, (prefixes, _) in STATIONS.items():
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return name
+    raise AssertionError(f"{module} is neither on the shared floor nor in a station: add it to "
+                         "tests/test_architecture.py FLOOR or STATIONS (and docs/design.md)")
+
+
+def test_every_harness_module_has_a_place():
+    for m in _modules():
+        if m.startswith("bench"):
+            _station(m)
+
+
+def test_the_shared_floor_imports_no_station():
+    graph = _graph(top_level_only=False)
+    bad = {m: sorted(d for d in graph[m] if d.startswith("bench") and _station(d) is not None)
+           for m in FLOOR if m in graph}
+    assert {m: d for m, d in bad.items() if d} == {}
+
+
+def test_stations_meet_only_through_declared_entry_points():
+    graph = _graph(top_level_only=False)
+    bad = []
+    for m, deps in graph.items():
+        if not m.startswith("bench") or (here := _station(m)) in (None, "cli"):
+            continue
+        for d in deps:
+            there = _station(d) if d.startswith("bench") else None
+            if there not in (None, here) and d not in STATIONS[there][1]:
+                bad.append((m, d))
+    assert sorted(bad) == []
+
+
+def test_nothing_imports_the_cli():
+    graph = _graph(top_level_only=False)
+    assert sorted(m for m, deps in graph.items() if "bench.cli" in deps) == []
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("arch")
+    done = subprocess.run([sys.executable, "-m", "bench.cli", "run", "--trials", "1", "--policies", "nearest",
+                           "--map-sizes", "40", "--out", str(out), "--name", "r", "--no-record"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+#: What each read-only command may load (the SLAM stack, numba and torch never).
+COMMAND_LOADS = {
+    "report": {"pyarrow", "matplotlib", "rerun", "scipy"},  # reads Parquet, draws, writes report.rrd
+    "compare": {"pyarrow"},
+    "status": {"pyarrow"},  # bench.store reads the manifest beside the tables
+    "export": {"pyarrow"},
+    "view": set(),  # view --help
+}
+
+
+def _invoke(args: list[str], block: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """Run the CLI in a fresh interpreter; the packages of ``block`` cannot be imported there (a
+    meta-path finder refuses them, as an environment without them would)."""
+    code = ("import sys\n"
+            "class _Block:\n"
+            f"    names = {block!r}\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name.split('.')[0] in self.names:\n"
+            "            raise ModuleNotFoundError(f'No module named {name!r} (blocked by the test)')\n"
+            "sys.meta_path.insert(0, _Block())\n"
+            "from typer.testing import CliRunner\nfrom bench.cli import app\n"
+            f"r = CliRunner().invoke(app, {args!r})\n"
+            "assert r.exit_code == 0, (r.stdout, r.stderr, repr(r.exception))\n"
+            f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))\n")
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_read_only_commands_load_only_what_they_need(small_run, tmp_path):
+    run = str(small_run / "r")
+    cases = {"report": ["report", run, "--out", str(tmp_path / "rep")], "compare": ["compare", run, run],
+             "status": ["status", run], "export": ["export", run, "--format", "tum", "--out", str(tmp_path / "tum")],
+             "view": ["view", "--help"]}
+    for name, args in cases.items():
+        done = _invoke(args)
+        assert done.returncode == 0, (name, done.stderr)
+        loaded = set(ast.literal_eval(done.stdout.strip().splitlines()[-1]))
+        assert loaded <= COMMAND_LOADS[name], (name, sorted(loaded - COMMAND_LOADS[name]))
+
+
+def test_report_runs_without_gtsam_numba_and_torch(small_run, tmp_path):
+    done = _invoke(["report", str(small_run / "r"), "--out", str(tmp_path / "rep")], block=("gtsam", "numba", "torch"))
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "rep" / "summary.md").is_file() and (tmp_path / "rep" / "fig4abc_40m.png").is_file()

@@ -134,10 +134,6 @@ def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
     return lines
 
 
-def step_split(profile: str, size: float, policy: str, trial: int, seed: int, bucket: int) -> list[str]:
-    return split_lines(profile, run_split(profile, size, policy, trial, seed), bucket)
-
-
 def _decision_rows(profile: str, size: float, trials: int, seed: int, name: str, make) -> np.ndarray:
     """The rows a timed policy (``make(cfg, rng)``, keeping one row per decision in ``rows``) recorded
     over ``trials`` seeded trials of ``name`` at ``size``."""
