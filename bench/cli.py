@@ -106,6 +106,7 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 
 @app.command()
 def run(
+    ctx: typer.Context,
     trials: int = typer.Option(2, "--trials", min=1, max=100_000, help="Trials (seeded worlds) per map size."),
     policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
                                            help="Comma-separated policies (default: every registered policy)."),
@@ -144,15 +145,39 @@ def run(
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
     json_out: bool = typer.Option(False, "--json", help="Print the final summary as JSON on stdout."),
+    reference_results: Optional[str] = typer.Option(None, "--reference-results", metavar="NAME|DIR",
+                                                    help="Run on the worlds and conditions of these reference "
+                                                         "results (shipped name or folder), after a spot-check, and "
+                                                         "report paired against every policy in them."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
     from bench.progress import RunProgress
     from bench.runner import execute, plan_run, release, start_executor
 
+    pairing = None
+    if reference_results is not None:  # the reference fixes what the command line leaves out
+        from bench.reference import pair_with
+
+        given = {n: getattr(ctx.get_parameter_source(n), "name", None) == "COMMANDLINE"
+                 for n in ("trials", "map_sizes", "profile", "seed")}
+        pairing = pair_with(reference_results, profile=profile.value if given["profile"] else None,
+                            trials=trials if given["trials"] else None,
+                            map_sizes=map_sizes if given["map_sizes"] else None, seed=seed if given["seed"] else None)
+        trials, map_sizes, seed = pairing.part.trials, pairing.map_sizes, pairing.part.seed
+        profile = Profile(pairing.part.profile)
     plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile.value, seed=seed,
                     out=out, name=name, workers=workers, executor=executor.value, record=record,
                     em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address,
                     policy_args=policy_arg, policy_aliases=policy_alias, sets=set_, config_file=config_file)
+    if pairing is not None:  # refusals and the spot-check before anything of the run is written
+        try:
+            pairing.check_plan(plan)
+            for note in pairing.notes:
+                typer.echo(f"note: {note}", err=True)
+            typer.echo(pairing.spot_check(plan, echo=lambda line: typer.echo(line, err=True)), err=True)
+        except BaseException:
+            release(plan)
+            raise
     # a local Ray, or the connection to the cluster at --address, before anything is written
     pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     err = Console(stderr=True)
@@ -181,6 +206,15 @@ def run(
     else:
         _print_summary(plan.path)
         typer.echo(f"run folder: {plan.path}")
+    if pairing is not None:
+        from bench.reference import paired_lines
+
+        result, paired_csv, pairs = pairing.report(plan.path)
+        typer.echo(f"paired against {pairing.name} ({pairing.part.profile}; mean difference [paired t 95 %], p):",
+                   err=json_out)
+        for line in paired_lines(pairs):
+            typer.echo(f"  {line}", err=json_out)
+        typer.echo(f"report folder: {result.out} (every pair: {paired_csv})", err=json_out)
     if outcome.failed:
         raise typer.Exit(1)
 
@@ -496,6 +530,49 @@ def report(
     for note in result.notes:
         err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")
+
+
+reference_app = typer.Typer(no_args_is_help=True, help="Reference results: build them from run folders, show them.")
+app.add_typer(reference_app, name="reference")
+
+
+@reference_app.command("build")
+def reference_build(
+    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...",
+                                          help="Finished run folders (any profiles; those of one profile must "
+                                               "describe the same worlds)."),
+    name: str = typer.Option(..., "--name", help="The reference's name, e.g. paper-v1."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder to write <name>/ into (default: bench/references, "
+                                                           "shipped with the package)."),
+) -> None:
+    """Build a reference (compact per-trial results with checksums) that `run --reference-results`
+    pairs new policies against."""
+    from bench.reference import build_reference
+
+    ref = build_reference(run_dirs, name, out, argv=["explore-bench", *sys.argv[1:]])
+    _show_reference(ref)
+
+
+@reference_app.command("show")
+def reference_show(spec: str = typer.Argument(..., metavar="NAME|DIR", help="A shipped reference or its folder.")
+                   ) -> None:
+    """What a reference holds; its checksums are checked."""
+    from bench.reference import load_reference
+
+    _show_reference(load_reference(spec))
+
+
+def _show_reference(ref: Any) -> None:
+    m = ref.meta
+    typer.echo(f"reference {ref.name}: {ref.path} (checksums verified; sha256 {m['sha256'][:16]})")
+    typer.echo(f"  made with explore-bench {m['version']}, commit {m['commit']}; science core version "
+               f"{m['core']['version']} ({m['core']['fingerprint'][:12]})")
+    for profile in ref.profiles:
+        info = m["profiles"][profile]
+        sizes = ",".join(f"{float(s):g}" for s in info["map_sizes"])
+        pols = sorted({p for ps in info["policies"].values() for p in ps})
+        typer.echo(f"  {profile}: seed {info['root_seed']}, {info['trials']} trials x {sizes} m x "
+                   f"{','.join(pols)}; {info['bytes'] / 1e6:.2f} MB")
 
 
 @app.command()

@@ -10,6 +10,7 @@ owner of the folder deletes (``remove_temporaries``).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -138,9 +139,26 @@ def project_version() -> str:
     return version
 
 
+@functools.cache
+def core_fingerprint() -> str:
+    """SHA-256 over the science core's sources (``explore/**/*.py``, by relative path and content;
+    not the shipped weights): it changes with any edit there, numbers-changing or not."""
+    import explore
+
+    root = Path(explore.__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def versions() -> dict[str, str]:
-    """Python, the platform and the versions of ``VERSION_PACKAGES``."""
-    out = {"python": platform.python_version(), "platform": platform.platform(), "project": project_version()}
+    """Python, the platform, the versions of ``VERSION_PACKAGES`` and the science core's
+    (``explore.CORE_VERSION`` and ``core_fingerprint``)."""
+    from explore import CORE_VERSION
+
+    out = {"python": platform.python_version(), "platform": platform.platform(), "project": project_version(),
+           "core": str(CORE_VERSION), "core_fingerprint": core_fingerprint()}
     for p in VERSION_PACKAGES:
         try:
             out[p] = metadata.version(p)
