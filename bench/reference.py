@@ -415,8 +415,10 @@ def _write_part(folder: Path, run_name: str, data: Any, request: dict[str, Any],
     steps_schema = pa.schema([("map_size", pa.float64()), ("trial", pa.int64()), ("policy", pa.string()),
                               ("step", pa.int64()), ("distance", pa.float64()), ("explored", pa.float64()),
                               *[(c, f32) for c, _ in CURVES], *[(c, f32) for c in ("x", "y", "true_x", "true_y")]])
+    floats = [f.name for f in steps_schema if pa.types.is_floating(f.type) and f.name != "map_size"]
     pq.write_table(pa.Table.from_pydict(cols, schema=steps_schema), folder / "steps.parquet", compression="zstd",
-                   compression_level=19)
+                   compression_level=19, use_dictionary=["map_size", "trial", "policy"],
+                   use_byte_stream_split=floats)  # 17 bytes a row instead of 21
     dec_schema = pa.schema([("map_size", pa.float64()), ("trial", pa.int64()), ("policy", pa.string()),
                             ("decision", pa.int64()), ("decision_time_s", f32)])
     pq.write_table(pa.Table.from_pydict(dec, schema=dec_schema), folder / "decisions.parquet", compression="zstd",
