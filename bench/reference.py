@@ -56,10 +56,10 @@ FILES = ("manifest.json", "trials.parquet", "steps.parquet", "decisions.parquet"
 ROWS_PER_TRIAL = 200
 #: Trials per map size of one baseline rerun before pairing, and the tolerance of the comparison:
 #: a trial is deterministic on one machine (bit for bit), and across machines BLAS and libm may
-#: differ in the last bits, which iSAM2 and the marginals carry through thousands of steps at
-#: well below 1e-9 relative; a different world, noise draw or frontier choice moves the values by
-#: 1e-3 or more (and usually changes the step count, compared exactly). Float32-stored step columns
-#: are compared at float32.
+#: differ in the last bits (1e-16 relative), which iSAM2 and the marginals carry through the trial,
+#: growing but far below 1e-6 while every decision is the same; a different world, noise draw or
+#: frontier choice moves the values by 1e-3 or more (and usually the step count, compared exactly).
+#: Float32-stored step columns are compared at float32.
 SPOT_TRIALS = 2
 RTOL = 1e-6
 ATOL = 1e-9
@@ -158,7 +158,7 @@ def available() -> list[str]:
     """The names of the shipped references."""
     if not HOME.is_dir():
         return []
-    return sorted(p.name for p in HOME.iterdir() if (p / META).is_file())
+    return sorted(p.name for p in HOME.iterdir() if not p.name.startswith(".") and (p / META).is_file())
 
 
 def load_reference(spec: str | Path) -> Reference:
