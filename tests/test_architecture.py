@@ -136,7 +136,8 @@ FLOOR = frozenset({"bench", "bench.errors", "bench.files", "bench.parse", "bench
 STATIONS = {
     "run": (("bench.runner",), frozenset({"bench.runner"})),
     "report": (("bench.report",), frozenset({"bench.report", "bench.report.build", "bench.report.load",
-                                             "bench.report.stats"})),
+                                             "bench.report.stats", "bench.report.spec"})),
+    "reference": (("bench.reference",), frozenset({"bench.reference"})),
     "learn": (("bench.learn",), frozenset({"bench.learn.dataset", "bench.learn.training", "bench.learn.dagger"})),
     "tools": (("bench.tools",), frozenset()),
     "view": (("bench.viewer",), frozenset({"bench.viewer"})),
