@@ -499,6 +499,51 @@ def report(
 
 
 @app.command()
+def reproduce(
+    which: str = typer.Argument(..., metavar="paper|lab|PLAN.toml", help="The plan: paper, lab, or a plan file."),
+    trials: Optional[int] = typer.Option(None, "--trials", min=1, max=100_000,
+                                         help="At most N trials per run: a quick partial check (default: the plan's)."),
+    out: Path = typer.Option(Path("recordings"), "--out", help="Folder of the run folders and <plan>-report/."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Worker processes (default: cores)."),
+    executor: ExecutorName = typer.Option(ExecutorName.local, "--executor", help="local, serial or ray."),
+    address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
+                                          help="Ray cluster for --executor ray (default: start a local Ray)."),
+    committed: Optional[Path] = typer.Option(None, "--committed", metavar="DIR",
+                                             help="Committed report to compare with (default: the plan's)."),
+    progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
+                                            help="Without a terminal: print a progress line this often."),
+    json_out: bool = typer.Option(False, "--json", help="Print the comparison as JSON on stdout."),
+) -> None:
+    """Every run of a published experiment (docs/reproducing.md), its report, and a comparison with
+    the committed numbers: exit 0 when everything agrees, 1 with the differences listed."""
+    from bench.progress import RunProgress
+    from bench.reproduce import describe, reproduce
+
+    err = Console(stderr=True)
+    note = lambda line: err.print(line, soft_wrap=True, markup=False, highlight=False)
+    with RunProgress(err, interval_s=progress_interval) as progress:
+        result = reproduce(which, trials=trials, out=out, workers=workers, executor=executor.value, address=address,
+                           committed=committed, progress=progress, note=note)
+    cmp = result.comparison
+    if json_out:
+        import json
+
+        typer.echo(json.dumps({**cmp.to_dict(), "runs": [str(p) for p in result.runs], "failed": result.failed},
+                              indent=2, allow_nan=False))
+    else:
+        k = cmp.counts()
+        for line in [*(f"failed: {f}" for f in result.failed), *(f"differs: {describe(c)}" for c in cmp.differences),
+                     *(f"not compared: {describe(v)}" for v in cmp.too_few)]:
+            typer.echo(line)
+        typer.echo(f"{'agrees' if cmp.agrees else 'DIFFERS'}: {k['means_agree']} of {k['means']} means and "
+                   f"{k['verdicts_agree']} of {k['verdicts']} verdicts agree with {cmp.committed}"
+                   + (f", {k['too_few_pairs']} verdicts have too few pairs to compare" if k["too_few_pairs"] else "")
+                   + f"; report {result.report} (comparison.md, comparison.json)")
+    if not result.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
 def view(
     run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder (made by `explore-bench run`)."),
     map_size: Optional[float] = typer.Option(None, "--map-size", metavar="M",

@@ -42,6 +42,7 @@ class RunProgress:
         self._progress: Any = None
         self._task: Any = None
         self._rows: dict[Any, Any] = {}
+        self.expected = False  # expect(): the total is a whole plan's, over several runs
 
     # -- context ------------------------------------------------------------------------------------
     def __enter__(self) -> RunProgress:
@@ -65,8 +66,17 @@ class RunProgress:
             self._line(final=True)
 
     # -- the runner's callbacks ---------------------------------------------------------------------------
+    def expect(self, total: int) -> None:
+        """The trials of a whole plan of several runs, one after the other (``explore-bench
+        reproduce``): each run's ``on_plan`` then adds its already-done trials to one display."""
+        self.total, self.expected = total, True
+        self._refresh()
+
     def on_plan(self, total: int, already: int) -> None:
-        self.total, self.already = total, already
+        if self.expected:
+            self.already += already
+        else:
+            self.total, self.already = total, already
         if already:
             self.console.print(f"resuming {self.where}: {already} of {total} trials already done".replace(" :", ":"),
                                soft_wrap=True, markup=False, highlight=False)
