@@ -79,6 +79,7 @@ def test_adjust_fills_both_families():
     assert all(a.p_t_holm >= a.p_t for a in adjusted)
 
 
+@pytest.mark.slow  # 12 000 scipy calls: CI runs it, the quick check leaves it out
 @pytest.mark.parametrize("n", [3, 6, 10])
 def test_paired_t_interval_covers_95_percent_where_a_percentile_bootstrap_does_not(n):
     """4000 simulated experiments of n normal differences (fixed seed): the t interval covers the

@@ -163,6 +163,7 @@ def tiny(base_run, tmp_path) -> Path:
     return plan
 
 
+@pytest.mark.slow  # four reports with every figure: CI runs it, the quick check leaves it out
 def test_reproduce_tiny_plan_partial_grown_agrees_and_a_changed_number_differs(tiny, tmp_path):
     out = tmp_path / "rec"
     # bad input: one line, exit 2, nothing written

@@ -104,6 +104,7 @@ def _manifest(path: Path) -> dict | None:
         return None
 
 
+@pytest.mark.faults  # fault injection (SIGKILL to a process group), like tests/bench/test_faults.py
 def test_resume_after_sigkill(base_run, tmp_path):
     """A real run in a subprocess, killed hard (SIGKILL to its whole process group: the CLI and its
     workers) after its first finished trial; the same command again finishes it. The result equals

@@ -128,6 +128,7 @@ def test_incremental_marginals_match_scratch_and_gtsam_on_long_trials(profile, s
     assert_same(slam.marginals(), slam.exact_marginals())
 
 
+@pytest.mark.slow  # about 20 s of CPU: CI runs it, the quick check leaves it out
 def test_incremental_marginals_on_a_long_100m_trial():
     """2000 poses of a 100 m random trial: the scratch path every 13th step, gtsam at the end."""
     check = Checker(13)
