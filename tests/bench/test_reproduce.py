@@ -208,3 +208,51 @@ def test_reproduce_tiny_plan_partial_grown_agrees_and_a_changed_number_differs(t
     assert differs[0].startswith("differs: 40 m random distance: committed ") and "outside" in differs[0]
     assert differs[1].startswith("differs: 40 m random steps vs nearest: committed lower")
     assert "DIFFERS: 19 of 20 means and 7 of 8 verdicts agree" in res.stdout
+
+
+@pytest.mark.faults  # a real SIGINT to a real process: CI runs it, the quick check leaves it out
+def test_ctrl_c_then_the_same_command_finishes_the_rest(tmp_path):
+    """reproduce in a subprocess, SIGINT once a trial is in flight: exit 130 with one line that
+    gives the command to resume; that command then finishes the plan (nothing done twice)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    _write(tmp_path / "committed", [], [])  # no committed rows: the comparison has nothing to differ on
+    plan = tmp_path / "p.toml"
+    plan.write_text('profile = "paper"\nseed = 0\ncommitted = "committed"\n\n[[runs]]\nname = "a"\n'
+                    'policies = ["nearest"]\nmap_sizes = [80]\ntrials = 4\n')
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "bench.cli", "reproduce", str(plan), "--out", str(out), "--workers", "2"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120
+    while True:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no trial started in time"
+        try:
+            if any(e["status"] == "running" for e in json.loads((out / "a" / "manifest.json").read_text())["trials"]):
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    resume = f"explore-bench reproduce {plan} --out {out} --executor local --workers 2"
+    assert [line for line in err.splitlines() if "error" in line] == [
+        f"explore-bench: error: interrupted by SIGINT in run a; finished trials are kept; resume with: {resume}"], err
+    manifest = json.loads((out / "a" / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted"
+    kept = sum(e["status"] == "done" for e in manifest["trials"])
+    res = invoke("reproduce", str(plan), "--out", str(out), "--executor", "local", "--workers", "2")
+    assert res.exit_code == 0, res.stdout + res.stderr
+    if kept:
+        assert f"resuming {out / 'a'}: {kept} of 4 trials already done" in res.stderr
+    manifest = json.loads((out / "a" / "manifest.json").read_text())
+    assert manifest["status"] == "done" and manifest["counts"] == {"done": 4}
+    assert len(manifest["sessions"]) == 2
+    assert "agrees: 0 of 0 means and 0 of 0 verdicts" in res.stdout
