@@ -533,11 +533,13 @@ def reproduce(
     else:
         k = cmp.counts()
         for line in [*(f"failed: {f}" for f in result.failed), *(f"differs: {describe(c)}" for c in cmp.differences),
+                     *(f"not compared: {describe(m)}" for m in cmp.too_few_trials),
                      *(f"not compared: {describe(v)}" for v in cmp.too_few)]:
             typer.echo(line)
         typer.echo(f"{'agrees' if cmp.agrees else 'DIFFERS'}: {k['means_agree']} of {k['means']} means and "
                    f"{k['verdicts_agree']} of {k['verdicts']} verdicts agree with {cmp.committed}"
-                   + (f", {k['too_few_pairs']} verdicts have too few pairs to compare" if k["too_few_pairs"] else "")
+                   + (f"; not compared: {k['too_few_trials']} means (too few trials), {k['too_few_pairs']} verdicts "
+                      "(too few pairs)" if k["too_few_trials"] or k["too_few_pairs"] else "")
                    + f"; report {result.report} (comparison.md, comparison.json)")
     if not result.ok:
         raise typer.Exit(1)

@@ -11,7 +11,7 @@ committed numbers (``compare_reports``):
 
 * per map size, policy and quantity of ``summary.csv``: whether the new mean lies inside the
   committed 95 % interval (with fewer trials than committed, a partial check: whether the new mean's
-  own 95 % t interval overlaps the committed one);
+  own 95 % t interval overlaps the committed one; a single trial has none: "too few trials");
 * per paired comparison of ``paired.csv``: whether the committed verdict comes out the same. A
   verdict is "higher" or "lower" (policy minus reference, by the sign of the mean difference) when
   the Holm-adjusted paired t p-value is below ``ALPHA``, else "level". With fewer pairs than
@@ -125,7 +125,7 @@ class MeanCheck:
     low: float | None = None
     high: float | None = None
     rule: str = "inside"            # "inside" (the new mean in the committed interval) or "overlap" (partial)
-    agrees: bool = False
+    agrees: bool | None = False     # None: too few trials to compare (one, where more were committed)
     note: str = ""
 
 
@@ -163,7 +163,13 @@ class Comparison:
 
     @property
     def too_few(self) -> list[VerdictCheck]:
+        """The committed verdicts with too few pairs to compare."""
         return [v for v in self.verdicts if v.agrees is None]
+
+    @property
+    def too_few_trials(self) -> list[MeanCheck]:
+        """The committed means with too few new trials to compare (one, against more)."""
+        return [m for m in self.means if m.agrees is None]
 
     @property
     def agrees(self) -> bool:
@@ -177,11 +183,13 @@ class Comparison:
                 "alpha": ALPHA, "counts": self.counts(),
                 "differences": [describe(c) for c in self.differences],
                 "too_few_pairs": [describe(v) for v in self.too_few],
+                "too_few_trials": [describe(m) for m in self.too_few_trials],
                 "means": [clean(asdict(m)) for m in self.means],
                 "verdicts": [clean(asdict(v)) for v in self.verdicts]}
 
     def counts(self) -> dict[str, int]:
-        return {"means": len(self.means), "means_agree": sum(m.agrees for m in self.means),
+        return {"means": len(self.means), "means_agree": sum(m.agrees is True for m in self.means),
+                "too_few_trials": len(self.too_few_trials),
                 "verdicts": len(self.verdicts), "verdicts_agree": sum(v.agrees is True for v in self.verdicts),
                 "too_few_pairs": len(self.too_few), "differences": len(self.differences)}
 
@@ -217,6 +225,9 @@ def _mean_check(c: dict[str, str], new: dict[str, str] | None) -> MeanCheck:
     lo, hi = base.committed_low, base.committed_high
     if not (math.isfinite(lo) and math.isfinite(hi)):  # a committed single trial: the same value
         lo = hi = base.committed_mean
+    if n < base.committed_n and n < 2:
+        return replace(got, rule="overlap", agrees=None,
+                       note=f"too few trials to compare ({n} of {base.committed_n}: no interval)")
     if n < base.committed_n and math.isfinite(low) and math.isfinite(high):
         ok = low <= hi + RTOL * abs(hi) and high >= lo - RTOL * abs(lo)
         return replace(got, rule="overlap", agrees=ok,
@@ -283,8 +294,8 @@ def describe(c: MeanCheck | VerdictCheck) -> str:
             f"{_g(c.p, 2)}, {c.pairs if c.pairs is not None else 0} pairs)" + (f": {c.note}" if c.note else ""))
 
 
-def _result(agrees: bool | None) -> str:
-    return {True: "agrees", False: "DIFFERS", None: "too few pairs"}[agrees]
+def _result(agrees: bool | None, few: str = "too few pairs") -> str:
+    return {True: "agrees", False: "DIFFERS", None: few}[agrees]
 
 
 def table(comparison: Comparison) -> list[str]:
@@ -294,7 +305,8 @@ def table(comparison: Comparison) -> list[str]:
     lines = [f"# Comparison with the committed numbers ({cmp.committed})", "",
              f"{'Everything agrees' if cmp.agrees else str(k['differences']) + ' differences'}: "
              f"{k['means_agree']} of {k['means']} means, {k['verdicts_agree']} of {k['verdicts']} verdicts"
-             + (f" ({k['too_few_pairs']} with too few pairs to compare)" if k["too_few_pairs"] else "") + ".", "",
+             + (f"; not compared: {k['too_few_trials']} means with too few trials, {k['too_few_pairs']} verdicts with "
+                "too few pairs" if k["too_few_trials"] or k["too_few_pairs"] else "") + ".", "",
              "Means: the new mean inside the committed 95 % interval (rule `inside`); with fewer trials than "
              "committed, the new 95 % t interval overlapping it (rule `overlap`). Decision times are not compared.",
              "", "| map | policy | quantity | committed [95 % CI] | n | new [95 % CI] | n | rule | result |",
@@ -302,7 +314,7 @@ def table(comparison: Comparison) -> list[str]:
     for m in cmp.means:
         lines.append(f"| {m.map_size:g} | {m.policy} | {m.quantity} | {_g(m.committed_mean)} [{_g(m.committed_low)}, "
                      f"{_g(m.committed_high)}] | {m.committed_n} | {_g(m.mean)} [{_g(m.low)}, {_g(m.high)}] | "
-                     f"{m.n if m.n is not None else '–'} | {m.rule} | {_result(m.agrees)} |")
+                     f"{m.n if m.n is not None else '–'} | {m.rule} | {_result(m.agrees, 'too few trials')} |")
     lines += ["", f"Verdicts (policy − reference, paired t, Holm-adjusted p < {ALPHA:g}: higher or lower, else "
               f"level); with fewer pairs than committed the sign of a significant verdict must hold, and under "
               f"{FEW_PAIRS} pairs it is not compared.", "",

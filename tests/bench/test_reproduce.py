@@ -93,6 +93,7 @@ def test_compare_means_inside_overlap_and_missing(tmp_path):
         [40, "em", "decision_time_mean_s", 50, 0.006, 0.005, 0.007],   # wall clock: never compared
         [40, "em", "trials_done", 50, 50.0, "", ""],                     # a count: no interval
         [60, "em", "distance", 50, 500.0, 480.0, 520.0],
+        [60, "em", "steps", 50, 400.0, 380.0, 420.0],
     ], [])
     new = _write(tmp_path / "n", [
         [40, "em", "distance", 50, 209.9, 200.0, 220.0],      # inside
@@ -100,14 +101,18 @@ def test_compare_means_inside_overlap_and_missing(tmp_path):
         [40, "em", "final_explored", 5, 0.9, 0.869, 0.93],    # 5 of 50 trials: the intervals overlap
         [40, "em", "decision_time_mean_s", 50, 1.0, 0.9, 1.1],
         [40, "em", "trials_done", 50, 3.0, "", ""],
+        [60, "em", "steps", 1, 900.0, "", ""],                # one trial of 50: no interval, not compared
     ], [])
     cmp = compare_reports(committed, new)
     by = {(m.map_size, m.quantity): m for m in cmp.means}
-    assert set(by) == {(40.0, "distance"), (40.0, "steps"), (40.0, "final_explored"), (60.0, "distance")}
+    assert set(by) == {(40.0, "distance"), (40.0, "steps"), (40.0, "final_explored"), (60.0, "distance"),
+                       (60.0, "steps")}
     assert by[40.0, "distance"].agrees and by[40.0, "distance"].rule == "inside"
     assert not by[40.0, "steps"].agrees and "outside" in by[40.0, "steps"].note
     assert by[40.0, "final_explored"].agrees and by[40.0, "final_explored"].rule == "overlap"
     assert not by[60.0, "distance"].agrees and by[60.0, "distance"].note == "missing from the new report"
+    assert by[60.0, "steps"].agrees is None and "too few trials to compare (1 of 50" in by[60.0, "steps"].note
+    assert cmp.too_few_trials == [by[60.0, "steps"]] and cmp.counts()["too_few_trials"] == 1
     assert [d.quantity for d in cmp.differences] == ["steps", "distance"]
     assert not cmp.agrees
     _edit(new / "summary.csv", {"quantity": "final_explored"}, {"ci95_low": "0.8705"})  # no overlap any more
@@ -175,7 +180,8 @@ def test_reproduce_tiny_plan_partial_grown_agrees_and_a_changed_number_differs(t
     res = invoke("reproduce", "nope", "--out", str(out))
     assert res.exit_code == 2 and "unknown plan 'nope'" in res.stderr and not out.exists()
 
-    # a partial check: one trial per run; every verdict has too few pairs, and says so
+    # a partial check: one trial per run; every mean has too few trials and every verdict too few
+    # pairs, and it says so
     res = invoke("reproduce", str(tiny), "--out", str(out), "--trials", "1", "--executor", "serial", "--json")
     assert res.exit_code == 0, res.stdout + res.stderr
     doc = json.loads(res.stdout)
@@ -183,6 +189,7 @@ def test_reproduce_tiny_plan_partial_grown_agrees_and_a_changed_number_differs(t
     assert doc["counts"]["too_few_pairs"] == doc["counts"]["verdicts"]
     assert all("too few pairs to compare (1 of 2" in line for line in doc["too_few_pairs"])
     assert {m["n"] for m in doc["means"]} == {1}
+    assert doc["counts"]["too_few_trials"] == doc["counts"]["means"] > 0
 
     # the same command without --trials grows the folder to the plan's count, and everything agrees
     res = invoke("reproduce", str(tiny), "--out", str(out), "--executor", "serial")
