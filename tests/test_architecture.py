@@ -138,6 +138,7 @@ STATIONS = {
     "report": (("bench.report",), frozenset({"bench.report", "bench.report.build", "bench.report.load",
                                              "bench.report.stats", "bench.report.spec"})),
     "reference": (("bench.reference",), frozenset({"bench.reference"})),
+    "reproduce": (("bench.reproduce",), frozenset({"bench.reproduce"})),
     "learn": (("bench.learn",), frozenset({"bench.learn.dataset", "bench.learn.training", "bench.learn.dagger"})),
     "tools": (("bench.tools",), frozenset()),
     "view": (("bench.viewer",), frozenset({"bench.viewer"})),
