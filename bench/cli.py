@@ -25,6 +25,8 @@ from rich.console import Console
 from typer.core import TyperGroup
 
 from bench.errors import BenchError
+from bench.report.spec import MARGIN as REPORT_MARGIN
+from bench.report.spec import Style as ReportStyle
 
 PROG = "explore-bench"
 
@@ -469,12 +471,18 @@ def report(
     run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", help="Run folders (same seed and profile)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Report folder (default: <first RUN_DIR>/report)."),
     rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Also write the aggregated curves to report.rrd."),
-    figure_width: float = typer.Option(7.16, "--figure-width", metavar="INCHES",
-                                       help="Figure width (default: 7.16, an IEEE two-column text width)."),
-    font_size: float = typer.Option(8.0, "--font-size", metavar="PT", help="Base font size of the figures."),
+    figure_width: float = typer.Option(ReportStyle.width_in, "--figure-width", metavar="INCHES",
+                                       help="Figure width (default: 7.16, an IEEE two-column text width; "
+                                            "3.5: one column)."),
+    font_size: float = typer.Option(ReportStyle.font_size, "--font-size", metavar="PT",
+                                    help="Base font size of the figures."),
     reference: Optional[str] = typer.Option(None, "--reference", metavar="POLICY",
                                             help="Policy of the paired comparisons (default: em if present, else "
                                                  "the first policy)."),
+    margin: float = typer.Option(REPORT_MARGIN, "--margin", metavar="FRACTION",
+                                 help="Equivalence margin of the paired TOST, a fraction of the reference's mean."),
+    log_y: bool = typer.Option(ReportStyle.log_y, "--log-y/--linear-y",
+                               help="Fig. 6 (final uncertainty by map size) on a log y axis."),
 ) -> None:
     """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against a reference."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -492,7 +500,7 @@ def report(
             progress.advance(task)
 
         result = build_report(run_dirs, out, rrd=rrd, progress=stage, figure_width=figure_width,
-                              font_size=font_size, reference=reference)
+                              font_size=font_size, reference=reference, margin=margin, log_y=log_y)
     for note in result.notes:
         err.print(f"note: {note}", soft_wrap=True, markup=False, highlight=False)
     typer.echo(f"report folder: {result.out} ({len(result.files)} files; summary {result.out / 'summary.md'})")

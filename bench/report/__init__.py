@@ -10,10 +10,15 @@
   every other map size present;
 * ``fig4d_decision_time.{png,svg}``: mean decision time against map size per policy, log scale;
 * ``fig5_entropy_vs_distance.{png,svg}``: map entropy against distance on 60, 80 and 100 m maps;
-* ``fig6_uncertainty_by_size.{png,svg}``: final landmark and pose uncertainty by map size and policy;
+* ``fig6_uncertainty_by_size.{png,svg}``: final landmark and pose uncertainty by map size and policy
+  (``--log-y``: on a log axis);
+* ``fig3_policies_one_map.{png,svg}``: the paper's Fig. 3 counterpart, one map (the lowest trial of
+  the smallest map size that the most policies finished) with each policy's estimated and true
+  trajectory and decision goals side by side;
 * ``summary.md``, ``summary.csv``, ``paired.csv``: per map size and policy the final metrics with
   95 % confidence intervals, distance and steps to the explored target, decisions per trial,
-  decision time median and 90th percentile; and the paired differences of every policy against EM;
+  decision time median and 90th percentile; and the paired differences of every policy against EM
+  with an equivalence test (TOST at ``--margin`` times EM's mean) and a verdict;
 * ``report.rrd``: the aggregated curves as Rerun scalar series (``rerun rrd verify`` passes).
 
 Statistics (the functions are public so that the tests can check them by hand):
@@ -30,6 +35,10 @@ Statistics (the functions are public so that the tests can check them by hand):
   differences dropped), each raw and Holm-adjusted across every comparison of the report. Fewer
   than 10 pairs: a warning in summary.md and on the terminal. Per-trial quantities (mean decision
   time) are reduced per trial, then over trials. See ``bench.report.stats``.
+* Equivalence: two one-sided paired t-tests against +-delta, delta = margin * |reference mean over
+  the pairs|; verdict "equivalent" when the 90 % paired t interval lies inside (-delta, delta),
+  else "worse" / "better" when the 95 % interval lies wholly on that side of 0, else
+  "inconclusive". See ``bench.report.stats.verdict``.
 
 Several run folders are merged when they describe the same worlds: same profile, root seed and
 (policy-independent) config per map size, so trial k of one run is the same world as trial k of the
@@ -45,15 +54,19 @@ from typing import Any
 #: nothing else: the submodules are imported when a name is first used, so pure statistics never
 #: pay for pyarrow, matplotlib or rerun (issue 23, "light contracts").
 _HOMES = {
-    "aggregate": ("Curve", "SummaryRow", "axis_grid", "curve", "paired_all", "summarize"),
-    "build": ("ReportResult", "build_report"),
-    "figures": ("fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_uncertainty_sizes"),
-    "load": ("ReportData", "ReportError", "Trace", "load_runs", "order_policies", "ranges"),
+    "aggregate": ("Curve", "Estimate", "FigureData", "SummaryRow", "axis_grid", "curve", "estimate", "figure_data",
+                  "paired_all", "summarize"),
+    "build": ("ReportResult", "build_report", "draw_figures"),
+    "figures": ("fig_curves", "fig_decision_time", "fig_entropy_sizes", "fig_map_trial", "fig_uncertainty_sizes"),
+    "load": ("Example", "ReportData", "ReportError", "Trace", "load_example", "load_map_trial", "load_runs",
+             "order_policies", "ranges"),
     "rrd": ("write_rrd",),
-    "spec": ("APPLICATION_ID", "COLORS", "CURVES", "FIG4D_SIZES", "FIG5_SIZES", "FINALS", "GRID_POINTS", "PAIRED",
-             "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE", "color"),
-    "stats": ("FEW_PAIRS", "LEVEL", "Paired", "adjust", "band", "first_crossing", "hold_resample", "holm",
-              "paired_difference", "paired_t", "t_interval", "wilcoxon_p"),
+    "spec": ("APPLICATION_ID", "COLORS", "CURVES", "FIG4D_SIZES", "FIG5_SIZES", "FINALS", "GRID_POINTS",
+             "HIGHER_IS_BETTER", "MARGIN", "PAIRED", "POLICY_ORDER", "POLICY_SECTIONS", "RANGES", "REFERENCE",
+             "SPARE_COLORS", "Style", "color", "colors"),
+    "stats": ("ALPHA", "FEW_PAIRS", "LEVEL", "VERDICTS", "Equivalence", "Paired", "adjust", "band", "equivalence",
+              "first_crossing", "hold_resample", "holm", "paired_difference", "paired_t", "t_interval", "verdict",
+              "wilcoxon_p"),
     "tables": ("write_tables",),
 }
 _WHERE = {name: module for module, names in _HOMES.items() for name in names}

@@ -1,15 +1,27 @@
-"""Aggregation: curves over trials, the per-size summary rows, the paired comparisons."""
+"""Aggregation: curves over trials, the per-size summary rows, the paired comparisons, and every
+number a figure draws (``FigureData``: curves and intervals; ``figures.py`` only draws them, the
+split of rliable's ``get_interval_estimates`` / ``plot_interval_estimates``)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.report.load import ReportData
+from bench.report.load import Example, ReportData
 from bench.report.load import ranges as _ranges
-from bench.report.spec import FINALS, GRID_POINTS, PAIRED, RANGES, REFERENCE
+from bench.report.spec import (
+    CURVES,
+    FIG4D_SIZES,
+    FINALS,
+    GRID_POINTS,
+    HIGHER_IS_BETTER,
+    MARGIN,
+    PAIRED,
+    RANGES,
+    REFERENCE,
+)
 from bench.report.stats import (
     FEW_PAIRS,
     UNBOUNDED,
@@ -95,10 +107,12 @@ def summarize(data: ReportData) -> list[SummaryRow]:
     return rows
 
 
-def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paired], list[str]]:
+def paired_all(data: ReportData, reference: str = REFERENCE,
+               margin: float = MARGIN) -> tuple[list[Paired], list[str]]:
     """Every policy against ``reference`` at every map size, for every quantity of PAIRED, with the
-    p-values Holm-adjusted across all of these comparisons; notes for left-out trials and for
-    comparisons on fewer than FEW_PAIRS pairs."""
+    p-values Holm-adjusted across all of these comparisons and the equivalence verdict at
+    ``margin`` (a fraction of the reference's mean); notes for left-out trials and for comparisons
+    on fewer than FEW_PAIRS pairs."""
     out, notes = [], []
     for size in data.sizes:
         pols = data.policies(size)
@@ -110,7 +124,8 @@ def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paire
                 continue
             for q in PAIRED:
                 out.append(paired_difference(data.values(size, pol, q), data.values(size, reference, q),
-                                             map_size=size, policy=pol, reference_name=reference, quantity=q))
+                                             map_size=size, policy=pol, reference_name=reference, quantity=q,
+                                             margin=margin, lower_is_better=q not in HIGHER_IS_BETTER))
             p = out[-len(PAIRED)]
             if p.left_out:
                 notes.append(f"{size:g} m {pol} vs {reference}: trials {_ranges(p.left_out)} finished for only one "
@@ -125,4 +140,71 @@ def paired_all(data: ReportData, reference: str = REFERENCE) -> tuple[list[Paire
         notes.append(f"fewer than {FEW_PAIRS} pairs at {where}: intervals and p-values there are rough")
     return adjust(out), notes
 
+
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A mean over trials with its Student-t 95 % interval (clipped to the quantity's range; NaN
+    bounds for one trial) and the per-trial values it is made of."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+    values: tuple[float, ...]
+
+
+def estimate(values: list[float], quantity: str) -> Estimate:
+    v = [float(a) for a in values if math.isfinite(float(a))]
+    m, lo, hi, n = t_interval(v, bounds=RANGES.get(quantity, UNBOUNDED))
+    return Estimate(m, lo, hi, n, tuple(v))
+
+
+#: The two quantities of Fig. 6.
+FIG6_QUANTITIES = ("final_landmark_uncertainty", "final_max_pose_uncertainty")
+BYS = ("step", "distance")
+
+
+@dataclass
+class FigureData:
+    """Everything the figures draw, computed here once: per map size the curves of every metric of
+    CURVES against step and distance (``curves[size][by][metric][policy]``), the per-size decision
+    time of each policy (``decision_time[policy][size]``: the interval over trials of the trial
+    means, trials with decisions only), the final uncertainties of Fig. 6 (``finals[q][policy][size]``),
+    and the example trajectories (``examples`` for Fig. 5, ``map_trial`` for the Fig. 3 counterpart:
+    one trial of one size, every policy)."""
+
+    curves: dict[float, dict[str, dict[str, dict[str, Curve]]]] = field(default_factory=dict)
+    decision_time: dict[str, dict[float, Estimate]] = field(default_factory=dict)
+    finals: dict[str, dict[str, dict[float, Estimate]]] = field(default_factory=dict)
+    examples: dict[float, Example] = field(default_factory=dict)
+    map_trial: dict[str, Example] = field(default_factory=dict)
+
+
+def figure_data(data: ReportData, examples: dict[float, Example] | None = None,
+                map_trial: dict[str, Example] | None = None) -> FigureData:
+    """The curves and intervals of every figure (see ``FigureData``)."""
+    fd = FigureData(examples=dict(examples or {}), map_trial=dict(map_trial or {}))
+    for size in data.sizes:
+        per_by: dict[str, dict[str, dict[str, Curve]]] = {}
+        for by in BYS:
+            grid = axis_grid(data, size, by)
+            per_by[by] = {metric: {pol: cv for pol in data.policies(size)
+                                   if (cv := curve(data, size, pol, metric, by, grid)) is not None}
+                          for metric, _ in CURVES}
+        fd.curves[size] = per_by
+    sizes = sorted(set(FIG4D_SIZES) | set(data.sizes))
+    for pol in data.policies():
+        per_size = {}
+        for size in sizes:
+            # one value per trial (its mean decision time), then the interval over trials
+            per_trial = [v for v in data.values(size, pol, "decision_time_mean_s").values() if v > 0]
+            if per_trial:
+                per_size[size] = estimate(per_trial, "decision_time_mean_s")
+        fd.decision_time[pol] = per_size
+    for q in FIG6_QUANTITIES:
+        fd.finals[q] = {pol: {size: estimate(list(vals.values()), q) for size in data.sizes
+                              if (vals := data.values(size, pol, q))} for pol in data.policies()}
+    return fd
 

@@ -277,13 +277,15 @@ def _groups(cols: dict[str, np.ndarray]) -> list[tuple[tuple[float, int, str], n
 
 @dataclass
 class Example:
-    """One trial's path for an example map (Fig. 5a, c, e): estimated and true positions per step."""
+    """One trial's path for an example map (Fig. 5a, c, e and the Fig. 3 counterpart): estimated and
+    true positions per step and the goal of every decision (the tables hold no landmark estimates)."""
 
     map_size: float
     policy: str
     trial: int
     xy: np.ndarray       # (T, 2) estimated
     true_xy: np.ndarray  # (T, 2)
+    goals: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (K, 2) decision goals, in order
 
 
 #: Whose trial shows an example map: the learned policies first, as in the paper (GCN).
@@ -297,14 +299,40 @@ def load_example(data: ReportData, size: float) -> Example | None:
         return None
     policy = next((p for p in EXAMPLE_PREFERENCE if p in pols), pols[0])
     trial = min(k[1] for k in data.trials if k[0] == size and k[2] == policy)
+    return _load_path(data, size, trial, policy)
+
+
+def load_map_trial(data: ReportData, size: float | None = None, trial: int | None = None) -> dict[str, Example]:
+    """Every policy's path in one trial (the Fig. 3 counterpart): at ``size`` (default: the smallest
+    map size), ``trial`` (default: the lowest trial finished by the most policies there); policy ->
+    Example, in plot order, for the policies that finished it."""
+    if size is None:
+        size = data.sizes[0]
+    done = [k for k in data.trials if k[0] == size]
+    if not done:
+        return {}
+    if trial is None:
+        counts: dict[int, int] = {}
+        for k in done:
+            counts[k[1]] = counts.get(k[1], 0) + 1
+        trial = min(counts, key=lambda t: (-counts[t], t))
+    pols = [p for p in data.policies(size) if (size, trial, p) in data.trials]
+    return {p: _load_path(data, size, trial, p) for p in pols}
+
+
+def _load_path(data: ReportData, size: float, trial: int, policy: str) -> Example:
     run = data.trials[(size, trial, policy)]["run"]
     path = next(Path(r["path"]) for r in data.runs if Path(r["path"]).name == run)
     import pyarrow.compute as pc
 
-    table = read_table(path, "steps", ["map_size", "trial", "policy", "step", "x", "y", "true_x", "true_y"])
-    mask = pc.and_(pc.and_(pc.equal(table["map_size"], size), pc.equal(table["trial"], trial)),
-                   pc.equal(table["policy"], policy))
-    t = table.filter(mask).sort_by("step")
-    col = {c: t.column(c).to_numpy() for c in ("x", "y", "true_x", "true_y")}
+    def rows(name: str, order: str, cols: list[str]) -> dict[str, np.ndarray]:
+        table = read_table(path, name, ["map_size", "trial", "policy", order, *cols])
+        mask = pc.and_(pc.and_(pc.equal(table["map_size"], size), pc.equal(table["trial"], trial)),
+                       pc.equal(table["policy"], policy))
+        t = table.filter(mask).sort_by(order)
+        return {c: t.column(c).to_numpy().astype(float) for c in cols}
+
+    col = rows("steps", "step", ["x", "y", "true_x", "true_y"])
+    dec = rows("decisions", "decision", ["goal_x", "goal_y"])
     return Example(size, policy, trial, np.column_stack([col["x"], col["y"]]),
-                   np.column_stack([col["true_x"], col["true_y"]]))
+                   np.column_stack([col["true_x"], col["true_y"]]), np.column_stack([dec["goal_x"], dec["goal_y"]]))

@@ -9,6 +9,10 @@ One coherent choice for every interval and test (docs/design.md, "Reports"):
   also Holm-adjusted across all the comparisons of one report (``holm``). A percentile bootstrap
   under-covers at the small n of large maps (about 76 % at n = 3 and 86 % at n = 6 for normal
   differences): the t interval holds its 95 % (tests/bench/test_report_stats.py simulates both).
+* Equivalence (``equivalence``): two one-sided paired t-tests (TOST) against a margin of
+  ``margin`` times the reference's mean over the pairs; the verdict "equivalent", "worse",
+  "better" or "inconclusive" (``verdict``) is per comparison at ``1 - LEVEL``, and the TOST p-value
+  is also Holm-adjusted across the report's comparisons (docs/design.md, "Reports").
 * Per-trial quantities (a trial's mean decision time) are reduced per trial first, then over trials.
 * Fewer than ``FEW_PAIRS`` pairs: the report warns that intervals and tests are rough.
 """
@@ -18,16 +22,21 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from bench.report.spec import REFERENCE
+from bench.report.spec import MARGIN, REFERENCE
 
 #: Fewer pairs than this: intervals and p-values are rough, and the report says so.
 FEW_PAIRS = 10
 
 #: The confidence level of every interval of the report.
 LEVEL = 0.95
+#: The level of each one-sided test of the equivalence test (TOST): 1 - LEVEL.
+ALPHA = 1 - LEVEL
+Verdict = Literal["equivalent", "worse", "better", "inconclusive"]
+VERDICTS: tuple[Verdict, ...] = ("equivalent", "worse", "better", "inconclusive")
 Bounds = tuple[float, float]
 UNBOUNDED: Bounds = (-math.inf, math.inf)
 
@@ -152,6 +161,13 @@ class Paired:
     p_wilcoxon: float      # Wilcoxon signed-rank, two-sided
     p_t_holm: float = math.nan         # Holm-adjusted across the report's comparisons (``adjust``)
     p_wilcoxon_holm: float = math.nan
+    margin: float = math.nan           # the equivalence margin as a fraction of |reference mean|
+    delta: float = math.nan            # ... in the quantity's unit: margin * |mean of the reference's values|
+    tost_low: float = math.nan         # the (1 - 2 ALPHA) = 90 % paired t interval of the mean difference
+    tost_high: float = math.nan
+    p_tost: float = math.nan           # max of the two one-sided p-values
+    p_tost_holm: float = math.nan      # Holm-adjusted across the report's comparisons
+    verdict: Verdict = "inconclusive"
 
     @property
     def n(self) -> int:
@@ -164,14 +180,74 @@ def adjust(pairs: Sequence[Paired]) -> list[Paired]:
 
     t = holm([p.p_t for p in pairs])
     w = holm([p.p_wilcoxon for p in pairs])
-    return [replace(p, p_t_holm=a, p_wilcoxon_holm=b) for p, a, b in zip(pairs, t, w)]
+    e = holm([p.p_tost for p in pairs])
+    return [replace(p, p_t_holm=a, p_wilcoxon_holm=b, p_tost_holm=c) for p, a, b, c in zip(pairs, t, w, e)]
+
+
+@dataclass(frozen=True)
+class Equivalence:
+    """The equivalence test of one set of paired differences against the margin +-``delta``."""
+
+    delta: float
+    low: float        # the (1 - 2 alpha) paired t interval of the mean difference
+    high: float
+    p_lower: float    # H0: mean <= -delta (scipy ttest_1samp of d + delta, alternative="greater")
+    p_upper: float    # H0: mean >= +delta (ttest_1samp of d - delta, alternative="less")
+
+    @property
+    def p(self) -> float:
+        """The TOST p-value: equivalence at level alpha when p < alpha (both one-sided tests reject)."""
+        return max(self.p_lower, self.p_upper)
+
+    def equivalent(self) -> bool:
+        """Whether the (1 - 2 alpha) interval lies strictly inside (-delta, +delta), which is the same
+        as both one-sided tests rejecting at alpha (also when every difference is the same)."""
+        return math.isfinite(self.low) and -self.delta < self.low and self.high < self.delta
+
+
+def equivalence(d: Sequence[float] | np.ndarray, delta: float, alpha: float = ALPHA) -> Equivalence:
+    """Two one-sided paired t-tests of the differences ``d`` against the margin +-``delta`` (an
+    absolute amount, >= 0). NaN for fewer than 2 values; with no spread the p-values are 0 or 1 by
+    where the common difference lies."""
+    from scipy import stats
+
+    v = np.asarray(d, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size < 2 or not math.isfinite(delta):
+        return Equivalence(delta, math.nan, math.nan, math.nan, math.nan)
+    lo, hi, _ = paired_t(v, level=1 - 2 * alpha)
+    if float(v.std(ddof=1)) > 0:
+        p_lower = float(stats.ttest_1samp(v + delta, 0.0, alternative="greater").pvalue)
+        p_upper = float(stats.ttest_1samp(v - delta, 0.0, alternative="less").pvalue)
+    else:
+        m = float(v.mean())
+        p_lower, p_upper = (0.0 if m > -delta else 1.0), (0.0 if m < delta else 1.0)
+    return Equivalence(delta, lo, hi, p_lower, p_upper)
+
+
+def verdict(eq: Equivalence, ci_low: float, ci_high: float, lower_is_better: bool = True) -> Verdict:
+    """The verdict of one comparison, policy minus reference: "equivalent" when the TOST shows
+    equivalence (``Equivalence.equivalent``); else "worse" or "better" when the 95 % paired
+    interval [ci_low, ci_high] lies wholly on one side of 0 (above 0 is worse for a quantity where
+    lower is better); else "inconclusive" (too few pairs, too much spread for the margin)."""
+    if eq.equivalent():
+        return "equivalent"
+    if not (math.isfinite(ci_low) and math.isfinite(ci_high)):
+        return "inconclusive"
+    if ci_low > 0:
+        return "worse" if lower_is_better else "better"
+    if ci_high < 0:
+        return "better" if lower_is_better else "worse"
+    return "inconclusive"
 
 
 def paired_difference(values: Mapping[int, float], reference: Mapping[int, float], *, map_size: float = math.nan,
-                      policy: str = "", reference_name: str = REFERENCE, quantity: str = "") -> Paired:
+                      policy: str = "", reference_name: str = REFERENCE, quantity: str = "",
+                      margin: float = MARGIN, lower_is_better: bool = True) -> Paired:
     """Pair ``values`` (trial index -> value of the policy) with ``reference`` (trial index -> value
     of the reference policy) by trial index; a trial in only one of them, or NaN on either side,
-    is left out and listed."""
+    is left out and listed. The equivalence margin is ``margin`` times |mean of the reference's
+    values over the pairs|."""
     def finite(m: Mapping[int, float]) -> set[int]:
         return {int(k) for k, v in m.items() if v is not None and math.isfinite(float(v))}
 
@@ -182,8 +258,11 @@ def paired_difference(values: Mapping[int, float], reference: Mapping[int, float
     mean = float(d.mean()) if d.size else math.nan
     lo, hi, p_t = paired_t(d)
     p = wilcoxon_p(d) if d.size else math.nan
+    ref_mean = float(np.mean([float(reference[k]) for k in common])) if common else math.nan
+    eq = equivalence(d, margin * abs(ref_mean))
     return Paired(map_size, policy, reference_name, quantity, tuple(common), tuple(float(x) for x in d), left_out,
-                  mean, lo, hi, p_t, p)
+                  mean, lo, hi, p_t, p, margin=margin, delta=eq.delta, tost_low=eq.low, tost_high=eq.high,
+                  p_tost=eq.p, verdict=verdict(eq, lo, hi, lower_is_better))
 
 
 def first_crossing(explored: np.ndarray, target: float) -> int | None:

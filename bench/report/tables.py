@@ -9,7 +9,7 @@ from pathlib import Path
 from bench.files import atomic_path, atomic_write_text
 from bench.report.aggregate import SummaryRow, _ranges
 from bench.report.load import ReportData
-from bench.report.spec import FINALS, REFERENCE
+from bench.report.spec import FINALS, HIGHER_IS_BETTER, REFERENCE
 from bench.report.stats import FEW_PAIRS, Paired
 
 
@@ -50,11 +50,13 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
     with atomic_path(out / "paired.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["map_size", "policy", "reference", "quantity", "n_pairs", "mean_difference", "t_ci95_low",
-                    "t_ci95_high", "t_p", "t_p_holm", "wilcoxon_p", "wilcoxon_p_holm", "left_out_trials"])
+                    "t_ci95_high", "t_p", "t_p_holm", "wilcoxon_p", "wilcoxon_p_holm", "left_out_trials",
+                    "margin", "margin_abs", "t_ci90_low", "t_ci90_high", "tost_p", "tost_p_holm", "verdict"])
         for p in pairs:
             w.writerow([f"{p.map_size:g}", p.policy, p.reference, p.quantity, p.n, _c(p.mean), _c(p.ci_low),
                         _c(p.ci_high), _c(p.p_t), _c(p.p_t_holm), _c(p.p_wilcoxon), _c(p.p_wilcoxon_holm),
-                        " ".join(str(k) for k in p.left_out)])
+                        " ".join(str(k) for k in p.left_out), _c(p.margin), _c(p.delta), _c(p.tost_low),
+                        _c(p.tost_high), _c(p.p_tost), _c(p.p_tost_holm), p.verdict])
 
     md = ["# explore-bench report", ""]
     md.append("Runs (tables only):")
@@ -89,18 +91,24 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
             md += ["", f"Paired differences against {data.label(reference)} (policy − {reference}, same trial index): "
                    "mean with "
                    "the paired t 95 % interval; paired t-test and Wilcoxon signed-rank p-values, each also "
-                   f"Holm-adjusted across all {len(pairs)} comparisons of this report (adj.).", ""]
+                   f"Holm-adjusted across all {len(pairs)} comparisons of this report (adj.). "
+                   f"Equivalence: two one-sided paired t-tests (TOST) against ± {_f(100 * pairs[0].margin, 3)} % of "
+                   f"{reference}'s mean (the margin ±δ in the quantity's unit, the 90 % paired t interval, the TOST "
+                   "p-value raw and Holm-adjusted). Verdict, per comparison at α = 0.05: *equivalent* when the 90 % "
+                   "interval lies inside ±δ; else *worse* / *better* when the 95 % interval lies wholly on the "
+                   f"worse / better side of 0 ({_direction(mine)}); else *inconclusive*.", ""]
             if any(p.n < FEW_PAIRS for p in mine):
                 md += [f"> **Warning:** fewer than {FEW_PAIRS} pairs here: the intervals and p-values are rough.",
                        ""]
             md.append("| policy | quantity | pairs | mean difference [95 % CI] | t p (adj.) | Wilcoxon p (adj.) "
-                      "| left out |")
-            md.append("|---|---|---|---|---|---|---|")
+                      "| ±δ | 90 % CI | TOST p (adj.) | verdict | left out |")
+            md.append("|---|---|---|---|---|---|---|---|---|---|---|")
             for p in mine:
                 md.append(f"| {data.label(p.policy)} | {label[p.quantity]} | {p.n} | {_f(p.mean)} "
                           f"[{_f(p.ci_low)}, {_f(p.ci_high)}] | {_p(p.p_t)} ({_p(p.p_t_holm)}) | "
-                          f"{_p(p.p_wilcoxon)} ({_p(p.p_wilcoxon_holm)}) | "
-                          f"{_ranges(p.left_out) if p.left_out else '–'} |")
+                          f"{_p(p.p_wilcoxon)} ({_p(p.p_wilcoxon_holm)}) | {_f(p.delta)} | "
+                          f"[{_f(p.tost_low)}, {_f(p.tost_high)}] | {_p(p.p_tost)} ({_p(p.p_tost_holm)}) | "
+                          f"{p.verdict} | {_ranges(p.left_out) if p.left_out else '–'} |")
         md.append("")
     if data.simulator:
         md += [f"[sim]: {', '.join(sorted(data.simulator))} read the true simulator (the ground truth), not only "
@@ -111,6 +119,12 @@ def write_tables(data: ReportData, rows: list[SummaryRow], pairs: list[Paired], 
           ["- [summary.csv](summary.csv), [paired.csv](paired.csv)" + (", report.rrd" if rrd else ""), ""]
     atomic_write_text(out / "summary.md", "\n".join(md))
     return [out / "summary.md", out / "summary.csv", out / "paired.csv"]
+
+
+def _direction(pairs: list[Paired]) -> str:
+    higher = sorted({p.quantity for p in pairs} & HIGHER_IS_BETTER)
+    return "lower is better for every quantity here" if not higher else \
+        f"higher is better for {', '.join(higher)}, lower for the others"
 
 
 def _c(v: float) -> str:

@@ -374,3 +374,24 @@ def test_trials_an_interrupted_run_has_not_run_are_one_note_per_size_and_policy(
     assert "40 m random: trials 0-1 not run yet (the run was interrupted); left out" in data.notes
     assert not any("random" in n and "pending" in n for n in data.notes)
     assert R.ranges([5, 0, 1, 2, 9, 10]) == "0-2,5,9-10"
+
+
+def test_the_equivalence_margin_reaches_paired_csv_and_summary_md(tiny_runs, tmp_path):
+    run40, _ = tiny_runs
+    data = R.load_runs([run40])
+    pairs, _ = R.paired_all(data, margin=0.3)
+    out = tmp_path / "tables"
+    out.mkdir()
+    R.write_tables(data, R.summarize(data), pairs, [], out, [])
+    rows = _csv(out / "paired.csv")
+    assert {r["quantity"] for r in rows} == set(R.PAIRED) and "distance" in R.PAIRED
+    trials = pq.read_table(run40 / "trials.parquet").to_pylist()
+    em = np.mean([t["distance"] for t in trials if t["policy"] == "em"])
+    near = [r for r in rows if r["policy"] == "nearest" and r["quantity"] == "distance"][0]
+    assert float(near["margin"]) == 0.3 and float(near["margin_abs"]) == pytest.approx(0.3 * em, rel=1e-12)
+    assert {r["verdict"] for r in rows} <= set(R.VERDICTS)
+    md = (out / "summary.md").read_text()
+    assert "TOST" in md and "± 30 % of em's mean" in md and f"| {near['verdict']} |" in md
+    assert "--margin must be in (0, 1]" in _bad(str(run40), "--margin", "0", "--out", str(tmp_path / "r"))
+    assert "--margin must be in (0, 1]" in _bad(str(run40), "--margin", "1.5", "--out", str(tmp_path / "r"))
+    assert not (tmp_path / "r").exists()

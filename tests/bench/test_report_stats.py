@@ -101,3 +101,80 @@ def test_paired_t_interval_covers_95_percent_where_a_percentile_bootstrap_does_n
     if n <= 6:
         assert boot_cov < 0.9, boot_cov
     assert boot_cov < t_cov
+
+
+# -- equivalence (TOST) against a hand computation with scipy ------------------------------------------
+def _tost_by_hand(d: np.ndarray, delta: float) -> tuple[float, float, float, float]:
+    """Independent reference: the two one-sided t-tests on shifted differences, and the 90 % interval."""
+    p_lower = stats.ttest_1samp(d + delta, 0.0, alternative="greater").pvalue   # H0: mean <= -delta
+    p_upper = stats.ttest_1samp(d - delta, 0.0, alternative="less").pvalue      # H0: mean >= +delta
+    ci = stats.ttest_1samp(d, 0.0).confidence_interval(0.90)
+    return float(p_lower), float(p_upper), float(ci.low), float(ci.high)
+
+
+def _verdict_by_hand(d: np.ndarray, ref: np.ndarray, margin: float) -> str:
+    delta = margin * abs(float(ref.mean()))
+    p_lower, p_upper, _, _ = _tost_by_hand(d, delta)
+    if max(p_lower, p_upper) < 0.05:
+        return "equivalent"
+    ci = stats.ttest_1samp(d, 0.0).confidence_interval(0.95)
+    if ci.low > 0:
+        return "worse"
+    if ci.high < 0:
+        return "better"
+    return "inconclusive"
+
+
+#: Synthetic pairs, one per verdict: reference values near 10, so the 15 % margin is about +-1.5.
+_REF = 10.0 + np.array([0.4, -0.3, 0.1, 0.6, -0.5, 0.2, -0.1, 0.3, -0.2, 0.0, 0.5, -0.4])
+_NOISE = np.array([0.21, -0.35, 0.12, 0.48, -0.27, 0.05, -0.44, 0.31, -0.08, 0.19, -0.15, 0.33])
+CASES = {
+    "equivalent": 0.2 + 0.5 * _NOISE,      # small shift, tight: the 90 % interval inside +-1.5
+    "worse": 3.0 + 0.5 * _NOISE,           # clearly above: the 95 % interval above 0, outside the margin
+    "better": -3.0 + 0.5 * _NOISE,         # lower is better
+    "inconclusive": 0.5 + 6.0 * _NOISE,    # too spread to say either
+}
+
+
+@pytest.mark.parametrize("expected", list(CASES))
+def test_tost_and_verdict_against_scipy_by_hand(expected):
+    d = CASES[expected]
+    policy = {k: float(r + x) for k, (r, x) in enumerate(zip(_REF, d))}
+    reference = {k: float(r) for k, r in enumerate(_REF)}
+    p = R.paired_difference(policy, reference, quantity="q", margin=0.15)
+    delta = 0.15 * abs(float(_REF.mean()))
+    p_lower, p_upper, lo90, hi90 = _tost_by_hand(np.asarray(p.differences), delta)
+    assert p.delta == pytest.approx(delta, rel=1e-12) and p.margin == 0.15
+    assert p.p_tost == pytest.approx(max(p_lower, p_upper), rel=1e-9)
+    assert (p.tost_low, p.tost_high) == (pytest.approx(lo90, rel=1e-9), pytest.approx(hi90, rel=1e-9))
+    # the interval rule and the two-tests rule are the same rule
+    assert (p.p_tost < 0.05) == (-delta < p.tost_low and p.tost_high < delta)
+    assert p.verdict == _verdict_by_hand(np.asarray(p.differences), _REF, 0.15) == expected
+
+
+def test_the_verdict_turns_with_the_direction_and_the_margin():
+    d = CASES["worse"]
+    eq = R.equivalence(d, 1.5)
+    lo, hi, _ = R.paired_t(d)
+    assert R.verdict(eq, lo, hi, lower_is_better=True) == "worse"
+    assert R.verdict(eq, lo, hi, lower_is_better=False) == "better"
+    # a significant difference inside a wide margin is "equivalent", not "worse"
+    wide = R.equivalence(d, 5.0)
+    assert wide.equivalent() and R.verdict(wide, lo, hi) == "equivalent"
+    # too few pairs: inconclusive; identical policies (no spread, zero difference): equivalent
+    one = R.paired_difference({0: 1.0}, {0: 1.0}, quantity="q")
+    assert one.verdict == "inconclusive" and math.isnan(one.p_tost)
+    same = R.paired_difference({k: 2.0 for k in range(5)}, {k: 2.0 for k in range(5)}, quantity="q")
+    assert same.verdict == "equivalent" and same.p_tost == 0.0
+    # a reference mean of 0 gives a zero margin: never equivalent
+    zero = R.paired_difference({k: float(x) for k, x in enumerate(_NOISE)}, {k: 0.0 for k in range(12)})
+    assert zero.delta == 0.0 and zero.verdict == "inconclusive"
+
+
+def test_tost_p_values_are_holm_adjusted_as_one_family():
+    pairs = [R.paired_difference({k: float(r + x) for k, (r, x) in enumerate(zip(_REF, d))},
+                                 {k: float(r) for k, r in enumerate(_REF)}, quantity=name)
+             for name, d in CASES.items()]
+    adjusted = R.adjust(pairs)
+    assert [p.p_tost_holm for p in adjusted] == pytest.approx(R.holm([p.p_tost for p in pairs]))
+    assert [p.verdict for p in adjusted] == list(CASES)  # the verdict is per comparison (docs/design.md)
