@@ -89,7 +89,18 @@ def _legend(fig, handles, labels, style: Style, ncols: int | None = None) -> Non
     """One legend for the whole figure, below the panels (it covers no data)."""
     if not handles:
         return
-    per_row = ncols or max(1, min(len(labels), int(fig.get_figwidth() * 72 / (style.font_size * _EM * 14))))
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import TextToPath
+
+    fs = style.font_size - 1  # legend.fontsize
+    font = FontProperties(size=fs)
+    longest = max(TextToPath().get_text_width_height_descent(s, font, ismath=False)[0] for s in labels)
+    column_pt = longest + fs * 4.8  # handle (2 em), its padding (0.8 em) and the column spacing (2 em)
+    fits = max(1, int(fig.get_figwidth() * 72 * 0.95 / column_pt))
+    per_row = min(ncols or fits, fits, len(labels))
+    rows = math.ceil(len(labels) / per_row)
+    # the figure grows by the legend's rows beyond the first (the panels keep their size)
+    fig.set_figheight(fig.get_figheight() + (rows - 1) * fs * 1.3 / 72)
     fig.legend(handles, labels, loc="outside lower center", ncols=per_row, frameon=False)
 
 
@@ -260,7 +271,7 @@ def fig_entropy_sizes(data: ReportData, fd: FigureData, out: Path, style: Style 
         notes.append(f"fig5: no trials at {', '.join(absent)} m" + (" (left out)" if sizes else ""))
     if not sizes:
         return [], notes + ["fig5: no 60, 80 or 100 m trials in these runs (figure left out)"]
-    plt, fig, axes = _figure(style, len(sizes), 2, 0.8, extra_in=1.0)
+    plt, fig, axes = _figure(style, len(sizes), 2, 0.8 if style.width_in < NARROW_IN else 0.6, extra_in=1.0)
     palette = colors(data.policies())
     handles: dict[str, object] = {}
     for row, size in enumerate(sizes):
@@ -314,7 +325,7 @@ def fig_map_trial(data: ReportData, fd: FigureData, out: Path, style: Style = St
             continue
         pol, ex = list(paths.items())[i]
         _map_panel(ax, ex, size, palette.get(pol, "k"))
-        ax.set_title(data.label(pol))
+        ax.set_title(_wrap(data.label(pol), ax.get_position().width * fig.get_figwidth(), style.font_size))
         if i % cols == 0:
             ax.set_ylabel("y (m)")
         else:

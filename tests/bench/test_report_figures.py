@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import ast
 import itertools
+import json
+import shutil
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from bench import report as R
@@ -19,6 +23,40 @@ from tests.bench.test_report import tiny_runs  # noqa: F401  (the fixture: real 
 WIDTHS = (3.5, 7.16)
 STEMS = {"fig4abc_40m", "curves_60m", "fig4d_decision_time", "fig5_entropy_vs_distance", "fig6_uncertainty_by_size",
          "fig3_policies_one_map"}
+
+
+@pytest.fixture(scope="module")
+def crowded_runs(tiny_runs, tmp_path_factory) -> list[Path]:  # noqa: F811
+    """The tiny runs' real tables copied under other policy names and map sizes: twelve policies
+    at 40 m (plugins with long names among them) and nearest and em at 60, 80 and 100 m, so every
+    figure has its fullest layout (three rows of Fig. 5, a two-row legend)."""
+    run40, run60 = tiny_runs
+    out = tmp_path_factory.mktemp("crowded")
+
+    def copy(src: Path, name: str, rename: dict[str, str], size: float | None = None) -> Path:
+        dst = out / name
+        shutil.copytree(src, dst)
+        for t in ("trials", "steps", "decisions"):
+            tab = pq.read_table(dst / f"{t}.parquet")
+            pols = pa.array([rename.get(p, p) for p in tab.column("policy").to_pylist()], pa.string())
+            tab = tab.set_column(tab.schema.get_field_index("policy"), "policy", pols)
+            if size is not None:
+                tab = tab.set_column(tab.schema.get_field_index("map_size"), "map_size",
+                                     pa.array([size] * tab.num_rows, pa.float64()))
+            pq.write_table(tab, dst / f"{t}.parquet")
+        m = json.loads((dst / "manifest.json").read_text())
+        if size is not None:
+            m["config"] = {f"{size:g}": m["config"]["60"]}
+        m["policies"] = {rename.get(k, k): v for k, v in m.get("policies", {}).items()}
+        (dst / "manifest.json").write_text(json.dumps(m))
+        return dst
+
+    runs = [run40, copy(run40, "b", {"nearest": "gcn", "random": "gnn", "em": "my_long_plugin_policy_name"}),
+            copy(run40, "c", {"nearest": "frontier_x", "random": "plugin_two", "em": "entropy_greedy"}),
+            copy(run40, "d", {"nearest": "tenth", "random": "eleventh_policy", "em": "twelfth"})]
+    for size in (60.0, 80.0, 100.0):
+        runs += [copy(run60, f"n{size:g}", {}, size), copy(run60, f"e{size:g}", {"nearest": "em"}, size)]
+    return runs
 
 
 def _figures(run_dirs, style: R.Style) -> list[tuple[str, object]]:
@@ -54,12 +92,14 @@ def _overlap(a, b, tol: float = 0.5) -> bool:
             a.y0 + tol < b.y1 - tol and b.y0 + tol < a.y1 - tol)
 
 
+@pytest.mark.parametrize("crowded", [False, True], ids=["tiny", "crowded"])
 @pytest.mark.parametrize("width", WIDTHS)
-def test_every_figure_keeps_its_texts_inside_and_apart(tiny_runs, width, monkeypatch):  # noqa: F811
+def test_every_figure_keeps_its_texts_inside_and_apart(tiny_runs, crowded_runs, width, crowded,  # noqa: F811
+                                                       monkeypatch):
     import matplotlib.pyplot as plt
 
-    figs = _figures(list(tiny_runs), R.Style(width, 8.0))
-    assert {stem for stem, _ in figs} == STEMS
+    figs = _figures(crowded_runs if crowded else list(tiny_runs), R.Style(width, 8.0))
+    assert {stem for stem, _ in figs} == (STEMS | {"curves_80m", "curves_100m"} if crowded else STEMS)
     try:
         for stem, fig in figs:
             texts = _drawn_texts(fig, monkeypatch)
