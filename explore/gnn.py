@@ -7,14 +7,19 @@ landmark, the age of its oldest observation, the current pose's uncertainty agai
 and a landmark frontier does not see the current pose within two hops. This network keeps the same
 graph (``explore.graph.build_graph``) and reads more off it:
 
-* node inputs (``NODE_FEATURES``): node type, log-uncertainty and its difference to the current
-  pose's, distance, angle as cos/sin, occupancy, pose age, and for a landmark the min / max log
-  trace over its observer poses and the age of its oldest and newest observation; is-nearest for
-  candidate 0; all standardised with training-set statistics stored in the weights;
-* a graph context vector (``CONTEXT_FEATURES``: current / max / mean pose trace, counts) broadcast
+* node inputs (``NODE_FEATURES``): node type, uncertainty and its contrast to the current pose's,
+  distance, angle as cos/sin, occupancy, pose age, and for a landmark the min / max trace over its
+  observer poses (against the current pose's) and the age of its oldest and newest observation;
+  is-nearest for candidate 0; all standardised with training-set statistics stored in the weights;
+* a graph context vector (``CONTEXT_FEATURES``: current / max / mean pose trace, shares) broadcast
   to every node and to the readout;
-* edge inputs: edge type (odometry, measurement, nearest-frontier, frontier-landmark), log length,
+* edge inputs: edge type (odometry, measurement, nearest-frontier, frontier-landmark), length,
   time direction of an odometry edge;
+* the input set ``FEATURE_SET`` (issue 22) is scale-free or bounded by construction
+  (``INPUT_BOUNDS``: traces as s / (1 + s) and contrasts (s - s_c) / (s + s_c), ages as fractions of
+  the trajectory, distances as d / (d + 10 m), counts as shares), so that a network trained on 40 m
+  maps reads inputs of the same range on 100 m maps; weights of ``LEGACY_FEATURE_SET`` (log traces,
+  ages in steps / 100, counts) still load and are evaluated with their own inputs;
 * ``layers`` message-passing layers, each m_uv = ReLU(W h_u + V e_uv), aggregated by mean *and*
   max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
 * a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit; the policy takes the
@@ -48,18 +53,55 @@ from explore.policies import Decision, DecisionState
 from explore.weights import WeightsError, check_meta, load_state, pack, unpack
 
 FORMAT = "explore-bench-gnn/1"
-FEATURE_SET = "gnn-features/1"
-NODE_FEATURES = (
+LEGACY_FEATURE_SET = "gnn-features/1"
+"""The input set of the weights shipped before issue 22: log traces, log distances, ages in steps / 100
+and counts / 10 or / 100, which at 100 m reach 5-12 times their 40 m range."""
+FEATURE_SET = "gnn-features/2"
+"""The input set that new weights are trained with (issue 22): every input scale-free or bounded by
+construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m map."""
+ACCEPTED_FEATURE_SETS = (FEATURE_SET, LEGACY_FEATURE_SET)
+"""The input sets ``load_weights`` accepts. The legacy set stays until the shipped weights are
+retrained; then it is dropped here, and a file declaring it is refused with a line that says how
+to get new weights."""
+DISTANCE_SCALE = 10.0
+"""Metres: the distances and edge lengths of ``FEATURE_SET`` are d / (d + 10 m), two sensor ranges of
+the paper: a fixed unit, so that a metre costs the same at every map size (EM's path cost is per
+metre), with resolution over the 2-40 m of most trips (0.17-0.8) and still below 1 at 100 m."""
+LEGACY_NODE_FEATURES = (
     "is_landmark", "is_pose", "is_frontier", "is_current", "log_s1", "log_s1_minus_current",
     "log1p_distance", "cos_angle", "sin_angle", "occupancy", "age", "observer_min_log_s1_minus_current",
     "observer_max_log_s1_minus_current", "log1p_degree", "is_nearest", "newest_observation_age",
 )
-CONTEXT_FEATURES = (
+LEGACY_CONTEXT_FEATURES = (
     "log_s1_current", "log_s1_max_pose", "log_s1_mean_pose", "log_s1_min_pose", "log_s1_mean_landmark",
     "log_s1_max_landmark", "poses_per_100", "landmarks_per_10", "frontiers_per_10",
 )
-EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "log1p_length", "forward")
+LEGACY_EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "log1p_length",
+                        "forward")
+# FEATURE_SET: sq(s) = s / (1 + s) of a trace s (m^2); ct(s, s_c) = (s - s_c) / (s + s_c) against the
+# current pose's trace; ages as fractions of the trajectory (poses so far - 1); degree over the graph's
+# largest; lengths d / (d + DISTANCE_SCALE); counts as shares. Same positions as the legacy set.
+NODE_FEATURES = (
+    "is_landmark", "is_pose", "is_frontier", "is_current", "sq_s1", "ct_s1_current",
+    "distance_fraction", "cos_angle", "sin_angle", "occupancy", "age_fraction", "observer_min_ct_s1_current",
+    "observer_max_ct_s1_current", "degree_fraction", "is_nearest", "newest_observation_age_fraction",
+)
+CONTEXT_FEATURES = (
+    "sq_s1_current", "sq_s1_max_pose", "sq_s1_mean_pose", "sq_s1_min_pose", "sq_s1_mean_landmark",
+    "sq_s1_max_landmark", "observing_pose_fraction", "landmark_share", "frontier_share",
+)
+EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "length_fraction", "forward")
+FEATURE_NAMES = {LEGACY_FEATURE_SET: (LEGACY_NODE_FEATURES, LEGACY_CONTEXT_FEATURES, LEGACY_EDGE_FEATURES),
+                 FEATURE_SET: (NODE_FEATURES, CONTEXT_FEATURES, EDGE_FEATURES)}
+_SIGNED = {"ct_s1_current", "cos_angle", "sin_angle", "observer_min_ct_s1_current", "observer_max_ct_s1_current",
+           "forward"}
+INPUT_BOUNDS = {name: (-1.0 if name in _SIGNED else 0.0, 1.0)
+                for name in (*NODE_FEATURES, *CONTEXT_FEATURES, *EDGE_FEATURES)}
+"""The closed range every input of ``FEATURE_SET`` lies in by construction, whatever the map size
+(tests/explore/test_gnn.py checks it on a real 100 m trial); the model card records it beside the
+ranges met in training."""
 N_NODE, N_CTX, N_EDGE = len(NODE_FEATURES), len(CONTEXT_FEATURES), len(EDGE_FEATURES)
+assert all(tuple(map(len, names)) == (N_NODE, N_CTX, N_EDGE) for names in FEATURE_NAMES.values())
 _EPS = 1e-6
 
 
@@ -81,10 +123,10 @@ class GraphInputs:
 
 
 @numba.njit(cache=True)
-def _fill_inputs(n_l, n_p, a, b, logs1, nearest, x, e, src, dst, deg):  # pragma: no cover - compiled
+def _fill_inputs(n_l, n_p, a, b, logs1, nearest, age_scale, x, e, src, dst, deg):  # pragma: no cover - compiled
     """The combinatorial part of ``graph_inputs`` in one pass over the edges and one over the nodes:
-    edge types and directions, the landmarks' observer statistics, degrees, ages (exact arithmetic
-    only; the logarithms and the angle's cos / sin are numpy's, filled in by the caller)."""
+    edge types and directions, the landmarks' observer statistics, degrees, ages in steps / ``age_scale``
+    (exact arithmetic only; the logarithms and the angle's cos / sin are numpy's, filled in by the caller)."""
     n, n_e = x.shape[0], a.size
     cur = n_l + n_p - 1
     lc = logs1[cur]
@@ -122,21 +164,29 @@ def _fill_inputs(n_l, n_p, a, b, logs1, nearest, x, e, src, dst, deg):  # pragma
         x[v, 4] = logs1[v]
         x[v, 5] = logs1[v] - lc
         if kv == 1:
-            x[v, 10] = (n_p - 1 - (v - n_l)) / 100.0
+            x[v, 10] = (n_p - 1 - (v - n_l)) / age_scale
         if last[v] >= 0:  # a landmark with an observation
-            x[v, 10] = (n_p - 1 - first[v]) / 100.0
+            x[v, 10] = (n_p - 1 - first[v]) / age_scale
             x[v, 11] = obs_min[v] - lc
             x[v, 12] = obs_max[v] - lc
-            x[v, 15] = (n_p - 1 - last[v]) / 100.0
+            x[v, 15] = (n_p - 1 - last[v]) / age_scale
     x[cur, 3] = 1.0
     if nearest >= 0:
         x[nearest, 14] = 1.0
 
 
-def graph_inputs(g: ExplorationGraph) -> GraphInputs:
-    """Node, context and edge inputs read off the exploration graph (nothing else is needed). The
-    edge and node bookkeeping is one compiled pass (``_fill_inputs``); tests/explore/test_gnn.py
-    checks it against a plain numpy version, value for value."""
+def _sq(s):
+    """s / (1 + s): a trace (m^2) mapped into [0, 1)."""
+    return s / (1.0 + s)
+
+
+def graph_inputs(g: ExplorationGraph, feature_set: str = FEATURE_SET) -> GraphInputs:
+    """Node, context and edge inputs of ``feature_set`` read off the exploration graph (nothing else is
+    needed). The edge and node bookkeeping is one compiled pass (``_fill_inputs``);
+    tests/explore/test_gnn.py checks it against a plain numpy version, value for value."""
+    if feature_set not in FEATURE_NAMES:
+        raise ValueError(f"unknown gnn input set {feature_set!r} (known: {', '.join(FEATURE_NAMES)})")
+    legacy = feature_set == LEGACY_FEATURE_SET
     n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
     f = g.features.astype(np.float64)
     logs1 = np.log(np.maximum(f[:, 0], _EPS))
@@ -148,21 +198,41 @@ def graph_inputs(g: ExplorationGraph) -> GraphInputs:
     dst = np.empty(2 * n_e, dtype=np.int64)
     deg = np.zeros(n, dtype=np.int64)
     nearest = int(g.frontier_nodes[0]) if g.frontier_nodes.size else -1
-    _fill_inputs(n_l, n_p, edges[:, 0].copy(), edges[:, 1].copy(), logs1, nearest, x, e, src, dst, deg)
-    x[:, 6] = np.log1p(f[:, 1])
+    age_scale = 100.0 if legacy else float(max(n_p - 1, 1))
+    _fill_inputs(n_l, n_p, edges[:, 0].copy(), edges[:, 1].copy(), logs1, nearest, age_scale, x, e, src, dst, deg)
     x[:, 7] = np.cos(f[:, 2])
     x[:, 8] = np.sin(f[:, 2])
     x[:, 9] = f[:, 3]
-    x[:, 13] = np.log1p(deg)
-    lw = np.log1p(g.weights)
-    e[:n_e, 4] = lw
-    e[n_e:, 4] = lw
-    lc = logs1[n_l + n_p - 1]
+    cur = n_l + n_p - 1
+    lc = logs1[cur]
     pl = logs1[n_l:n_l + n_p]
     ll = logs1[:n_l]
-    ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
-                    np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
-                    n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
+    n_f = g.frontier_nodes.size
+    if legacy:
+        x[:, 6] = np.log1p(f[:, 1])
+        x[:, 13] = np.log1p(deg)
+        lw = np.log1p(g.weights)
+        ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
+                        np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
+                        n_p / 100.0, n_l / 10.0, n_f / 10.0])
+    else:
+        s1 = np.exp(logs1)
+        x[:, 4] = _sq(s1)
+        x[:, 5] = np.tanh(0.5 * (logs1 - lc))  # (s - s_c) / (s + s_c)
+        x[:, 11] = np.tanh(0.5 * x[:, 11].astype(np.float64))
+        x[:, 12] = np.tanh(0.5 * x[:, 12].astype(np.float64))
+        x[:, 6] = f[:, 1] / (f[:, 1] + DISTANCE_SCALE)
+        x[:, 13] = deg / max(int(deg.max()) if n else 1, 1)
+        w = g.weights.astype(np.float64)
+        lw = w / (w + DISTANCE_SCALE)
+        sp, sl = s1[n_l:n_l + n_p], s1[:n_l]
+        meas = e[:n_e, 1] == 1.0
+        observing = np.unique(np.maximum(edges[meas, 0], edges[meas, 1])).size
+        ctx = np.array([_sq(s1[cur]), _sq(sp.max()), _sq(sp.mean()), _sq(sp.min()),
+                        _sq(sl.mean()) if n_l else 0.0, _sq(sl.max()) if n_l else 0.0,
+                        observing / n_p, n_l / (n_l + n_p), n_f / (n_f + n_l) if n_f else 0.0])
+    e[:n_e, 4] = lw
+    e[n_e:, 4] = lw
     return GraphInputs(x, ctx.astype(np.float32), src, dst, e, g.frontier_nodes.astype(np.int64))
 
 
@@ -226,10 +296,13 @@ class GNN(nn.Module):
     c_mean: torch.Tensor
     c_std: torch.Tensor
 
-    def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None) -> None:
+    def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None,
+                 feature_set: str = FEATURE_SET) -> None:
         super().__init__()
+        if feature_set not in FEATURE_NAMES:
+            raise ValueError(f"unknown gnn input set {feature_set!r}")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
-        self.hidden, self.layers = hidden, layers
+        self.hidden, self.layers, self.feature_set = hidden, layers, feature_set
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
             self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
         h = hidden
@@ -301,6 +374,8 @@ class GnnTrainConfig:
     / S (raw EM rewards; S the median reward span r_max - r_min of the teacher decisions), times the critical
     weight; 0 weighs every decision alike (the weights shipped before). See ``decision_weights``; the
     default 10 is the shipped recipe (docs/gcn.md, "Stake-weighted loss")."""
+    feature_set: str = FEATURE_SET
+    """The input set (``FEATURE_NAMES``); ``LEGACY_FEATURE_SET`` is that of the weights shipped before issue 22."""
     lr_decay: float = 1.0
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
@@ -342,7 +417,7 @@ def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
 
 def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
     gen = torch.Generator().manual_seed(tc.seed)
-    model = GNN(tc.hidden, tc.layers, gen)
+    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set)
     model.set_standardisation(*standardisation(inputs))
     return model
 
@@ -443,7 +518,7 @@ class NumpyScorer:
         def wb(lin: Any) -> tuple[np.ndarray, np.ndarray]:
             return lin.weight.detach().numpy().T.astype(np.float32).copy(), lin.bias.detach().numpy().astype(np.float32)
 
-        self.layers, self.h = model.layers, model.hidden
+        self.layers, self.h, self.feature_set = model.layers, model.hidden, model.feature_set
         self.xm, self.xs = model.x_mean.numpy().copy(), model.x_std.numpy().copy()
         self.cm, self.cs = model.c_mean.numpy().copy(), model.c_std.numpy().copy()
         h, fn = self.h, N_NODE
@@ -467,12 +542,12 @@ class NumpyScorer:
         one = np.zeros(1, dtype=np.int64)
         _aggregate(z, np.zeros((1, N_EDGE), dtype=np.float32), self.msg[0][1], self.b_in, one,
                    np.array([0, 1], dtype=np.int64), z.copy(), z.copy())
-        _fill_inputs(1, 1, one, one, np.zeros(2), -1, np.zeros((2, N_NODE), dtype=np.float32),
+        _fill_inputs(1, 1, one, one, np.zeros(2), -1, 1.0, np.zeros((2, N_NODE), dtype=np.float32),
                      np.zeros((2, N_EDGE), dtype=np.float32), np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64),
                      np.zeros(2, dtype=np.int64))
 
     def __call__(self, g: ExplorationGraph) -> np.ndarray:
-        gi = receptive_field(graph_inputs(g), self.layers)
+        gi = receptive_field(graph_inputs(g, self.feature_set), self.layers)
         n, hid = gi.n_nodes, self.h
         x = (gi.x - self.xm) / self.xs
         c = (gi.ctx - self.cm) / self.cs
@@ -496,29 +571,52 @@ class NumpyScorer:
 def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
     """One logit per frontier candidate of the graph (torch, on the frontiers' receptive field)."""
     with torch.inference_mode():
-        return model(collate([receptive_field(graph_inputs(g), model.layers)])).numpy().astype(float)
+        return model(collate([receptive_field(graph_inputs(g, model.feature_set), model.layers)])).numpy().astype(float)
 
 
 def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
-    return pack(FORMAT, {**meta, "feature_set": FEATURE_SET, "hidden": model.hidden, "layers": model.layers},
+    return pack(FORMAT, {**meta, "feature_set": model.feature_set, "hidden": model.hidden, "layers": model.layers},
                 model.state_dict(), path)
 
 
-def load_weights(path: Path, cfg: Config | None = None) -> tuple[GNN, dict]:
+def load_weights(path: Path, cfg: Config | None = None,
+                 accepted: Sequence[str] = ACCEPTED_FEATURE_SETS) -> tuple[GNN, dict]:
     """Load a weight file; ``WeightsError`` (one line) when it is missing, corrupt, or made for
-    another model, feature set, profile or graph constants."""
+    another model, profile or graph constants, or for an input set not in ``accepted`` (a known
+    older one: the line says how to get new weights)."""
     meta, state, p = unpack(path, FORMAT, "GNN")
-    if meta.get("feature_set") != FEATURE_SET:
-        raise WeightsError(f"GNN weights {p} use feature set {meta.get('feature_set')!r}, this code {FEATURE_SET!r}")
+    fs = meta.get("feature_set")
+    if fs not in accepted:
+        if fs in FEATURE_NAMES:
+            raise WeightsError(f"GNN weights {p} use the input set {fs!r}, which this code no longer reads (it needs "
+                               f"{' or '.join(map(repr, accepted))}); train new ones with `explore-bench dataset` and "
+                               f"`explore-bench train DATASET --model gnn` (docs/gcn.md), or use the shipped weights")
+        raise WeightsError(f"GNN weights {p} use feature set {fs!r}, this code reads {', '.join(map(repr, accepted))}")
     if cfg is not None:
         check_meta(meta, (("profile", cfg.profile), ("angle_feature", cfg.graph.angle_feature),
                           ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)), "GNN", p, cfg.profile)
     try:
-        model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)))
+        model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)), feature_set=str(fs))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
     load_state(model, state, "GNN", p)
     return model, meta
+
+
+def input_ranges(inputs: Sequence[GraphInputs], feature_set: str = FEATURE_SET) -> dict[str, list[float]]:
+    """[min, max] of every node, context and edge input (inputs of ``feature_set``) over ``inputs``
+    (for the model card)."""
+    if not inputs:
+        return {}
+    x = np.concatenate([g.x for g in inputs])
+    c = np.stack([g.ctx for g in inputs])
+    e = np.concatenate([g.e for g in inputs])
+    out = {}
+    for names, a in zip(FEATURE_NAMES[feature_set], (x, c, e)):
+        for j, name in enumerate(names):
+            col = a[:, j] if a.size else np.zeros(1)
+            out[name] = [round(float(col.min()), 4), round(float(col.max()), 4)]
+    return out
 
 
 def weights_meta(cfg: Config, tc: GnnTrainConfig, extra: dict) -> dict:

@@ -11,7 +11,15 @@ from explore.gcn import GCN, Sample
 from explore.gcn import save_weights as save_gcn
 from explore.gnn import (
     _EPS,
+    ACCEPTED_FEATURE_SETS,
+    CONTEXT_FEATURES,
+    DISTANCE_SCALE,
+    EDGE_FEATURES,
+    FEATURE_SET,
     GNN,
+    INPUT_BOUNDS,
+    LEGACY_FEATURE_SET,
+    LEGACY_NODE_FEATURES,
     N_EDGE,
     N_NODE,
     NODE_FEATURES,
@@ -37,14 +45,15 @@ from explore.graph import ExplorationGraph, build_graph
 from explore.weights import WeightsError
 from tests.explore.test_graph_gcn import tiny_state
 
-F = {name: i for i, name in enumerate(NODE_FEATURES)}
+F = {name: i for i, name in enumerate(LEGACY_NODE_FEATURES)}
+F2 = {name: i for i, name in enumerate(NODE_FEATURES)}
 
 
 def test_inputs_of_the_hand_built_graph():
     """l2 seen from x0 and x1; nodes l2, x0, x1 (current), f0 (nearest, edge to x1), f1 (edge to l2)."""
     cfg, grid, slam, marg, vmap, cands = tiny_state("paper")
     g = build_graph(cfg, grid, slam, marg, vmap, cands)
-    gi = graph_inputs(g)
+    gi = graph_inputs(g, LEGACY_FEATURE_SET)
     x = gi.x
     assert x.shape == (5, len(NODE_FEATURES))
     assert x[:, F["is_landmark"]].tolist() == [1, 0, 0, 0, 0]
@@ -71,6 +80,25 @@ def test_inputs_of_the_hand_built_graph():
     assert types[(3, 2)] == (0, 0, 1, 0) and types[(4, 0)] == (0, 0, 0, 1)
     fwd = {(int(a), int(b)): float(e[5]) for a, b, e in zip(gi.src, gi.dst, gi.e)}
     assert fwd[(1, 2)] == 1 and fwd[(2, 1)] == -1 and fwd[(0, 1)] == 0
+    # the scale-free set (issue 22): the same graph, by hand
+    g2 = graph_inputs(g)
+    x2, s = g2.x, g.features[:, 0].astype(float)
+    for k in ("is_landmark", "is_pose", "is_frontier", "is_current", "is_nearest", "cos_angle", "occupancy"):
+        np.testing.assert_array_equal(x2[:, F2[k]], x[:, F[k]])
+    np.testing.assert_allclose(x2[:, F2["sq_s1"]], s / (1 + s), rtol=1e-5)
+    np.testing.assert_allclose(x2[:, F2["ct_s1_current"]], (s - s[2]) / (s + s[2]), atol=1e-6)
+    lo = min(s[1], s[2])
+    np.testing.assert_allclose(x2[0, F2["observer_min_ct_s1_current"]], (lo - s[2]) / (lo + s[2]), atol=1e-6)
+    d = g.features[:, 1].astype(float)
+    np.testing.assert_allclose(x2[:, F2["distance_fraction"]], d / (d + DISTANCE_SCALE), rtol=1e-6)
+    # two poses: ages as fractions of the one step of trajectory
+    assert x2[1, F2["age_fraction"]] == 1 and x2[2, F2["age_fraction"]] == 0 and x2[0, F2["age_fraction"]] == 1
+    np.testing.assert_allclose(x2[:, F2["degree_fraction"]], np.array([3, 2, 3, 1, 1]) / 3, rtol=1e-6)
+    c = dict(zip(CONTEXT_FEATURES, g2.ctx))
+    assert c["observing_pose_fraction"] == 1 and c["landmark_share"] == pytest.approx(1 / 3)
+    assert c["frontier_share"] == pytest.approx(2 / 3)
+    w = dict(zip(EDGE_FEATURES, g2.e.T))["length_fraction"]
+    np.testing.assert_allclose(w[:g.edges.shape[0]], g.weights / (g.weights + DISTANCE_SCALE), rtol=1e-6)
 
 
 def random_graph(rng, n_l=5, n_p=30, n_f=4):
@@ -97,8 +125,8 @@ def random_graph(rng, n_l=5, n_p=30, n_f=4):
                             np.arange(n_l + n_p, n), n_l, n_p)
 
 
-def numpy_graph_inputs(g: ExplorationGraph) -> GraphInputs:
-    """The inputs with numpy alone (the code before ``_fill_inputs``): the reference."""
+def numpy_graph_inputs(g: ExplorationGraph, feature_set: str = LEGACY_FEATURE_SET) -> GraphInputs:
+    """The inputs with numpy alone (the code before ``_fill_inputs``): the reference, of either set."""
     n, n_l, n_p = g.n_nodes, g.n_landmarks, g.n_poses
     f = g.features.astype(np.float64)
     kind = np.zeros(n, dtype=np.int64)  # 0 landmark, 1 pose, 2 frontier
@@ -155,11 +183,31 @@ def numpy_graph_inputs(g: ExplorationGraph) -> GraphInputs:
     ctx = np.array([lc, pl.max(), np.log(np.mean(np.exp(pl))), pl.min(),
                     np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
                     n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
+    length = np.log1p(g.weights)
+    if feature_set == FEATURE_SET:  # the formulas of the scale-free set, written out
+        s = np.maximum(f[:, 0], _EPS)
+        sc = s[cur]
+        x[:, 4] = s / (1 + s)
+        x[:, 5] = (s - sc) / (s + sc)
+        x[:, 6] = f[:, 1] / (f[:, 1] + DISTANCE_SCALE)
+        x[:, 10] = age * 100.0 / max(n_p - 1, 1)
+        x[seen, 11] = (np.exp(obs_min[seen]) - sc) / (np.exp(obs_min[seen]) + sc)
+        x[seen, 12] = (np.exp(obs_max[seen]) - sc) / (np.exp(obs_max[seen]) + sc)
+        x[:, 13] = deg / deg.max()
+        x[seen, 15] = (n_p - 1 - last[seen]) / max(n_p - 1, 1)
+        sp, sl = s[n_l:n_l + n_p], s[:n_l]
+        k = g.frontier_nodes.size
+        observing = np.unique(ps).size
+        ctx = np.array([sc / (1 + sc), sp.max() / (1 + sp.max()), sp.mean() / (1 + sp.mean()),
+                        sp.min() / (1 + sp.min()), sl.mean() / (1 + sl.mean()) if n_l else 0.0,
+                        sl.max() / (1 + sl.max()) if n_l else 0.0, observing / n_p, n_l / (n_l + n_p),
+                        k / (k + n_l) if k else 0.0])
+        length = g.weights / (g.weights + DISTANCE_SCALE)
     src = np.concatenate([a, b])
     dst = np.concatenate([b, a])
     e1 = np.zeros((a.size, N_EDGE))
     e1[np.arange(a.size), etype] = 1.0
-    e1[:, 4] = np.log1p(g.weights)
+    e1[:, 4] = length
     fwd = np.zeros(a.size)
     odo = etype == 0
     fwd[odo] = np.sign(pose_idx[b[odo]] - pose_idx[a[odo]])
@@ -178,11 +226,17 @@ def test_compiled_inputs_equal_the_numpy_reference(mid_trial_state):
     graphs.append(build_graph(st.cfg, st.grid, st.slam, st.marginals, st.vmap, st.candidates()))
     graphs.append(build_graph(*tiny_state("paper")))
     for g in graphs:
-        got, want = graph_inputs(g), numpy_graph_inputs(g)
+        got, want = graph_inputs(g, LEGACY_FEATURE_SET), numpy_graph_inputs(g)
         for name in ("x", "ctx", "src", "dst", "e", "frontier_nodes"):
             a, b = getattr(got, name), getattr(want, name)
             assert a.dtype == b.dtype and a.shape == b.shape, name
             np.testing.assert_array_equal(a, b, err_msg=name)
+        # the scale-free set: the same bookkeeping, transforms within float32 rounding of the formulas
+        got, want = graph_inputs(g), numpy_graph_inputs(g, FEATURE_SET)
+        for name in ("x", "ctx", "src", "dst", "e", "frontier_nodes"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert a.dtype == b.dtype and a.shape == b.shape, name
+            np.testing.assert_allclose(a, b, rtol=2e-6, atol=2e-7, err_msg=name)
 
 
 def test_receptive_field_and_batching_give_the_whole_graph_logits():
@@ -345,3 +399,73 @@ def test_dagger_policy_labels_every_decision_and_mixes_control(mid_trial_state):
     for _ in range(12):
         mixed.decide(ds)
     assert 0 < sum(mixed.learner_acted) < 12
+
+
+def test_inputs_stay_in_their_declared_bounds_on_a_100m_trial():
+    """Issue 22, point 1: a real 100 m paper trial driven by the nearest frontier for up to 250 decisions
+    (about 1 000 poses, five times a 40 m trial): every input of the scale-free set stays in the range
+    INPUT_BOUNDS declares (the card's "bounds"), while the legacy set's ages, counts and log traces
+    leave their 40 m range (the check has teeth)."""
+    from explore.episode import start_trial
+    from explore.planner import plan
+    from explore.seeds import TrialSeeds
+
+    cfg = make_config("paper", 100)
+    state, _, _ = start_trial(cfg, TrialSeeds(7, 100, 3))
+    names = (*NODE_FEATURES, *CONTEXT_FEATURES, *EDGE_FEATURES)
+    lo = np.array([INPUT_BOUNDS[n][0] for n in names])
+    hi = np.array([INPUT_BOUNDS[n][1] for n in names])
+    checked, legacy_age, legacy_poses = 0, 0.0, 0.0
+    for k in range(250):
+        cands = state.candidates()
+        if len(cands) == 0 or state.done_reason():
+            break
+        if k % 10 == 0 or k > 200:
+            g = build_graph(cfg, state.grid, state.slam, state.marginals, state.vmap, cands)
+            gi = graph_inputs(g)
+            mins = np.concatenate([gi.x.min(0), gi.ctx, gi.e.min(0)])
+            maxs = np.concatenate([gi.x.max(0), gi.ctx, gi.e.max(0)])
+            bad = [n for n, a, b, lo_, hi_ in zip(names, mins, maxs, lo, hi) if a < lo_ or b > hi_]
+            assert not bad, (k, bad)
+            old = graph_inputs(g, LEGACY_FEATURE_SET)
+            legacy_age = max(legacy_age, float(old.x[:, F["age"]].max()))
+            legacy_poses = max(legacy_poses, float(old.ctx[6]))
+            checked += 1
+        for u in plan(cfg, state.slam.pose, cands.positions[0]):
+            state.step(u, "policy", 0)
+    assert checked >= 40 and state.slam.n_poses > 800
+    assert legacy_age > 5 and legacy_poses > 5  # steps / 100 at 100 m: far outside a 40 m trial's ~2
+
+
+def test_weight_files_declare_their_input_set_and_old_sets_are_refused_with_the_way_out(tmp_path, mid_trial_state):
+    paper = make_config("paper")
+    st = mid_trial_state
+    g = build_graph(st.cfg, st.grid, st.slam, st.marginals, st.vmap, st.candidates())
+    # a new file records the scale-free set and is scored with it (numpy scorer = torch)
+    model = GNN(hidden=8, layers=3, generator=torch.Generator().manual_seed(2))
+    path = tmp_path / "new.pt"
+    save_weights(model, weights_meta(paper, GnnTrainConfig(hidden=8), {}), path)
+    loaded, meta = load_weights(path, paper)
+    assert meta["feature_set"] == FEATURE_SET == loaded.feature_set
+    np.testing.assert_allclose(NumpyScorer(loaded)(g), scores(loaded, g), rtol=1e-4, atol=1e-5)
+    # the shipped weights declare the legacy set and keep being read with it, unchanged
+    assert LEGACY_FEATURE_SET in ACCEPTED_FEATURE_SETS
+    old, old_meta = load_weights(shipped_weights("paper"), paper)
+    assert old_meta["feature_set"] == LEGACY_FEATURE_SET == old.feature_set
+    with torch.inference_mode():
+        want = old(collate([graph_inputs(g, LEGACY_FEATURE_SET)])).numpy()
+    np.testing.assert_allclose(NumpyScorer(old)(g), want, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(want, scores(GNN(hidden=old.hidden, layers=old.layers), g))  # not a fresh model
+    # once the default flips (the legacy set dropped from the accepted ones), that file is refused with a
+    # line that says how to get new weights
+    with pytest.raises(WeightsError, match=r"no longer reads.*explore-bench train DATASET --model gnn") as e:
+        load_weights(shipped_weights("paper"), paper, accepted=(FEATURE_SET,))
+    assert "\n" not in str(e.value)
+    # an input set nobody knows: refused whatever is accepted
+    blob = torch.load(path, weights_only=True)
+    blob["meta"]["feature_set"] = "gnn-features/99"
+    torch.save(blob, tmp_path / "unknown.pt")
+    with pytest.raises(WeightsError, match="feature set 'gnn-features/99'"):
+        load_weights(tmp_path / "unknown.pt", paper)
+    with pytest.raises(ValueError, match="unknown gnn input set"):
+        graph_inputs(g, "gnn-features/99")
