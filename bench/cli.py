@@ -332,33 +332,52 @@ def train(
                                                 "`run --weights` reads it."),
     old_out: Optional[Path] = typer.Option(None, "--out", hidden=True,
                                            help="The former name of --weights (a file, unlike every other --out)."),
-    rounds: int = typer.Option(20, "--rounds", help="gcn: rounds, a new random batch of graphs each."),
+    rounds: Optional[int] = typer.Option(None, "--rounds",
+                                         help="gcn: rounds, a new random batch of graphs each (20)."),
     batch_graphs: Optional[int] = typer.Option(None, "--batch-graphs",
                                                help="Graphs (decisions) per batch (gcn 32, gnn 64)."),
     epochs: Optional[int] = typer.Option(None, "--epochs",
                                          help="gcn: steps per batch (500); gnn: epochs of the first fit (8)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (gcn 1e-3, gnn 2e-3)."),
     hidden: Optional[int] = typer.Option(None, "--hidden", help="Hidden units (gcn 1000, gnn 32)."),
-    loss_nodes: str = typer.Option("all", "--loss-nodes",
-                                   help="gcn: all (labels of poses/landmarks are 0) or frontiers."),
-    dagger_rounds: int = typer.Option(3, "--dagger-rounds", help="gnn: DAgger rounds after the teacher fit."),
-    dagger_maps: int = typer.Option(100, "--dagger-maps", help="gnn: fresh training maps rolled out per round."),
-    beta: float = typer.Option(0.5, "--beta", help="gnn: teacher-control probability of round 1 (falls to 0)."),
-    epochs_warm: int = typer.Option(3, "--epochs-warm", help="gnn: epochs on all data after each round."),
-    critical_weight: float = typer.Option(1.0, "--critical-weight",
-                                          help="gnn: loss weight of a decision in which EM rejects the nearest "
-                                               "frontier."),
-    stake_weight: float = typer.Option(10.0, "--stake-weight",
-                                       help="gnn: weigh a decision by 1 + this x (what the nearest frontier "
-                                            "loses there) / (median reward span); 0: all alike."),
-    tau: float = typer.Option(0.05, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / tau)."),
+    loss_nodes: Optional[str] = typer.Option(None, "--loss-nodes",
+                                             help="gcn: all (labels of poses/landmarks are 0; the default) or "
+                                                  "frontiers."),
+    dagger_rounds: Optional[int] = typer.Option(None, "--dagger-rounds",
+                                                help="gnn: DAgger rounds after the teacher fit (3)."),
+    dagger_maps: Optional[int] = typer.Option(None, "--dagger-maps",
+                                              help="gnn: fresh training maps rolled out per round (100)."),
+    dagger_sizes: Optional[str] = typer.Option(None, "--dagger-sizes", metavar="L[:MAPS],...",
+                                               help="gnn: mixed-size DAgger, the map sides of every round and "
+                                                    "their maps (default --dagger-maps), e.g. 40,60:30,100:15 "
+                                                    "(default: the dataset's size only)."),
+    beta: Optional[float] = typer.Option(None, "--beta",
+                                         help="gnn: teacher-control probability of round 1 (0.5; falls to 0)."),
+    epochs_warm: Optional[int] = typer.Option(None, "--epochs-warm", help="gnn: epochs on all data after each "
+                                              "round (3)."),
+    critical_weight: Optional[float] = typer.Option(None, "--critical-weight",
+                                                    help="gnn: loss weight of a decision in which EM rejects the "
+                                                         "nearest frontier (1)."),
+    stake_weight: Optional[float] = typer.Option(None, "--stake-weight",
+                                                 help="gnn: weigh a decision by 1 + this x (what the nearest "
+                                                      "frontier loses there) / (median reward span); 0: all "
+                                                      "alike (10)."),
+    tau: Optional[float] = typer.Option(None, "--tau",
+                                        help="gnn: target temperature, q ∝ exp(normalised EM reward / tau) "
+                                             "(0.05)."),
     workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
                                           help="gnn: rollout processes (default: cores)."),
-    heldout: float = typer.Option(0.1, "--heldout", help="Fraction of maps held out for evaluation."),
-    seed: int = typer.Option(0, "--seed", help="Training seed."),
+    heldout: Optional[float] = typer.Option(None, "--heldout", help="Fraction of maps held out for evaluation "
+                                            "(0.1)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Training seed (0)."),
+    chosen_on: Optional[str] = typer.Option(None, "--chosen-on", metavar="TEXT",
+                                            help="gnn: what these settings were chosen on, for the model card "
+                                                 "(validation trials: root seed 1000, never a reported seed)."),
 ) -> None:
     """Train a learned policy on a dataset; write weights and a model card (gcn: the paper's schedule
-    by default; gnn: a teacher fit and DAgger rounds, resumed from <out stem>.dagger/ when run again)."""
+    by default; gnn: a teacher fit and DAgger rounds, resumed from <out stem>.dagger/ when run again).
+    Defaults come from explore.gcn.TrainConfig, explore.gnn.GnnTrainConfig and
+    bench.learn.dagger.DaggerConfig; an impossible value is refused (exit 2)."""
     if model not in ("gcn", "gnn"):
         _fail(f"--model must be gcn or gnn, got {model!r}")
     if old_out is not None:
@@ -371,38 +390,47 @@ def train(
         _fail(f"--weights {out} is a folder; give a file name")
     if not (data / "dataset.json").is_file():
         _fail(f"{data} is not a dataset folder (no dataset.json)")
-    if not (0 <= heldout < 1):
-        _fail("--heldout must be in [0, 1)")
+    _check_option("--heldout", heldout, lambda v: 0 <= v < 1, "in [0, 1)")
+    _check_option("--seed", seed, lambda v: v >= 0, ">= 0")
+    for name, value in (("--batch-graphs", batch_graphs), ("--epochs", epochs), ("--hidden", hidden)):
+        _check_option(name, value, lambda v: v >= 1, ">= 1")
+    _check_option("--lr", lr, lambda v: math.isfinite(v) and v > 0, "> 0")
     if model == "gnn":
         _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers,
-                   heldout, seed, critical_weight, tau, stake_weight)
+                   heldout, seed, critical_weight, tau, stake_weight, dagger_sizes, chosen_on)
         return
+    from dataclasses import replace
+
     from bench.learn.training import train_from_dataset
     from explore.gcn import TrainConfig
 
-    epochs, lr, hidden, batch_graphs = epochs or 500, lr or 1e-3, hidden or 1000, batch_graphs or 32
-    if min(rounds, batch_graphs, epochs, hidden) < 1 or lr <= 0:
-        _fail("--rounds, --batch-graphs, --epochs, --hidden must be >= 1, --lr > 0")
-    if loss_nodes not in ("all", "frontiers"):
+    _check_option("--rounds", rounds, lambda v: v >= 1, ">= 1")
+    if loss_nodes is not None and loss_nodes not in ("all", "frontiers"):
         _fail(f"--loss-nodes must be all or frontiers, got {loss_nodes!r}")
+    given: dict[str, Any] = {"rounds": rounds, "batch_graphs": batch_graphs, "epochs_per_round": epochs, "lr": lr,
+                             "hidden": hidden, "loss_nodes": loss_nodes, "seed": seed}
+    tc = replace(TrainConfig(), **{k: v for k, v in given.items() if v is not None})
+    held = {} if heldout is None else {"heldout_fraction": heldout}  # else train_from_dataset's default
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    tc = TrainConfig(rounds=rounds, batch_graphs=batch_graphs, epochs_per_round=epochs, lr=lr, hidden=hidden,
-                     loss_nodes=loss_nodes, seed=seed)
     err = Console(stderr=True)
     columns = (TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
                TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress:
-        task = progress.add_task("train", total=rounds * epochs, loss=float("nan"))
+    with Progress(*columns, console=err) as progress, _train_stop(f"interrupted; nothing written to {out} (gcn "
+                                                                  "training does not resume: run the command "
+                                                                  "again to start over)"):
+        task = progress.add_task("train", total=tc.rounds * tc.epochs_per_round, loss=float("nan"))
 
         def prog(step: int, total: int, loss: float) -> None:
             if step % 25 == 0 or step == total:
                 progress.update(task, completed=step, loss=loss)
 
         try:
-            card = train_from_dataset(data, out, tc, heldout, prog)
+            card = train_from_dataset(data, out, tc, progress=prog, **held)
         except ValueError as exc:
             _fail(str(exc))
+        except OSError as exc:
+            _train_os_error(exc, out, "nothing was written over the weights or their card")
     h = card["heldout_top1_label_rate"]
     if h:
         typer.echo(f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
@@ -410,49 +438,119 @@ def train(
     typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})")
 
 
-def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: int, dagger_maps: int, beta: float,
-               epochs_warm: int, workers, heldout: float, seed: int, critical_weight: float = 1.0,
-               tau: float = 0.05, stake_weight: float = 10.0) -> None:
+def _check_option(name: str, value: Any, ok: Any, what: str) -> None:
+    """Refuse an impossible option value (exit 2); None (not given: the config's default) passes."""
+    if value is not None and not ok(value):
+        _fail(f"{name} must be {what}, got {value:g}" if isinstance(value, float) else f"{name} must be {what}, "
+              f"got {value}")
+
+
+class _TrainStop(Exception):
+    """SIGINT, SIGTERM or SIGHUP while ``train`` runs (raised by ``_train_stop``'s handler)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _train_stop(message: str) -> Any:
+    """While ``train`` runs, SIGINT, SIGTERM and SIGHUP stop it with one line ``message`` and exit
+    128 + the signal (as ``run`` does; SIGINT too, which Python never turns into KeyboardInterrupt when
+    the shell started it ignored)."""
+    import signal
+    import threading
+    from contextlib import contextmanager
+
+    from bench.errors import Interrupted
+    from bench.worker import note_stop
+
+    stops = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    @contextmanager
+    def guard() -> Any:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: Any) -> None:
+            for s in stops:
+                signal.signal(s, signal.SIG_IGN)
+            stop = Interrupted(signum, f"{message} (interrupted by {signal.Signals(signum).name})")
+            note_stop(stop)  # a map running here (one worker) re-raises it whatever C code made of it
+            raise stop
+
+        old = {s: signal.signal(s, handler) for s in stops}
+        try:
+            yield
+        except KeyboardInterrupt:
+            raise Interrupted(signal.SIGINT, f"{message} (interrupted by SIGINT)") from None
+        finally:
+            note_stop(None)
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    return guard()
+
+
+def _train_os_error(exc: OSError, out: Path, kept: str) -> None:
+    from bench.errors import DiskFull, is_disk_full
+
+    if is_disk_full(exc):
+        raise DiskFull(f"no space left on the device of {out.parent}; {kept}; free space and run the same "
+                       "command again") from None
+    _fail(f"cannot write {out}: {exc.strerror or exc}", 1)
+
+
+def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm,
+               workers, heldout, seed, critical_weight=None, tau=None, stake_weight=None, dagger_sizes=None,
+               chosen_on=None) -> None:
+    from dataclasses import replace
+
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from bench.executors import available_cores
-    from bench.learn.dagger import DaggerConfig, train_gnn
+    from bench.learn.dagger import DaggerConfig, parse_sizes, train_gnn
     from bench.parse import parse_int
     from explore.gnn import GnnTrainConfig
     from explore.weights import WeightsError
 
-    d = GnnTrainConfig()
-    tc = GnnTrainConfig(hidden=hidden or d.hidden, lr=lr or d.lr, batch_decisions=batch or d.batch_decisions,
-                        epochs=epochs or d.epochs, epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight,
-                        stake_weight=stake_weight, seed=seed)
-    if (min(tc.hidden, tc.epochs, tc.batch_decisions, dagger_maps) < 1 or min(dagger_rounds, epochs_warm) < 0
-            or tc.lr <= 0 or not (0 <= beta <= 1) or not (tau > 0) or not (critical_weight > 0)
-            or not (stake_weight >= 0)):
-        _fail("--hidden, --epochs, --batch-graphs, --dagger-maps must be >= 1, --dagger-rounds, --epochs-warm >= 0, "
-              "--lr > 0, --beta in [0, 1], --tau and --critical-weight > 0, --stake-weight >= 0")
+    _check_option("--dagger-rounds", dagger_rounds, lambda v: v >= 0, ">= 0")
+    _check_option("--dagger-maps", dagger_maps, lambda v: v >= 1, ">= 1")
+    _check_option("--epochs-warm", epochs_warm, lambda v: v >= 0, ">= 0")
+    _check_option("--beta", beta, lambda v: 0 <= v <= 1, "in [0, 1]")
+    _check_option("--tau", tau, lambda v: math.isfinite(v) and v > 0, "> 0")
+    _check_option("--critical-weight", critical_weight, lambda v: math.isfinite(v) and v > 0, "> 0")
+    _check_option("--stake-weight", stake_weight, lambda v: math.isfinite(v) and v >= 0, ">= 0")
+    given: dict[str, Any] = {"hidden": hidden, "lr": lr, "batch_decisions": batch, "epochs": epochs,
+                             "epochs_warm": epochs_warm, "tau": tau, "critical_weight": critical_weight,
+                             "stake_weight": stake_weight, "seed": seed}
+    tc = replace(GnnTrainConfig(), **{k: v for k, v in given.items() if v is not None})
     n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
-    dc = DaggerConfig(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, heldout_fraction=heldout,
-                      workers=n_workers)
+    dc = replace(DaggerConfig(), **{k: v for k, v in {"rounds": dagger_rounds, "maps_per_round": dagger_maps,
+                                                      "beta": beta, "heldout_fraction": heldout}.items()
+                                    if v is not None}, workers=n_workers)
+    if dagger_sizes is not None:
+        try:
+            dc = replace(dc, sizes=parse_sizes(dagger_sizes, dc.maps_per_round))
+        except ValueError as exc:
+            _fail(str(exc))
+    work = out.parent / f"{out.stem}.dagger"
     err = Console(stderr=True)
     columns = (TextColumn("[bold]{task.fields[stage]}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress:
+    with Progress(*columns, console=err) as progress, \
+            _train_stop(f"interrupted; run the same command again to resume from {work}"):
         task = progress.add_task("train", total=1, stage="gnn", info="")
 
         def prog(stage: str, done: int, total: int, info: str) -> None:
             progress.update(task, completed=done, total=total, stage=stage, info=info)
 
         try:
-            card = train_gnn(data, out, tc, dc, prog)
+            card = train_gnn(data, out, tc, dc, prog, chosen_on=chosen_on or "")
         except (ValueError, WeightsError) as exc:
             _fail(str(exc))
-        except KeyboardInterrupt:
-            import signal
-
-            from bench.errors import Interrupted
-
-            raise Interrupted(signal.SIGINT, "interrupted; run the same command again to resume from "
-                                             f"{out.parent / (out.stem + '.dagger')}") from None
+        except OSError as exc:
+            _train_os_error(exc, out, f"finished rounds are kept in {work}")
     g = card["heldout"].get("gnn")
     if g:
         for key in ("teacher_states", "own_states"):
@@ -460,8 +558,7 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds: 
             typer.echo(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
                        f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
                        f"{m['critical_recall']:.3f}")
-    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}; "
-               f"work folder {out.parent / (out.stem + '.dagger')})")
+    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {work})")
 
 
 @app.command()

@@ -6,7 +6,9 @@ temporary name and renamed, so an interrupted ``train`` is resumed by running th
 * ``model_0.pt``: fitted on the teacher decisions of the training maps of the dataset;
 * ``round_k/`` (k = 1..R): the learner ``model_{k-1}`` rolled out on fresh training maps (TRAIN seed
   domain, map indices k * 100000 + i), the EM teacher acting with probability beta_k; every visited
-  decision labelled by EM; ``model_k.pt``: ``model_{k-1}`` fitted further on all data so far;
+  decision labelled by EM; with mixed sizes (``DaggerConfig.sizes``) the maps of another size than
+  the dataset's are in ``round_k_<L>m/``; ``model_k.pt``: ``model_{k-1}`` fitted further on all
+  data so far;
 * ``heldout_gnn/``, ``heldout_gcn/``: the final gnn and the shipped gcn rolled out alone (beta 0) on
   the held-out maps of the dataset, every decision labelled by EM: the learner-state test sets.
 
@@ -27,14 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.files import atomic_path, atomic_write_json, atomic_write_text
+from bench.files import atomic_path, atomic_write_json
 from bench.learn.dataset import DatasetSpec, MapJob, load_dataset, map_path, read_samples, run_maps
-from bench.learn.training import split_maps
+from bench.learn.training import split_maps, write_weights_and_card
 from bench.worker import set_torch_threads
 from explore.config import make_config
 
 ROLLOUT_FORMAT = "explore-bench-dagger-rollout/1"
 ROUND_STRIDE = 100_000
+VALIDATION_SEED = 1000
+"""Root seed of the validation trials (``explore-bench run --seed 1000``) on which the hyper-parameters
+and recipes of the learned policies are chosen (issue 22): no report uses it, and the seed-0 trials
+of docs/reproducing.md never choose anything. The model card records it with what was chosen."""
 
 Progress = Callable[[str, int, int, str], None]
 
@@ -47,11 +53,42 @@ class DaggerConfig:
     """Teacher-control probability of round 1, falling linearly to 0 in the last round."""
     heldout_fraction: float = 0.1
     workers: int = 1
+    sizes: tuple[tuple[float, int], ...] = ()
+    """Mixed-size DAgger (issue 22): (map side in metres, maps per round) for every size rolled out in
+    each round, e.g. ((40, 100), (60, 30), (100, 15)); empty: ``maps_per_round`` maps of the dataset's
+    size (the recipe of the weights shipped before). EM labels cost about 60 ms per decision at 100 m
+    (about 15 s per map), against 0.7 s per map at 40 m, so the large sizes get fewer maps."""
 
     def beta_of(self, k: int) -> float:
         if self.rounds <= 1:
             return 0.0 if self.rounds == 1 else self.beta
         return self.beta * (self.rounds - k) / (self.rounds - 1)
+
+    def round_sizes(self, dataset_size: float) -> list[tuple[float, int]]:
+        """(map side, maps) rolled out in every round."""
+        return [(float(L), int(m)) for L, m in self.sizes] or [(float(dataset_size), self.maps_per_round)]
+
+
+def parse_sizes(text: str, maps_per_round: int) -> tuple[tuple[float, int], ...]:
+    """``--dagger-sizes``: comma-separated SIZE[:MAPS] (MAPS defaults to ``maps_per_round``), e.g.
+    ``40,60:30,100:15``; ValueError (one line) on anything else."""
+    out: list[tuple[float, int]] = []
+    for part in text.split(","):
+        size, sep, maps = part.strip().partition(":")
+        try:
+            L, m = float(size), int(maps) if sep else maps_per_round
+        except ValueError:
+            raise ValueError(f"--dagger-sizes wants SIZE[:MAPS],... (e.g. 40,60:30,100:15), got {text!r}") from None
+        if not (math.isfinite(L) and L > 0) or m < 1:
+            raise ValueError(f"--dagger-sizes: sizes must be > 0 metres and maps >= 1, got {part.strip()!r}")
+        if L in [s for s, _ in out]:
+            raise ValueError(f"--dagger-sizes names {L:g} m twice")
+        out.append((L, m))
+    return tuple(out)
+
+
+def round_folder(work: Path, k: int, size: float, dataset_size: float) -> Path:
+    return work / (f"round_{k}" if size == float(dataset_size) else f"round_{k}_{size:g}m")
 
 
 def digest(path: Path) -> str:
@@ -161,7 +198,7 @@ def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | 
     the reward scale S of the teacher decisions, the same in every round)."""
     from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
-    inputs = [graph_inputs(s.graph) for s in samples]
+    inputs = [graph_inputs(s.graph, tc.feature_set) for s in samples]
     targets = [target_distribution(s.rewards, tc.tau) for s in samples]
     weights = decision_weights(samples, tc, scale)
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
@@ -175,16 +212,33 @@ def _atomic_save(model, meta: dict, path: Path) -> None:
         save_weights(model, meta, tmp)
 
 
+def _json_spec(obj):
+    return json.loads(json.dumps(obj))
+
+
 def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | None = None,
-              gcn_weights: Path | None = None) -> dict:
-    """Round 0 on the dataset's teacher decisions, then ``dc.rounds`` DAgger rounds; write ``out``
-    and its card (``.card.json``, ``.card.md``); evaluate on the held-out maps (teacher states and
-    learner states) the gnn, the gcn (``gcn_weights``, default the shipped weights of the profile,
-    skipped when they do not load) and the nearest frontier. Returns the card."""
+              gcn_weights: Path | None = None, chosen_on: str = "") -> dict:
+    """Round 0 on the dataset's teacher decisions, then ``dc.rounds`` DAgger rounds (each on the map
+    sizes of ``dc.round_sizes``); write ``out`` and its card (``.card.json``, ``.card.md``); evaluate on
+    the held-out maps (teacher states and learner states) the gnn, the gcn (``gcn_weights``, default the
+    shipped weights of the profile, skipped when they do not load) and the nearest frontier.
+    ``chosen_on``: what the settings were chosen on (recorded in the card with ``VALIDATION_SEED``).
+    Returns the card."""
     import torch
 
     from explore.gcn import shipped_weights as gcn_shipped
-    from explore.gnn import graph_inputs, load_weights, new_model, reward_scale, weights_meta
+    from explore.gnn import (
+        FEATURE_SET,
+        INPUT_BOUNDS,
+        LEGACY_FEATURE_SET,
+        graph_inputs,
+        input_ranges,
+        load_weights,
+        new_model,
+        reward_scale,
+        save_weights,
+        weights_meta,
+    )
     from explore.weights import WeightsError
 
     set_torch_threads(torch)
@@ -197,12 +251,15 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         raise ValueError(f"{data} has no training decisions")
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
-    # critical_weight 1 (unweighted) and lr_decay 1 (constant) are left out, so that work folders made
-    # before these options resume with them
-    train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)}
+    # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set and a single map size
+    # are left out, so that work folders made before these options resume with them
+    train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
+                  and not (k == "feature_set" and v == LEGACY_FEATURE_SET)}
     scale = reward_scale(data_samples)
-    spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
-            "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
+    spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
+                       "train": train_spec,
+                       "dagger": {k: v for k, v in asdict(dc).items()
+                                  if k != "workers" and not (k == "sizes" and not v)}})
     spec_path = work / "spec.json"
     if spec_path.exists() and json.loads(spec_path.read_text()) != spec:
         raise ValueError(f"{work} holds a DAgger run with other settings ({spec_path}); delete the folder "
@@ -214,25 +271,33 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     losses: dict[str, list[float]] = {}
     rounds_info = []
     samples = list(data_samples)
+    by_size: dict[float, list] = {float(meta["map_size"]): list(data_samples)}
     model_path = work / "model_0.pt"
     if model_path.exists():
         model, m = load_weights(model_path, cfg)
         losses["0"] = m.get("losses", [])
     else:
         t0 = time.perf_counter()
-        model = new_model(tc, [graph_inputs(s.graph) for s in samples])
+        model = new_model(tc, [graph_inputs(s.graph, tc.feature_set) for s in samples])
         losses["0"] = _fit_round(model, samples, tc, tc.epochs, tc.seed, progress, "fit 0", scale)
         times["fit_0_s"] = time.perf_counter() - t0
         _atomic_save(model, {**base_meta, "losses": losses["0"]}, model_path)
     for k in range(1, dc.rounds + 1):
         t0 = time.perf_counter()
         beta = dc.beta_of(k)
-        idx = [k * ROUND_STRIDE + i for i in range(dc.maps_per_round)]
-        new = rollouts(work / f"round_{k}", idx, meta, "gnn", model_path, beta, dc.workers, progress, f"rollout {k}")
-        new_s = [s for m in new for s in m]
+        new_s, per_size = [], []
+        for size, n_maps in dc.round_sizes(meta["map_size"]):
+            idx = [k * ROUND_STRIDE + i for i in range(n_maps)]
+            got = [s for m in rollouts(round_folder(work, k, size, meta["map_size"]), idx, {**meta, "map_size": size},
+                                       "gnn", model_path, beta, dc.workers, progress, f"rollout {k} ({size:g} m)")
+                   for s in m]
+            by_size.setdefault(size, []).extend(got)
+            new_s += got
+            per_size.append({"map_size": size, "maps": n_maps, "decisions": len(got)})
         times[f"rollout_{k}_s"] = time.perf_counter() - t0
         samples += new_s
-        rounds_info.append({"round": k, "beta": beta, "maps": len(idx), "decisions": len(new_s),
+        rounds_info.append({"round": k, "beta": beta, "maps": sum(p["maps"] for p in per_size), "decisions": len(new_s),
+                            "sizes": per_size,
                             "critical_fraction": float(np.mean([s.labels[0] == 0 for s in new_s])) if new_s else 0.0})
         model_path = work / f"model_{k}.pt"
         if model_path.exists():
@@ -279,16 +344,21 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         "dagger": {**asdict(dc), "rounds_detail": rounds_info, "total_decisions": len(samples)},
         "schedule": asdict(tc),
         "reward_scale": scale,
+        "inputs": {"feature_set": tc.feature_set,
+                   "bounds": ({k: list(v) for k, v in INPUT_BOUNDS.items()} if tc.feature_set == FEATURE_SET else None),
+                   "ranges_by_map_size": {f"{size:g}": input_ranges([graph_inputs(s.graph, tc.feature_set) for s in ss],
+                                                                    tc.feature_set)
+                                          for size, ss in sorted(by_size.items())}},
+        "selection": {"validation_seed": VALIDATION_SEED,
+                      "chosen_on": chosen_on or "nothing recorded (the defaults of GnnTrainConfig and DaggerConfig)"},
         "training_time_s": round(train_time, 1),
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "losses": losses,
         "heldout": evaluation,
         "versions": {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": np.__version__},
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(model, {**base_meta, "card": card}, out)
-    atomic_write_json(out.with_suffix(".card.json"), card)
-    atomic_write_text(out.with_suffix(".card.md"), card_markdown(card, out.name))
+    write_weights_and_card(out, lambda tmp: save_weights(model, {**base_meta, "card": card}, tmp), card,
+                           card_markdown(card, out.name))
     return card
 
 
@@ -314,6 +384,36 @@ def _stake(card: dict) -> str:
             f"span of the teacher decisions)")
 
 
+def _round_maps(g: dict) -> str:
+    sizes = g.get("sizes") or ()
+    if not sizes:
+        return f"{g['maps_per_round']} maps"
+    return "(" + " + ".join(f"{m} maps of {L:g} m" for L, m in sizes) + ")"
+
+
+def _inputs_lines(card: dict) -> list[str]:
+    inp, sel = card.get("inputs"), card.get("selection")
+    lines = []
+    if sel:
+        lines.append(f"- Selection: settings chosen on {sel['chosen_on']}; validation trials use root seed "
+                     f"{sel['validation_seed']} (never the reported seed-0 trials).")
+    if not inp:
+        return lines
+    bounds, ranges = inp.get("bounds"), inp.get("ranges_by_map_size", {})
+    sizes = list(ranges)
+    lines += ["", f"Inputs: `{inp['feature_set']}`"
+              + (", each bounded by construction (bounds below)" if bounds else "")
+              + "; the range met on the training data of each map size (teacher and DAgger decisions):", "",
+              "| input | bounds | " + " | ".join(f"{L} m" for L in sizes) + " |",
+              "|---|---|" + "---|" * len(sizes)]
+    names = list(bounds) if bounds else list(next(iter(ranges.values()), {}))
+    for n in names:
+        b = f"[{bounds[n][0]:g}, {bounds[n][1]:g}]" if bounds else "–"
+        cells = [f"[{ranges[L][n][0]:.3g}, {ranges[L][n][1]:.3g}]" if n in ranges[L] else "–" for L in sizes]
+        lines.append(f"| {n} | {b} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def card_markdown(card: dict, name: str) -> str:
     d, s, g = card["dataset"], card["schedule"], card["dagger"]
     lines = [
@@ -326,7 +426,7 @@ def card_markdown(card: dict, name: str) -> str:
         f"- Teacher data: {d['maps']} maps of {d['map_size']:g} m, profile `{d['profile']}`, training seed domain, "
         f"root seed {d['seed']}; {d['train_maps']} maps ({d['train_decisions']} decisions) for training, "
         f"{d['heldout_maps']} maps ({d['heldout_decisions']} decisions) held out.",
-        (f"- DAgger: {g['rounds']} rounds × {g['maps_per_round']} maps; teacher-control probability "
+        (f"- DAgger: {g['rounds']} rounds × {_round_maps(g)}; teacher-control probability "
          + ", ".join(f"{r['beta']:.2f}" for r in g["rounds_detail"])
          + "; decisions per round " + ", ".join(str(r["decisions"]) for r in g["rounds_detail"])
          + " (critical fraction " + ", ".join(f"{r['critical_fraction']:.2f}" for r in g["rounds_detail"])
@@ -338,6 +438,7 @@ def card_markdown(card: dict, name: str) -> str:
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]
+    lines += _inputs_lines(card)
     h = card.get("heldout") or {}
     if h:
         lines += [

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from bench.files import atomic_path, atomic_write_json, atomic_write_text
+from bench.files import fsync_dir, fsync_file, temp_path
 from bench.learn.dataset import load_dataset
 from bench.worker import set_torch_threads
 from explore.config import make_config
@@ -22,6 +24,38 @@ def split_maps(n_maps: int, heldout_fraction: float) -> tuple[list[int], list[in
     n_held = int(np.ceil(heldout_fraction * n_maps)) if n_maps > 1 else 0
     n_held = min(max(n_held, 1 if n_maps > 1 else 0), n_maps - 1)
     return list(range(n_maps - n_held)), list(range(n_maps - n_held, n_maps))
+
+
+def write_weights_and_card(out: Path, write_weights: Callable[[Path], object], card: dict, markdown: str,
+                           extra: Sequence[tuple[Path, Callable[[Path], object]]] = ()) -> None:
+    """Write the weight file ``out``, its cards (``.card.json``, ``.card.md``) and any ``extra`` files
+    (path, writer of a temporary path) so that no weight file is ever left without its card: every
+    file goes to a temporary name first (a full disk or a signal stops there, and the temporaries are
+    removed), then the cards and extras are renamed into place and the weights last."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    json_text = json.dumps(card, indent=2, sort_keys=False) + "\n"
+    writers: list[tuple[Path, Callable[[Path], object]]] = [
+        *extra,
+        (out.with_suffix(".card.json"), lambda t: t.write_text(json_text)),
+        (out.with_suffix(".card.md"), lambda t: t.write_text(markdown)),
+        (out, write_weights),
+    ]
+    temps: list[tuple[Path, Path]] = []
+    try:
+        for path, write in writers:
+            tmp = temp_path(path)
+            temps.append((tmp, path))
+            write(tmp)
+            fsync_file(tmp)
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    finally:
+        for tmp, _ in temps:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+    fsync_dir(out.parent)
 
 
 def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction: float = 0.1,
@@ -53,11 +87,9 @@ def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction:
         "heldout_top1_label_rate": asdict(held) if held else None,
         "versions": {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": np.__version__},
     }
-    with atomic_path(out) as tmp:
-        save_weights(model, weights_meta(cfg, tc, {"card": card}), tmp)
-    _loss_plot(losses, tc, out.with_suffix(".loss.png"))
-    atomic_write_json(out.with_suffix(".card.json"), card)
-    atomic_write_text(out.with_suffix(".card.md"), card_markdown(card, out.name))
+    write_weights_and_card(out, lambda tmp: save_weights(model, weights_meta(cfg, tc, {"card": card}), tmp), card,
+                           card_markdown(card, out.name),
+                           [(out.with_suffix(".loss.png"), lambda tmp: _loss_plot(losses, tc, tmp))])
     return card
 
 
@@ -80,9 +112,10 @@ def _loss_plot(losses: list[float], tc: TrainConfig, path: Path) -> None:
     ax.set_yscale("log")
     ax.legend(frameon=False)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    try:
+        fig.savefig(path, format="png")
+    finally:
+        plt.close(fig)
 
 
 def card_markdown(card: dict, name: str) -> str:

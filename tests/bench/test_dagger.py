@@ -1,16 +1,26 @@
 """DAgger training of the gnn on a real tiny dataset: rounds, resume, reproducibility, measures, CLI."""
 
 import json
-from dataclasses import replace
+import re
+import signal
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
 
-from bench.learn.dagger import DaggerConfig, card_markdown, decision_measures, rollouts, train_gnn
+from bench.learn.dagger import (
+    VALIDATION_SEED,
+    DaggerConfig,
+    card_markdown,
+    decision_measures,
+    parse_sizes,
+    rollouts,
+    train_gnn,
+)
 from bench.learn.dataset import DatasetSpec, generate, map_path
 from explore.config import make_config
 from explore.gcn import Sample
-from explore.gnn import GnnTrainConfig, load_weights
+from explore.gnn import FEATURE_SET, INPUT_BOUNDS, GnnTrainConfig, load_weights
 
 TC = GnnTrainConfig(hidden=8, epochs=2, epochs_warm=1, batch_decisions=16, seed=2)
 DC = DaggerConfig(rounds=2, maps_per_round=1, beta=0.5, heldout_fraction=0.3, workers=1)
@@ -45,6 +55,15 @@ def test_rounds_write_weights_card_and_rollouts(tiny):
     assert f"every decision by 1 + 10 × (r_max − r_nearest) / {card['reward_scale']:.3g}" in md
     plain = {**card, "schedule": {**card["schedule"], "stake_weight": 0.0}}
     assert "r_nearest" not in card_markdown(plain, "x.pt")  # no stake weight, no stake sentence
+    # the card declares the input set, each input's bounds and the ranges met in training
+    inputs = card["inputs"]
+    assert inputs["feature_set"] == FEATURE_SET == meta["feature_set"]
+    assert inputs["bounds"] == {k: list(v) for k, v in INPUT_BOUNDS.items()}
+    assert list(inputs["ranges_by_map_size"]) == ["20"]
+    for name, (lo, hi) in inputs["ranges_by_map_size"]["20"].items():
+        assert INPUT_BOUNDS[name][0] <= lo <= hi <= INPUT_BOUNDS[name][1], name
+    assert card["selection"]["validation_seed"] == VALIDATION_SEED == 1000
+    assert "| age_fraction | [0, 1] |" in md and "root seed 1000" in md
 
 
 def test_training_resumes_and_is_reproducible(tiny, tmp_path):
@@ -127,6 +146,11 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
                          "--heldout", "0.3", "--workers", "1", "--seed", "2"])
     assert res.exit_code == 0, res.output
     assert "own states" in res.output
+    card = json.loads(out.with_suffix(".card.json").read_text())  # what was not given comes from the configs
+    assert card["schedule"] == asdict(replace(GnnTrainConfig(), hidden=8, epochs=2, batch_decisions=16, epochs_warm=1,
+                                              seed=2))
+    assert {k: card["dagger"][k] for k in ("rounds", "maps_per_round", "beta", "heldout_fraction", "sizes")} == {
+        "rounds": 2, "maps_per_round": 1, "beta": DaggerConfig().beta, "heldout_fraction": 0.3, "sizes": []}
     res = r.invoke(app, ["train", str(data), "--model", "nope"])
     assert res.exit_code == 2 and "--model" in res.stderr
     # a gnn file for the gcn, a gcn file for the gnn, and a paper file in a lab run: exit 2, one line
@@ -150,3 +174,79 @@ def test_default_policies_include_both_learned_policies_under_either_profile(pro
     plan = plan_run(trials=1, profile=profile, out=tmp_path, name="x", executor="serial")
     assert {"nearest", "random", "em", "gcn", "gnn"} <= set(plan.request.policies)
     assert not [n for n in plan.notes if "skipping" in n]
+
+
+def test_mixed_size_dagger_rolls_out_every_size_resumes_and_reproduces(tiny, tmp_path):
+    """Issue 22, point 2, on a tiny run: rounds on the dataset's 20 m maps plus 30 m maps."""
+    data, _, _ = tiny
+    dc = replace(DC, sizes=parse_sizes("20,30:1", 1))
+    assert dc.sizes == ((20.0, 1), (30.0, 1))
+    out = tmp_path / "mixed" / "gnn.pt"
+    card = train_gnn(data, out, TC, dc, chosen_on="a test")
+    work = out.parent / "gnn.dagger"
+    for k in (1, 2):
+        assert map_path(work / f"round_{k}", k * 100_000).is_file()
+        assert map_path(work / f"round_{k}_30m", k * 100_000).is_file()
+        assert json.loads((work / f"round_{k}_30m" / "rollout.json").read_text())["map_size"] == 30.0
+    sizes = [r["sizes"] for r in card["dagger"]["rounds_detail"]]
+    assert [[p["map_size"] for p in s] for s in sizes] == [[20.0, 30.0], [20.0, 30.0]]
+    assert all(p["decisions"] > 0 for s in sizes for p in s)
+    assert card["dagger"]["total_decisions"] == card["dataset"]["train_decisions"] + sum(
+        p["decisions"] for s in sizes for p in s)
+    assert list(card["inputs"]["ranges_by_map_size"]) == ["20", "30"]
+    assert card["selection"]["chosen_on"] == "a test"
+    md = out.with_suffix(".card.md").read_text()
+    assert "2 rounds × (1 maps of 20 m + 1 maps of 30 m)" in md and "| 20 m | 30 m |" in md
+    # resumable: a lost 30 m rollout and the last fit are redone, to the same weights
+    first, _ = load_weights(out)
+    map_path(work / "round_2_30m", 200_000).unlink()
+    (work / "model_2.pt").unlink()
+    train_gnn(data, out, TC, dc, chosen_on="a test")
+    again, _ = load_weights(out)
+    # bit-reproducible: a fresh folder gives the same weights
+    fresh = tmp_path / "fresh" / "gnn.pt"
+    train_gnn(data, fresh, TC, dc, chosen_on="a test")
+    other, _ = load_weights(fresh)
+    for a, b, c in zip(first.state_dict().values(), again.state_dict().values(), other.state_dict().values()):
+        assert np.array_equal(a.numpy(), b.numpy()) and np.array_equal(a.numpy(), c.numpy())
+    # the sizes are part of the settings: another mix does not resume this folder
+    with pytest.raises(ValueError, match="other settings"):
+        train_gnn(data, out, TC, replace(DC, sizes=((20.0, 1), (40.0, 1))))
+    # a single size (the default) is left out of spec.json, so work folders made before resume
+    assert "sizes" not in json.loads((tiny[1].parent / "gnn.dagger" / "spec.json").read_text())["dagger"]
+
+
+@pytest.mark.parametrize("text, needle", [("40,x", "SIZE[:MAPS]"), ("40,60:0", "maps >= 1"), ("0", "> 0 metres"),
+                                          ("40,40", "twice"), ("40:", "SIZE[:MAPS]")])
+def test_dagger_sizes_refuse_bad_text(text, needle):
+    assert parse_sizes("40,60:30,100:15", 100) == ((40.0, 100), (60.0, 30), (100.0, 15))
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        parse_sizes(text, 100)
+
+
+@pytest.mark.parametrize("option, value", [("--dagger-maps", "0"), ("--dagger-rounds", "-1"), ("--epochs-warm", "-1"),
+                                           ("--beta", "1.5"), ("--tau", "0"), ("--critical-weight", "0"),
+                                           ("--stake-weight", "-1"), ("--dagger-sizes", "40,x")])
+def test_train_gnn_refuses_impossible_values_in_one_line(tiny, tmp_path, option, value):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    res = CliRunner().invoke(app, ["train", str(tiny[0]), "--model", "gnn", "--weights", str(tmp_path / "w" / "g.pt"),
+                                   option, value])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and option in lines[0], lines
+    assert not (tmp_path / "w").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_an_interrupted_gnn_train_exits_with_its_signal_and_says_how_to_resume(tiny, tmp_path, sig):
+    from tests.bench.test_dataset_training import _start_train, _wait_until_training, stop_and_check
+
+    out = tmp_path / "g.pt"
+    proc = _start_train([str(tiny[0]), "--model", "gnn", "--weights", str(out), "--hidden", "8", "--epochs", "100000",
+                         "--dagger-rounds", "0", "--workers", "1"])
+    _wait_until_training(proc)
+    line = stop_and_check(proc, sig, "run the same command again to resume from")
+    assert str(tmp_path / "g.dagger") in line and not out.exists()

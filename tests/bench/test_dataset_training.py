@@ -1,6 +1,13 @@
 """Teacher dataset files and training from a folder, on a real tiny dataset."""
 
 import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -159,3 +166,134 @@ def test_train_and_dataset_bad_input(tmp_path):
     assert res.exit_code == 2 and "--maps" in res.stderr
     res = r.invoke(app, ["dataset", str(tmp_path / "d"), "--maps", "1", "--profile", "nope"])
     assert res.exit_code == 2 and "Invalid value for '--profile'" in res.stderr
+
+
+# --- train's command line: impossible values, defaults from the configs, signals, a full disk (issue 27) ---
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("model", ["gcn", "gnn"])
+@pytest.mark.parametrize("option, value", [("--lr", "0"), ("--hidden", "0"), ("--epochs", "0"), ("--batch-graphs", "0"),
+                                           ("--lr", "-0.001"), ("--lr", "nan"), ("--heldout", "1"), ("--seed", "-1")])
+def test_train_refuses_impossible_values_in_one_line(tiny_dataset, tmp_path, model, option, value):
+    """0 no longer silently becomes the default (``x or default``): one line, exit 2, nothing written."""
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    out = tmp_path / "w" / "w.pt"
+    res = CliRunner().invoke(app, ["train", str(tiny_dataset), "--model", model, "--weights", str(out), option, value])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and option in lines[0] and "must be" in lines[0], lines
+    assert not (tmp_path / "w").exists()
+
+
+def test_train_takes_its_defaults_from_train_config(tiny_dataset, tmp_path):
+    from dataclasses import asdict, replace
+
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    out = tmp_path / "w.pt"
+    res = CliRunner().invoke(app, ["train", str(tiny_dataset), "--weights", str(out), "--rounds", "1", "--epochs",
+                                   "3", "--hidden", "16"])
+    assert res.exit_code == 0, res.output
+    card = json.loads(out.with_suffix(".card.json").read_text())
+    assert card["schedule"] == asdict(replace(TrainConfig(), rounds=1, epochs_per_round=3, hidden=16))
+    assert card["dataset"]["heldout_maps"] == 1  # train_from_dataset's held-out fraction, 0.1 of 3 maps
+
+
+def _start_train(args: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, "-m", "bench.cli", "train", *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _wait_until_training(proc: subprocess.Popen) -> None:
+    """Until the process catches SIGTERM and SIGHUP (Python leaves both at their default action, so
+    this is train's stop handler in place), read off /proc/<pid>/status."""
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            status = Path(f"/proc/{proc.pid}/status").read_text()
+        except OSError:
+            status = ""
+        caught = int(next((ln.split()[1] for ln in status.splitlines() if ln.startswith("SigCgt:")), "0"), 16)
+        if all(caught >> (s - 1) & 1 for s in (signal.SIGTERM, signal.SIGHUP)):
+            time.sleep(0.5)
+            return
+        time.sleep(0.1)
+    proc.kill()
+    raise AssertionError(f"train never installed its stop handler: {proc.communicate()}")
+
+
+def stop_and_check(proc: subprocess.Popen, sig: int, needle: str) -> str:
+    os.kill(proc.pid, sig)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 128 + sig, err
+    ours = [line for line in err.splitlines() if line.startswith("explore-bench")]
+    assert len(ours) == 1 and needle in ours[0] and signal.Signals(sig).name in ours[0], err
+    assert "Traceback" not in err
+    return ours[0]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_gcn_train_exits_with_its_signal_and_one_line(tiny_dataset, tmp_path, sig):
+    out = tmp_path / "w.pt"
+    proc = _start_train([str(tiny_dataset), "--weights", str(out), "--rounds", "100000", "--hidden", "16"])
+    _wait_until_training(proc)
+    stop_and_check(proc, sig, "interrupted; nothing written")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 1 MB tmpfs (mounting needs root and a kernel that allows it; skipped elsewhere)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if shutil.which("mount") is None:
+        pytest.skip("no mount command here")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def test_train_onto_a_full_disk_is_one_line_and_leaves_no_weights_without_their_card(tiny_dataset, small_disk):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    out = small_disk / "w.pt"
+    args = ["train", str(tiny_dataset), "--weights", str(out), "--rounds", "1", "--epochs", "3", "--hidden", "64"]
+    # the weight file (~3 KB) would fit, its loss curve and cards not
+    filler = small_disk / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"\0" * 4096)
+        except OSError:
+            pass
+    os.truncate(filler, filler.stat().st_size - 3 * 4096)
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 1, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("explore-bench")]  # the rest: the progress bar
+    assert len(lines) == 1 and lines[0].startswith("explore-bench: error: no space left on the device of"), lines
+    assert "Traceback" not in res.stderr
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]  # no weights, no card, no temporaries
+    filler.unlink()
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert {p.name for p in small_disk.iterdir()} == {"w.pt", "w.card.json", "w.card.md", "w.loss.png"}
+    load_weights(out, make_config("paper", 40))
