@@ -558,6 +558,11 @@ def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds, 
             typer.echo(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
                        f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
                        f"{m['critical_recall']:.3f}")
+    for size, m in (card["heldout"].get("by_map_size") or {}).items():
+        o = m["gnn_own_states"]
+        typer.echo(f"held-out own states, {size} m: {o['decisions']} decisions, top-1 label rate "
+                   f"{o['top1_label_rate']:.3f}, mean regret {o['mean_regret']:.3f}, critical recall "
+                   f"{o['critical_recall']:.3f}")
     typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {work})")
 
 

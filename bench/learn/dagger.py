@@ -10,7 +10,9 @@ temporary name and renamed, so an interrupted ``train`` is resumed by running th
   the dataset's are in ``round_k_<L>m/``; ``model_k.pt``: ``model_{k-1}`` fitted further on all
   data so far;
 * ``heldout_gnn/``, ``heldout_gcn/``: the final gnn and the shipped gcn rolled out alone (beta 0) on
-  the held-out maps of the dataset, every decision labelled by EM: the learner-state test sets.
+  the held-out maps of the dataset, every decision labelled by EM: the learner-state test sets;
+  ``heldout_gnn_<L>m/``: the final gnn alone on ceil(heldout_fraction * rounds * maps) fresh maps of
+  each larger size L of ``DaggerConfig.sizes`` (indices from ``HELDOUT_INDEX``, used by no round).
 
 A rollout folder records what made it (profile, map size, seed, learner weights' digest, beta) and
 refuses to be resumed by anything else.
@@ -37,6 +39,8 @@ from explore.config import make_config
 
 ROLLOUT_FORMAT = "explore-bench-dagger-rollout/1"
 ROUND_STRIDE = 100_000
+HELDOUT_INDEX = 1_000_000_000
+"""First map index of the held-out maps of the larger sizes (training domain, beyond every round's)."""
 VALIDATION_SEED = 1000
 """Root seed of the validation trials (``explore-bench run --seed 1000``) on which the hyper-parameters
 and recipes of the learned policies are chosen (issue 22): no report uses it, and the seed-0 trials
@@ -335,6 +339,16 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
                                  "teacher_states": decision_measures(held_teacher, gcn_choose),
                                  "own_states": decision_measures(gl, gcn_choose)}
             evaluation["nearest"]["gcn_states"] = decision_measures(gl, lambda g: 0)
+        for size, n_maps in dc.round_sizes(meta["map_size"]):
+            if size == float(meta["map_size"]):
+                continue
+            n_held = max(1, math.ceil(dc.heldout_fraction * dc.rounds * n_maps))
+            own = [s for m in rollouts(work / f"heldout_gnn_{size:g}m", [HELDOUT_INDEX + i for i in range(n_held)],
+                                       {**meta, "map_size": size}, "gnn", model_path, 0.0, dc.workers, progress,
+                                       f"held-out gnn ({size:g} m)") for s in m]
+            evaluation.setdefault("by_map_size", {})[f"{size:g}"] = {
+                "maps": n_held, "gnn_own_states": decision_measures(own, gnn_choose),
+                "nearest_gnn_states": decision_measures(own, lambda g: 0)}
         times["evaluation_s"] = time.perf_counter() - t0
     card = {
         "model": "gnn",
@@ -464,6 +478,9 @@ def card_markdown(card: dict, name: str) -> str:
         for key, label in (("teacher_states", "teacher states"), ("gnn_states", "gnn's states")):
             if key in h.get("random", {}):
                 lines.append(_row(f"random (expected), {label}", h["random"][key]))
+        for L, m in (h.get("by_map_size") or {}).items():
+            lines += [_row(f"gnn, own states, {m['maps']} fresh {L} m maps", m["gnn_own_states"]),
+                      _row(f"nearest, gnn's states, {L} m", m["nearest_gnn_states"])]
         if "skipped" in gcn:
             lines += ["", f"gcn not evaluated: {gcn['skipped']}"]
     v = card["versions"]

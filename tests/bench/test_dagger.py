@@ -195,8 +195,12 @@ def test_mixed_size_dagger_rolls_out_every_size_resumes_and_reproduces(tiny, tmp
         p["decisions"] for s in sizes for p in s)
     assert list(card["inputs"]["ranges_by_map_size"]) == ["20", "30"]
     assert card["selection"]["chosen_on"] == "a test"
+    big = card["heldout"]["by_map_size"]["30"]  # the final gnn alone on a fresh 30 m map
+    assert big["maps"] == 1 and big["gnn_own_states"]["decisions"] > 0
+    assert map_path(work / "heldout_gnn_30m", 1_000_000_000).is_file()
     md = out.with_suffix(".card.md").read_text()
     assert "2 rounds × (1 maps of 20 m + 1 maps of 30 m)" in md and "| 20 m | 30 m |" in md
+    assert "gnn, own states, 1 fresh 30 m maps" in md
     # resumable: a lost 30 m rollout and the last fit are redone, to the same weights
     first, _ = load_weights(out)
     map_path(work / "round_2_30m", 200_000).unlink()
