@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -216,18 +216,20 @@ def graph_inputs(g: ExplorationGraph, feature_set: str = FEATURE_SET) -> GraphIn
                         np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
                         n_p / 100.0, n_l / 10.0, n_f / 10.0])
     else:
-        s1 = np.exp(logs1)
+        s1 = np.maximum(f[:, 0], _EPS)
+        sc = s1[cur]
         x[:, 4] = _sq(s1)
-        x[:, 5] = np.tanh(0.5 * (logs1 - lc))  # (s - s_c) / (s + s_c)
-        x[:, 11] = np.tanh(0.5 * x[:, 11].astype(np.float64))
-        x[:, 12] = np.tanh(0.5 * x[:, 12].astype(np.float64))
+        x[:, 5] = (s1 - sc) / (s1 + sc)
+        # the landmarks' observer log differences (only landmarks have them): (s - s_c) / (s + s_c)
+        x[:n_l, 11:13] = np.tanh(0.5 * x[:n_l, 11:13].astype(np.float64))
         x[:, 6] = f[:, 1] / (f[:, 1] + DISTANCE_SCALE)
         x[:, 13] = deg / max(int(deg.max()) if n else 1, 1)
         w = g.weights.astype(np.float64)
         lw = w / (w + DISTANCE_SCALE)
         sp, sl = s1[n_l:n_l + n_p], s1[:n_l]
-        meas = e[:n_e, 1] == 1.0
-        observing = np.unique(np.maximum(edges[meas, 0], edges[meas, 1])).size
+        observer = np.zeros(n, dtype=bool)
+        observer[edges[e[:n_e, 1] == 1.0].max(1)] = True  # the pose end of every measurement edge
+        observing = int(np.count_nonzero(observer))
         ctx = np.array([_sq(s1[cur]), _sq(sp.max()), _sq(sp.mean()), _sq(sp.min()),
                         _sq(sl.mean()) if n_l else 0.0, _sq(sl.max()) if n_l else 0.0,
                         observing / n_p, n_l / (n_l + n_p), n_f / (n_f + n_l) if n_f else 0.0])
@@ -603,19 +605,22 @@ def load_weights(path: Path, cfg: Config | None = None,
     return model, meta
 
 
-def input_ranges(inputs: Sequence[GraphInputs], feature_set: str = FEATURE_SET) -> dict[str, list[float]]:
+def input_ranges(inputs: Iterable[GraphInputs], feature_set: str = FEATURE_SET) -> dict[str, list[float]]:
     """[min, max] of every node, context and edge input (inputs of ``feature_set``) over ``inputs``
-    (for the model card)."""
-    if not inputs:
+    (for the model card; one pass, nothing concatenated); {} when there is none."""
+    lo = [np.full(k, np.inf) for k in (N_NODE, N_CTX, N_EDGE)]
+    hi = [np.full(k, -np.inf) for k in (N_NODE, N_CTX, N_EDGE)]
+    for gi in inputs:
+        for j, a in enumerate((gi.x, gi.ctx[None], gi.e)):
+            if a.shape[0]:
+                lo[j] = np.minimum(lo[j], a.min(0))
+                hi[j] = np.maximum(hi[j], a.max(0))
+    if not np.isfinite(lo[1]).all():
         return {}
-    x = np.concatenate([g.x for g in inputs])
-    c = np.stack([g.ctx for g in inputs])
-    e = np.concatenate([g.e for g in inputs])
     out = {}
-    for names, a in zip(FEATURE_NAMES[feature_set], (x, c, e)):
-        for j, name in enumerate(names):
-            col = a[:, j] if a.size else np.zeros(1)
-            out[name] = [round(float(col.min()), 4), round(float(col.max()), 4)]
+    for names, a, b in zip(FEATURE_NAMES[feature_set], lo, hi):
+        for name, u, v in zip(names, a, b):
+            out[name] = [round(float(u), 4), round(float(v), 4)] if np.isfinite(u) else []
     return out
 
 

@@ -360,7 +360,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         "reward_scale": scale,
         "inputs": {"feature_set": tc.feature_set,
                    "bounds": ({k: list(v) for k, v in INPUT_BOUNDS.items()} if tc.feature_set == FEATURE_SET else None),
-                   "ranges_by_map_size": {f"{size:g}": input_ranges([graph_inputs(s.graph, tc.feature_set) for s in ss],
+                   "ranges_by_map_size": {f"{size:g}": input_ranges((graph_inputs(s.graph, tc.feature_set) for s in ss),
                                                                     tc.feature_set)
                                           for size, ss in sorted(by_size.items())}},
         "selection": {"validation_seed": VALIDATION_SEED,
@@ -423,7 +423,7 @@ def _inputs_lines(card: dict) -> list[str]:
     names = list(bounds) if bounds else list(next(iter(ranges.values()), {}))
     for n in names:
         b = f"[{bounds[n][0]:g}, {bounds[n][1]:g}]" if bounds else "–"
-        cells = [f"[{ranges[L][n][0]:.3g}, {ranges[L][n][1]:.3g}]" if n in ranges[L] else "–" for L in sizes]
+        cells = [f"[{ranges[L][n][0]:.3g}, {ranges[L][n][1]:.3g}]" if ranges[L].get(n) else "–" for L in sizes]
         lines.append(f"| {n} | {b} | " + " | ".join(cells) + " |")
     return lines
 

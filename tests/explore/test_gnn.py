@@ -469,3 +469,18 @@ def test_weight_files_declare_their_input_set_and_old_sets_are_refused_with_the_
         load_weights(tmp_path / "unknown.pt", paper)
     with pytest.raises(ValueError, match="unknown gnn input set"):
         graph_inputs(g, "gnn-features/99")
+
+
+def test_input_ranges_are_the_min_and_max_over_all_inputs():
+    from explore.gnn import input_ranges
+
+    rng = np.random.default_rng(5)
+    inputs = [graph_inputs(random_graph(rng, n_p=n)) for n in (5, 30, 60)]
+    got = input_ranges(iter(inputs))
+    x = np.concatenate([g.x for g in inputs])
+    c = np.stack([g.ctx for g in inputs])
+    e = np.concatenate([g.e for g in inputs])
+    for names, a in zip((NODE_FEATURES, CONTEXT_FEATURES, EDGE_FEATURES), (x, c, e)):
+        for j, name in enumerate(names):
+            assert got[name] == [round(float(a[:, j].min()), 4), round(float(a[:, j].max()), 4)], name
+    assert input_ranges([]) == {}
