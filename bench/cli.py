@@ -338,7 +338,7 @@ def train(
                                                help="Graphs (decisions) per batch (gcn 32, gnn 64)."),
     epochs: Optional[int] = typer.Option(None, "--epochs",
                                          help="gcn: steps per batch (500); gnn: epochs of the first fit (8)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (gcn 1e-3, gnn 2e-3)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (gcn 0.001, gnn 0.002)."),
     hidden: Optional[int] = typer.Option(None, "--hidden", help="Hidden units (gcn 1000, gnn 32)."),
     loss_nodes: Optional[str] = typer.Option(None, "--loss-nodes",
                                              help="gcn: all (labels of poses/landmarks are 0; the default) or "

@@ -254,3 +254,25 @@ def test_an_interrupted_gnn_train_exits_with_its_signal_and_says_how_to_resume(t
     _wait_until_training(proc)
     line = stop_and_check(proc, sig, "run the same command again to resume from")
     assert str(tmp_path / "g.dagger") in line and not out.exists()
+
+
+def test_train_help_states_the_defaults_of_the_configs():
+    """The CLI's defaults are the configs' (None: not given); the numbers its help quotes must be theirs."""
+    from typer.main import get_command
+
+    from bench.cli import app
+    from explore.gcn import TrainConfig
+
+    helps = {p.opts[0]: p.help or "" for p in get_command(app).commands["train"].params}  # type: ignore[attr-defined]
+    g, d, t = GnnTrainConfig(), DaggerConfig(), TrainConfig()
+    for option, value in (("--rounds", t.rounds), ("--dagger-rounds", d.rounds), ("--dagger-maps", d.maps_per_round),
+                          ("--beta", d.beta), ("--epochs-warm", g.epochs_warm),
+                          ("--critical-weight", g.critical_weight), ("--stake-weight", g.stake_weight),
+                          ("--tau", g.tau), ("--heldout", d.heldout_fraction), ("--seed", g.seed)):
+        assert f"({value:g}" in helps[option] or f"{value:g})" in helps[option], (option, value, helps[option])
+    for option, gcn_value, gnn_value in (("--batch-graphs", t.batch_graphs, g.batch_decisions),
+                                         ("--epochs", t.epochs_per_round, g.epochs), ("--lr", t.lr, g.lr),
+                                         ("--hidden", t.hidden, g.hidden)):
+        assert f"gcn {gcn_value:g}" in helps[option] or f"({gcn_value:g})" in helps[option], (option, helps[option])
+        assert f"gnn {gnn_value:g}" in helps[option] or f"({gnn_value:g})" in helps[option], (option, helps[option])
+    assert t.seed == g.seed and t.loss_nodes == "all" and "the default" in helps["--loss-nodes"]
