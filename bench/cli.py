@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, Optional
@@ -25,8 +26,12 @@ from rich.console import Console
 from typer.core import TyperGroup
 
 from bench.errors import BenchError
+from bench.learn.requests import DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest, train_request
 from bench.report.spec import MARGIN as REPORT_MARGIN
 from bench.report.spec import Style as ReportStyle
+from bench.requests import ExecutorRequest
+from bench.tools.requests import TimingRequest, split_text
+from explore.training_config import GnnTrainConfig, TrainConfig
 
 PROG = "explore-bench"
 
@@ -294,312 +299,136 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
     typer.echo(f"identical tables{within} (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
 
 
-@app.command()
-def dataset(
-    out: Path = typer.Argument(Path("recordings/datasets/paper40"), help="Dataset folder (created; resumed)."),
-    maps: int = typer.Option(500, "--maps", metavar="N", min=1, max=1_000_000,
-                             help="Training maps (EM-teacher trials)."),
-    map_size: float = typer.Option(40.0, "--map-size", help="Map side, metres."),
-    profile: Profile = typer.Option(Profile.paper, "--profile", help="Constants profile (explore/config.py)."),
-    seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1,
-                             help="Root seed of the training domain (never an evaluation seed)."),
-    workers: Optional[int] = typer.Option(None, "--workers", metavar="K", min=1,
-                                          help="Worker processes (default: cores)."),
-    executor: Optional[ExecutorName] = typer.Option(None, "--executor",
-                                                    help="Executor (default: serial for one worker, else local)."),
-    address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
-                                          help="Ray cluster for --executor ray (default: start a local Ray)."),
-) -> None:
-    """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
+def _executor_options(what: str) -> dict[str, Any]:
+    """``--workers``, ``--executor``, ``--address`` (an ``ExecutorRequest``; None: its defaults)."""
+    return {"workers": typer.Option(None, "--workers", metavar="K", help=f"{what} processes (default: cores)."),
+            "executor": typer.Option(None, "--executor", help="Executor (default: serial for one worker, else local)."),
+            "address": typer.Option(None, "--address", metavar="auto|HOST:PORT",
+                                    help="Ray cluster for --executor ray (default: start a local Ray).")}
+
+
+_EXEC = _executor_options("Worker")
+_ROLLOUT = _executor_options("gnn: rollout")
+
+
+def _executor(executor: ExecutorName | None, workers: int | None, address: str | None) -> ExecutorRequest:
+    return ExecutorRequest(executor.value if executor is not None else None, workers, address)
+
+
+@contextmanager
+def _bar(label: str, text: str, total: int | None = None, /, **fields: Any) -> Iterator[Callable[..., None]]:
+    """A progress bar on stderr (label, bar, done/total, ``text`` with ``fields``, time); yields its update."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from bench.executors import RAY_MISSING, available_cores, check_address, ray_available
-    from bench.learn.dataset import DatasetSpec, generate
-    from bench.parse import parse_int
-    from explore.config import make_config
+    columns = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn(text), TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as progress:
+        task = progress.add_task(label, total=total, **fields)
+        yield lambda **kw: progress.update(task, **kw)
 
-    profile_name = profile.value
-    n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
-    executor_name = executor.value if executor is not None else None
-    if address is not None and executor_name != "ray":
-        _fail(f"--address is for --executor ray, not {executor_name or 'the default'}")
-    if executor_name == "ray":
-        if not ray_available():
-            _fail(RAY_MISSING)
-        if address is not None:
-            try:
-                check_address(address)
-            except ValueError as exc:
-                _fail(str(exc))
-    try:
-        make_config(profile_name, map_size)
-    except ValueError as exc:
-        _fail(f"invalid configuration: {exc}")
-    err = Console(stderr=True)
-    columns = (TextColumn("[bold]maps"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("decisions {task.fields[decisions]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress:
-        task = progress.add_task("maps", total=maps, decisions=0)
 
-        def prog(done: int, total: int, decisions: int) -> None:
-            progress.update(task, completed=done, decisions=decisions)
+@app.command()
+def dataset(
+    out: Path = typer.Argument(DatasetRequest.out, help="Dataset folder (created; resumed)."),
+    maps: int = typer.Option(DatasetRequest.maps, "--maps", metavar="N", help="Training maps (EM-teacher trials)."),
+    map_size: float = typer.Option(DatasetSpec.map_size, "--map-size", help="Map side, metres."),
+    profile: Profile = typer.Option(Profile(DatasetSpec.profile), "--profile",
+                                    help="Constants profile (explore/config.py)."),
+    seed: int = typer.Option(DatasetSpec.seed, "--seed",
+                             help="Root seed of the training domain (never an evaluation seed)."),
+    workers: Optional[int] = _EXEC["workers"],
+    executor: Optional[ExecutorName] = _EXEC["executor"],
+    address: Optional[str] = _EXEC["address"],
+) -> None:
+    """Run the EM teacher on training maps and store graphs, rewards and labels for the GCN."""
+    from bench.learn.dataset import make_dataset
 
-        try:
-            summary = generate(out, maps, DatasetSpec(profile_name, map_size, seed), n_workers, prog,
-                               executor_name, address)
-        except ValueError as exc:
-            _fail(str(exc))
-        except OSError as exc:
-            _fail(f"cannot write {out}: {exc.strerror or exc}")
-    typer.echo(f"dataset folder: {out} ({summary['generated']} maps generated now, "
-               f"{summary['decisions_generated']} decisions)")
-    for index, error in summary["failed"]:
+    request = DatasetRequest(out, maps, DatasetSpec(profile.value, map_size, seed),
+                             _executor(executor, workers, address))
+    with _bar("maps", "decisions {task.fields[decisions]}", maps, decisions=0) as update:
+        result = make_dataset(request, lambda done, total, decisions: update(completed=done, decisions=decisions))
+    typer.echo(f"dataset folder: {out} ({result.generated} maps generated now, {result.decisions} decisions)")
+    for index, error in result.failed:
         typer.echo(f"failed: map {index}: {error}", err=True)
-    if summary["failed"]:
+    if result.failed:
         raise typer.Exit(1)
 
 
 @app.command()
 def train(
     data: Path = typer.Argument(..., help="A dataset folder made by `explore-bench dataset`."),
-    model: str = typer.Option("gcn", "--model", help="gcn (the paper's GCN) or gnn (message passing + DAgger)."),
+    model: str = typer.Option(TrainRequest.model, "--model",
+                              help="gcn (the paper's GCN) or gnn (message passing + DAgger)."),
     weights: Optional[Path] = typer.Option(None, "--weights", metavar="FILE.pt",
                                            help="Weight file to write (default recordings/<model>/<model>.pt); "
                                                 "`run --weights` reads it."),
     old_out: Optional[Path] = typer.Option(None, "--out", hidden=True,
                                            help="The former name of --weights (a file, unlike every other --out)."),
-    rounds: Optional[int] = typer.Option(None, "--rounds",
-                                         help="gcn: rounds, a new random batch of graphs each (20)."),
-    batch_graphs: Optional[int] = typer.Option(None, "--batch-graphs",
-                                               help="Graphs (decisions) per batch (gcn 32, gnn 64)."),
-    epochs: Optional[int] = typer.Option(None, "--epochs",
-                                         help="gcn: steps per batch (500); gnn: epochs of the first fit (8)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (gcn 0.001, gnn 0.002)."),
-    hidden: Optional[int] = typer.Option(None, "--hidden", help="Hidden units (gcn 1000, gnn 32)."),
-    loss_nodes: Optional[str] = typer.Option(None, "--loss-nodes",
-                                             help="gcn: all (labels of poses/landmarks are 0; the default) or "
-                                                  "frontiers."),
-    dagger_rounds: Optional[int] = typer.Option(None, "--dagger-rounds",
-                                                help="gnn: DAgger rounds after the teacher fit (3)."),
-    dagger_maps: Optional[int] = typer.Option(None, "--dagger-maps",
-                                              help="gnn: fresh training maps rolled out per round (100)."),
+    rounds: int = typer.Option(TrainConfig.rounds, "--rounds", help="gcn: rounds, a new random batch of graphs each."),
+    batch_graphs: Optional[int] = typer.Option(None, "--batch-graphs", help="Graphs (decisions) per batch (gcn "
+                                               f"{TrainConfig.batch_graphs}, gnn {GnnTrainConfig.batch_decisions})."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="gcn: steps per batch "
+                                         f"({TrainConfig.epochs_per_round}); gnn: epochs of the first fit "
+                                         f"({GnnTrainConfig.epochs})."),
+    lr: Optional[float] = typer.Option(None, "--lr", help=f"Adam learning rate (gcn {TrainConfig.lr:g}, gnn "
+                                       f"{GnnTrainConfig.lr:g})."),
+    hidden: Optional[int] = typer.Option(None, "--hidden", help=f"Hidden units (gcn {TrainConfig.hidden}, gnn "
+                                         f"{GnnTrainConfig.hidden})."),
+    loss_nodes: str = typer.Option(TrainConfig.loss_nodes, "--loss-nodes",
+                                   help="gcn: all (labels of poses/landmarks are 0) or frontiers."),
+    dagger_rounds: int = typer.Option(DaggerConfig.rounds, "--dagger-rounds",
+                                      help="gnn: DAgger rounds after the teacher fit."),
+    dagger_maps: int = typer.Option(DaggerConfig.maps_per_round, "--dagger-maps",
+                                    help="gnn: fresh training maps rolled out per round."),
     dagger_sizes: Optional[str] = typer.Option(None, "--dagger-sizes", metavar="L[:MAPS],...",
                                                help="gnn: mixed-size DAgger, the map sides of every round and "
                                                     "their maps (default --dagger-maps), e.g. 40,60:30,100:15 "
                                                     "(default: the dataset's size only)."),
-    beta: Optional[float] = typer.Option(None, "--beta",
-                                         help="gnn: teacher-control probability of round 1 (0.5; falls to 0)."),
-    epochs_warm: Optional[int] = typer.Option(None, "--epochs-warm", help="gnn: epochs on all data after each "
-                                              "round (3)."),
-    critical_weight: Optional[float] = typer.Option(None, "--critical-weight",
-                                                    help="gnn: loss weight of a decision in which EM rejects the "
-                                                         "nearest frontier (1)."),
-    stake_weight: Optional[float] = typer.Option(None, "--stake-weight",
-                                                 help="gnn: weigh a decision by 1 + this x (what the nearest "
-                                                      "frontier loses there) / (median reward span); 0: all "
-                                                      "alike (10)."),
-    tau: Optional[float] = typer.Option(None, "--tau",
-                                        help="gnn: target temperature, q ∝ exp(normalised EM reward / tau) "
-                                             "(0.05)."),
-    workers: Optional[str] = typer.Option(None, "--workers", metavar="K",
-                                          help="gnn: rollout processes (default: cores)."),
-    heldout: Optional[float] = typer.Option(None, "--heldout", help="Fraction of maps held out for evaluation "
-                                            "(0.1)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Training seed (0)."),
-    chosen_on: Optional[str] = typer.Option(None, "--chosen-on", metavar="TEXT",
-                                            help="gnn: what these settings were chosen on, for the model card "
-                                                 "(validation trials: root seed 1000, never a reported seed)."),
+    beta: float = typer.Option(DaggerConfig.beta, "--beta",
+                               help="gnn: teacher-control probability of round 1 (falls to 0)."),
+    epochs_warm: int = typer.Option(GnnTrainConfig.epochs_warm, "--epochs-warm",
+                                    help="gnn: epochs on all data after each round."),
+    critical_weight: float = typer.Option(GnnTrainConfig.critical_weight, "--critical-weight",
+                                          help="gnn: loss weight of a decision in which EM rejects the nearest "
+                                               "frontier."),
+    stake_weight: float = typer.Option(GnnTrainConfig.stake_weight, "--stake-weight",
+                                       help="gnn: weigh a decision by 1 + this x (what the nearest frontier loses "
+                                            "there) / (median reward span); 0: all alike."),
+    tau: float = typer.Option(GnnTrainConfig.tau, "--tau",
+                              help="gnn: target temperature, q ∝ exp(normalised EM reward / tau)."),
+    workers: Optional[int] = _ROLLOUT["workers"],
+    executor: Optional[ExecutorName] = _ROLLOUT["executor"],
+    address: Optional[str] = _ROLLOUT["address"],
+    heldout: float = typer.Option(TrainRequest.heldout_fraction, "--heldout",
+                                  help="Fraction of maps held out for evaluation."),
+    seed: Optional[int] = typer.Option(None, "--seed", help=f"Training seed ({TrainConfig.seed})."),
+    chosen_on: str = typer.Option(TrainRequest.chosen_on, "--chosen-on", metavar="TEXT",
+                                  help="gnn: what these settings were chosen on, for the model card "
+                                       "(validation trials: root seed 1000, never a reported seed)."),
 ) -> None:
     """Train a learned policy on a dataset; write weights and a model card (gcn: the paper's schedule
     by default; gnn: a teacher fit and DAgger rounds, resumed from <out stem>.dagger/ when run again).
-    Defaults come from explore.gcn.TrainConfig, explore.gnn.GnnTrainConfig and
-    bench.learn.dagger.DaggerConfig; an impossible value is refused (exit 2)."""
-    if model not in ("gcn", "gnn"):
-        _fail(f"--model must be gcn or gnn, got {model!r}")
+    Defaults come from bench.learn.requests (TrainRequest, DaggerConfig) and
+    explore.training_config (TrainConfig, GnnTrainConfig); an impossible value is refused (exit 2)."""
+    from bench.learn.train import train as run_training
+    from bench.parse import parse_sizes
+
     if old_out is not None:
         if weights is not None:
             _fail("--out is the former name of --weights; give only --weights")
         typer.echo("note: train --out is now --weights (--out names a folder in every other command)", err=True)
         weights = old_out
-    out = weights if weights is not None else Path(f"recordings/{model}/{model}.pt")
-    if out.exists() and out.is_dir():
-        _fail(f"--weights {out} is a folder; give a file name")
-    if not (data / "dataset.json").is_file():
-        _fail(f"{data} is not a dataset folder (no dataset.json)")
-    _check_option("--heldout", heldout, lambda v: 0 <= v < 1, "in [0, 1)")
-    _check_option("--seed", seed, lambda v: v >= 0, ">= 0")
-    for name, value in (("--batch-graphs", batch_graphs), ("--epochs", epochs), ("--hidden", hidden)):
-        _check_option(name, value, lambda v: v >= 1, ">= 1")
-    _check_option("--lr", lr, lambda v: math.isfinite(v) and v > 0, "> 0")
-    if model == "gnn":
-        _train_gnn(data, out, batch_graphs, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm, workers,
-                   heldout, seed, critical_weight, tau, stake_weight, dagger_sizes, chosen_on)
-        return
-    from dataclasses import replace
-
-    from bench.learn.training import train_from_dataset
-    from explore.gcn import TrainConfig
-
-    _check_option("--rounds", rounds, lambda v: v >= 1, ">= 1")
-    if loss_nodes is not None and loss_nodes not in ("all", "frontiers"):
-        _fail(f"--loss-nodes must be all or frontiers, got {loss_nodes!r}")
-    given: dict[str, Any] = {"rounds": rounds, "batch_graphs": batch_graphs, "epochs_per_round": epochs, "lr": lr,
-                             "hidden": hidden, "loss_nodes": loss_nodes, "seed": seed}
-    tc = replace(TrainConfig(), **{k: v for k, v in given.items() if v is not None})
-    held = {} if heldout is None else {"heldout_fraction": heldout}  # else train_from_dataset's default
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    err = Console(stderr=True)
-    columns = (TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress, _train_stop(f"interrupted; nothing written to {out} (gcn "
-                                                                  "training does not resume: run the command "
-                                                                  "again to start over)"):
-        task = progress.add_task("train", total=tc.rounds * tc.epochs_per_round, loss=float("nan"))
-
-        def prog(step: int, total: int, loss: float) -> None:
-            if step % 25 == 0 or step == total:
-                progress.update(task, completed=step, loss=loss)
-
-        try:
-            card = train_from_dataset(data, out, tc, progress=prog, **held)
-        except ValueError as exc:
-            _fail(str(exc))
-        except OSError as exc:
-            _train_os_error(exc, out, "nothing was written over the weights or their card")
-    h = card["heldout_top1_label_rate"]
-    if h:
-        typer.echo(f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
-                   f"random {h['random']:.3f}, nearest {h['nearest']:.3f}")
-    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})")
-
-
-def _check_option(name: str, value: Any, ok: Any, what: str) -> None:
-    """Refuse an impossible option value (exit 2); None (not given: the config's default) passes."""
-    if value is not None and not ok(value):
-        _fail(f"{name} must be {what}, got {value:g}" if isinstance(value, float) else f"{name} must be {what}, "
-              f"got {value}")
-
-
-class _TrainStop(Exception):
-    """SIGINT, SIGTERM or SIGHUP while ``train`` runs (raised by ``_train_stop``'s handler)."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = signum
-
-
-def _train_stop(message: str) -> Any:
-    """While ``train`` runs, SIGINT, SIGTERM and SIGHUP stop it with one line ``message`` and exit
-    128 + the signal (as ``run`` does; SIGINT too, which Python never turns into KeyboardInterrupt when
-    the shell started it ignored)."""
-    import signal
-    import threading
-    from contextlib import contextmanager
-
-    from bench.errors import Interrupted
-    from bench.worker import note_stop
-
-    stops = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-    @contextmanager
-    def guard() -> Any:
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-
-        def handler(signum: int, frame: Any) -> None:
-            for s in stops:
-                signal.signal(s, signal.SIG_IGN)
-            stop = Interrupted(signum, f"{message} (interrupted by {signal.Signals(signum).name})")
-            note_stop(stop)  # a map running here (one worker) re-raises it whatever C code made of it
-            raise stop
-
-        old = {s: signal.signal(s, handler) for s in stops}
-        try:
-            yield
-        except KeyboardInterrupt:
-            raise Interrupted(signal.SIGINT, f"{message} (interrupted by SIGINT)") from None
-        finally:
-            note_stop(None)
-            for s, h in old.items():
-                signal.signal(s, h)
-
-    return guard()
-
-
-def _train_os_error(exc: OSError, out: Path, kept: str) -> None:
-    from bench.errors import DiskFull, is_disk_full
-
-    if is_disk_full(exc):
-        raise DiskFull(f"no space left on the device of {out.parent}; {kept}; free space and run the same "
-                       "command again") from None
-    _fail(f"cannot write {out}: {exc.strerror or exc}", 1)
-
-
-def _train_gnn(data: Path, out: Path, batch, epochs, lr, hidden, dagger_rounds, dagger_maps, beta, epochs_warm,
-               workers, heldout, seed, critical_weight=None, tau=None, stake_weight=None, dagger_sizes=None,
-               chosen_on=None) -> None:
-    from dataclasses import replace
-
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from bench.executors import available_cores
-    from bench.learn.dagger import DaggerConfig, parse_sizes, train_gnn
-    from bench.parse import parse_int
-    from explore.gnn import GnnTrainConfig
-    from explore.weights import WeightsError
-
-    _check_option("--dagger-rounds", dagger_rounds, lambda v: v >= 0, ">= 0")
-    _check_option("--dagger-maps", dagger_maps, lambda v: v >= 1, ">= 1")
-    _check_option("--epochs-warm", epochs_warm, lambda v: v >= 0, ">= 0")
-    _check_option("--beta", beta, lambda v: 0 <= v <= 1, "in [0, 1]")
-    _check_option("--tau", tau, lambda v: math.isfinite(v) and v > 0, "> 0")
-    _check_option("--critical-weight", critical_weight, lambda v: math.isfinite(v) and v > 0, "> 0")
-    _check_option("--stake-weight", stake_weight, lambda v: math.isfinite(v) and v >= 0, ">= 0")
-    given: dict[str, Any] = {"hidden": hidden, "lr": lr, "batch_decisions": batch, "epochs": epochs,
-                             "epochs_warm": epochs_warm, "tau": tau, "critical_weight": critical_weight,
-                             "stake_weight": stake_weight, "seed": seed}
-    tc = replace(GnnTrainConfig(), **{k: v for k, v in given.items() if v is not None})
-    n_workers = available_cores() if workers is None else parse_int(workers, "--workers", 1, 4 * available_cores())
-    dc = replace(DaggerConfig(), **{k: v for k, v in {"rounds": dagger_rounds, "maps_per_round": dagger_maps,
-                                                      "beta": beta, "heldout_fraction": heldout}.items()
-                                    if v is not None}, workers=n_workers)
-    if dagger_sizes is not None:
-        try:
-            dc = replace(dc, sizes=parse_sizes(dagger_sizes, dc.maps_per_round))
-        except ValueError as exc:
-            _fail(str(exc))
-    work = out.parent / f"{out.stem}.dagger"
-    err = Console(stderr=True)
-    columns = (TextColumn("[bold]{task.fields[stage]}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress, \
-            _train_stop(f"interrupted; run the same command again to resume from {work}"):
-        task = progress.add_task("train", total=1, stage="gnn", info="")
-
-        def prog(stage: str, done: int, total: int, info: str) -> None:
-            progress.update(task, completed=done, total=total, stage=stage, info=info)
-
-        try:
-            card = train_gnn(data, out, tc, dc, prog, chosen_on=chosen_on or "")
-        except (ValueError, WeightsError) as exc:
-            _fail(str(exc))
-        except OSError as exc:
-            _train_os_error(exc, out, f"finished rounds are kept in {work}")
-    g = card["heldout"].get("gnn")
-    if g:
-        for key in ("teacher_states", "own_states"):
-            m = g[key]
-            typer.echo(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
-                       f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
-                       f"{m['critical_recall']:.3f}")
-    for size, m in (card["heldout"].get("by_map_size") or {}).items():
-        o = m["gnn_own_states"]
-        typer.echo(f"held-out own states, {size} m: {o['decisions']} decisions, top-1 label rate "
-                   f"{o['top1_label_rate']:.3f}, mean regret {o['mean_regret']:.3f}, critical recall "
-                   f"{o['critical_recall']:.3f}")
-    typer.echo(f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {work})")
+    sizes = parse_sizes(dagger_sizes, dagger_maps) if dagger_sizes is not None else None
+    request = train_request(
+        data, model, weights, dict(batch_graphs=batch_graphs, epochs=epochs, lr=lr, hidden=hidden, seed=seed),
+        gcn=dict(rounds=rounds, loss_nodes=loss_nodes),
+        gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight),
+        dagger=dict(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, sizes=sizes,
+                    executor=_executor(executor, workers, address)), heldout=heldout, chosen_on=chosen_on)
+    with _bar("{task.fields[stage]}", "{task.fields[info]}", None, stage=model, info="") as update:
+        result = run_training(request, lambda stage, done, total, info: update(completed=done, total=total,
+                                                                               stage=stage, info=info))
+    for line in result.lines():
+        typer.echo(line)
 
 
 @app.command()
@@ -782,16 +611,36 @@ def view(
         raise typer.Exit(code)
 
 
-@app.command(add_help_option=False,
-             context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def timing(ctx: typer.Context) -> None:
-    """Time the science core: whole trials, the split of a step, the GCN decision (timing --help)."""
-    from bench.tools.timing import main as timing_main
+@app.command()
+def timing(
+    profile: str = typer.Option(TimingRequest.profile, "--profile", help="Constants profile (explore/config.py)."),
+    trials: int = typer.Option(TimingRequest.trials, "--trials", help="Whole 40 m nearest trials for the median."),
+    seed: int = typer.Option(TimingRequest.seed, "--seed", help="Root seed."),
+    split: str = typer.Option(split_text(TimingRequest.split), "--split", metavar="L:POLICY,...",
+                              help="map_size:policy pairs for the per-step split (random at 100 m passes 2000 "
+                                   "poses)."),
+    bucket: int = typer.Option(TimingRequest.bucket, "--bucket", metavar="POSES",
+                               help="Poses per bucket of the per-step split."),
+    json_out: Optional[Path] = typer.Option(TimingRequest.json, "--json", metavar="FILE",
+                                            help="Also write the figures as JSON to FILE."),
+    gcn: Optional[str] = typer.Option(None, "--gcn", metavar="L1,L2",
+                                      help="Instead: the GCN decision-time split at these map sizes, e.g. 40,100."),
+    gnn: Optional[str] = typer.Option(None, "--gnn", metavar="L1,L2",
+                                      help="Instead: the gnn decision-time split at these map sizes, e.g. 40,100."),
+    gcn_trials: int = typer.Option(TimingRequest.gcn_trials, "--gcn-trials", help="Trials per map size of --gcn "
+                                   "and --gnn."),
+    weights: Optional[Path] = typer.Option(TimingRequest.weights, "--weights", metavar="FILE.pt",
+                                           help="GCN or gnn weights (default: the shipped ones)."),
+) -> None:
+    """Time the science core: whole trials, the split of a step, the learned policies' decision
+    (bench/tools/timing.py; timings of this machine, never asserted)."""
+    from bench.parse import parse_pairs, parse_sizes_list
+    from bench.tools.timing import time_core  # first: it pins the threads before numpy is imported
 
-    try:
-        timing_main(list(ctx.args))
-    except SystemExit as exc:  # argparse: --help or bad arguments
-        raise typer.Exit(2 if exc.code not in (0, None) else 0) from None
+    request = TimingRequest(profile, trials, seed, tuple(parse_pairs(split, "--split")), bucket, json_out,
+                            parse_sizes_list(gcn, "--gcn") if gcn else (), gcn_trials,
+                            parse_sizes_list(gnn, "--gnn") if gnn else (), weights)
+    time_core(request, echo=typer.echo)
 
 
 @app.command()

@@ -126,3 +126,43 @@ def merge_assignments(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str,
         for section, values in layer.items():
             out.setdefault(section, {}).update(values)
     return out
+
+
+def parse_sizes(text: str, maps_per_round: int, option: str = "--dagger-sizes") -> tuple[tuple[float, int], ...]:
+    """``--dagger-sizes``: comma-separated SIZE[:MAPS] (MAPS defaults to ``maps_per_round``), e.g.
+    ``40,60:30,100:15`` -> ((40.0, maps_per_round), (60.0, 30), (100.0, 15)); UsageError (one line)
+    on text of another form (the bounds are ``DaggerConfig``'s)."""
+    out: list[tuple[float, int]] = []
+    for part in str(text).split(","):
+        size, sep, maps = part.strip().partition(":")
+        try:
+            out.append((float(size), int(maps) if sep else maps_per_round))
+        except ValueError:
+            raise UsageError(f"{option} wants SIZE[:MAPS],... (e.g. 40,60:30,100:15), got {text!r}") from None
+    return tuple(out)
+
+
+def parse_pairs(text: str, option: str) -> list[tuple[float, str]]:
+    """``"40:nearest,100:random"`` -> [(40.0, "nearest"), (100.0, "random")]: map sides (positive,
+    finite) with a name each; UsageError (one line) otherwise (the names are checked by the caller)."""
+    out = []
+    for item in str(text).split(","):
+        size, sep, name = item.strip().partition(":")
+        if not sep:
+            raise UsageError(f"{option} items must be map_size:policy, got {item!r}")
+        try:
+            value = float(size)
+        except ValueError:
+            raise UsageError(f"{option} map size must be a number, got {size!r}") from None
+        if not (value > 0 and value < float("inf")):
+            raise UsageError(f"{option} map size must be a positive number, got {size!r}")
+        out.append((value, name))
+    return out
+
+
+def parse_sizes_list(text: str, option: str) -> tuple[float, ...]:
+    """``"40,100"`` -> (40.0, 100.0); UsageError (one line) otherwise."""
+    try:
+        return tuple(float(x) for x in str(text).split(","))
+    except ValueError:
+        raise UsageError(f"{option} must be comma-separated map sizes, got {text!r}") from None

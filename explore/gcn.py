@@ -22,6 +22,7 @@ from explore.config import Config
 from explore.em import EMPolicy, em_rewards, labels
 from explore.graph import ExplorationGraph, build_graph
 from explore.policies import Decision, DecisionState
+from explore.training_config import TrainConfig as TrainConfig  # re-exported: its light home
 from explore.weights import WeightsError as WeightsError  # re-exported: where it lived before
 from explore.weights import check_meta, load_state, pack, unpack
 
@@ -161,22 +162,6 @@ class FrontierScorer:
         np.add.at(out, fpos[src[selb]], dinv[src[selb]] * w[selb] * dinv[dst[selb]] * hw[dst[selb]])
         out += self.self_loop * dinv[f] ** 2 * hw[f] + self.b2
         return 1.0 / (1.0 + np.exp(-out))
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """The paper's schedule by default: 20 rounds of 32 graphs, 500 epochs on each."""
-
-    rounds: int = 20
-    batch_graphs: int = 32
-    epochs_per_round: int = 500
-    lr: float = 1e-3
-    positive_weight: float = 21.0
-    hidden: int = 1000
-    dropout: float = 0.5
-    loss_nodes: str = "all"
-    """"all" nodes (labels of poses and landmarks are 0) or "frontiers" only."""
-    seed: int = 0
 
 
 @dataclass(frozen=True)

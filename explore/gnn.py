@@ -50,19 +50,10 @@ from explore.em import em_rewards, labels, needs_simulator, normalise
 from explore.gcn import Sample
 from explore.graph import ExplorationGraph, build_graph
 from explore.policies import Decision, DecisionState
+from explore.training_config import ACCEPTED_FEATURE_SETS, FEATURE_SET, LEGACY_FEATURE_SET, GnnTrainConfig
 from explore.weights import WeightsError, check_meta, load_state, pack, unpack
 
 FORMAT = "explore-bench-gnn/1"
-LEGACY_FEATURE_SET = "gnn-features/1"
-"""The input set of the weights shipped before issue 22: log traces, log distances, ages in steps / 100
-and counts / 10 or / 100, which at 100 m reach 5-12 times their 40 m range."""
-FEATURE_SET = "gnn-features/2"
-"""The input set that new weights are trained with (issue 22): every input scale-free or bounded by
-construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m map."""
-ACCEPTED_FEATURE_SETS = (FEATURE_SET, LEGACY_FEATURE_SET)
-"""The input sets ``load_weights`` accepts. The legacy set stays until the shipped weights are
-retrained; then it is dropped here, and a file declaring it is refused with a line that says how
-to get new weights."""
 DISTANCE_SCALE = 10.0
 """Metres: the distances and edge lengths of ``FEATURE_SET`` are d / (d + 10 m), two sensor ranges of
 the paper: a fixed unit, so that a metre costs the same at every map size (EM's path cost is per
@@ -356,33 +347,6 @@ def target_distribution(rewards: np.ndarray, tau: float) -> np.ndarray:
     r = normalise(rewards) / tau
     q = np.exp(r - r.max())
     return (q / q.sum()).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class GnnTrainConfig:
-    hidden: int = 32
-    layers: int = 3
-    lr: float = 2e-3
-    batch_decisions: int = 64
-    epochs: int = 8
-    """Epochs of the first fit (teacher data); later DAgger rounds warm-start with ``epochs_warm``."""
-    epochs_warm: int = 3
-    weight_decay: float = 1e-5
-    tau: float = 0.05
-    critical_weight: float = 1.0
-    """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
-    stake_weight: float = 10.0
-    """Weight a decision by what the nearest frontier would cost there: 1 + stake_weight * (r_max - r_nearest)
-    / S (raw EM rewards; S the median reward span r_max - r_min of the teacher decisions), times the critical
-    weight; 0 weighs every decision alike (the weights shipped before). See ``decision_weights``; the
-    default 10 is the shipped recipe (docs/gcn.md, "Stake-weighted loss")."""
-    feature_set: str = FEATURE_SET
-    """The input set (``FEATURE_NAMES``); ``LEGACY_FEATURE_SET`` is that of the weights shipped before issue 22."""
-    lr_decay: float = 1.0
-    """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
-    the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
-    shipped weights) keeps it constant. Tried at 0.1 (docs/gcn.md): no better in trials."""
-    seed: int = 0
 
 
 def reward_scale(samples: Sequence[Sample]) -> float:

@@ -116,7 +116,9 @@ def test_the_science_never_imports_the_harness():
 
 def test_the_cli_loads_heavy_libraries_only_in_the_commands_that_need_them():
     code = ("import sys\nfrom typer.testing import CliRunner\nfrom bench.cli import app\n"
-            "for args in (['--help'], ['run', '--help'], ['policies'], ['report', '--help']):\n"
+            "for args in (['--help'], ['run', '--help'], ['policies'], ['report', '--help'], ['dataset', '--help'],\n"
+            "             ['train', '--help'], ['timing', '--help'], ['reference', '--help'],\n"
+            "             ['reproduce', '--help']):\n"
             "    r = CliRunner().invoke(app, args)\n"
             "    assert r.exit_code == 0, (args, r.stdout, r.stderr)\n"
             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))\n")
@@ -130,8 +132,8 @@ def test_the_cli_loads_heavy_libraries_only_in_the_commands_that_need_them():
 
 #: The shared floor: vocabulary and plumbing every station uses.
 FLOOR = frozenset({"bench", "bench.errors", "bench.files", "bench.parse", "bench.worker", "bench.tables",
-                   "bench.store", "bench.palette", "bench.progress", "bench.trials", "bench.executors",
-                   "bench.recorder"})
+                   "bench.requests", "bench.store", "bench.palette", "bench.progress", "bench.trials",
+                   "bench.executors", "bench.recorder"})
 #: station -> (the module prefix it owns, the modules other stations may import).
 STATIONS = {
     "run": (("bench.runner",), frozenset({"bench.runner"})),

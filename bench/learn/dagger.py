@@ -33,7 +33,9 @@ import numpy as np
 
 from bench.files import atomic_path, atomic_write_json
 from bench.learn.dataset import DatasetSpec, MapJob, load_dataset, map_path, read_samples, run_maps
+from bench.learn.requests import DaggerConfig as DaggerConfig  # re-exported: where it lived before
 from bench.learn.training import split_maps, write_weights_and_card
+from bench.requests import ExecutorRequest
 from bench.worker import set_torch_threads
 from explore.config import make_config
 
@@ -47,48 +49,6 @@ and recipes of the learned policies are chosen (issue 22): no report uses it, an
 of docs/reproducing.md never choose anything. The model card records it with what was chosen."""
 
 Progress = Callable[[str, int, int, str], None]
-
-
-@dataclass(frozen=True)
-class DaggerConfig:
-    rounds: int = 3
-    maps_per_round: int = 100
-    beta: float = 0.5
-    """Teacher-control probability of round 1, falling linearly to 0 in the last round."""
-    heldout_fraction: float = 0.1
-    workers: int = 1
-    sizes: tuple[tuple[float, int], ...] = ()
-    """Mixed-size DAgger (issue 22): (map side in metres, maps per round) for every size rolled out in
-    each round, e.g. ((40, 100), (60, 30), (100, 15)); empty: ``maps_per_round`` maps of the dataset's
-    size (the recipe of the weights shipped before). EM labels cost about 60 ms per decision at 100 m
-    (about 15 s per map), against 0.7 s per map at 40 m, so the large sizes get fewer maps."""
-
-    def beta_of(self, k: int) -> float:
-        if self.rounds <= 1:
-            return 0.0 if self.rounds == 1 else self.beta
-        return self.beta * (self.rounds - k) / (self.rounds - 1)
-
-    def round_sizes(self, dataset_size: float) -> list[tuple[float, int]]:
-        """(map side, maps) rolled out in every round."""
-        return [(float(L), int(m)) for L, m in self.sizes] or [(float(dataset_size), self.maps_per_round)]
-
-
-def parse_sizes(text: str, maps_per_round: int) -> tuple[tuple[float, int], ...]:
-    """``--dagger-sizes``: comma-separated SIZE[:MAPS] (MAPS defaults to ``maps_per_round``), e.g.
-    ``40,60:30,100:15``; ValueError (one line) on anything else."""
-    out: list[tuple[float, int]] = []
-    for part in text.split(","):
-        size, sep, maps = part.strip().partition(":")
-        try:
-            L, m = float(size), int(maps) if sep else maps_per_round
-        except ValueError:
-            raise ValueError(f"--dagger-sizes wants SIZE[:MAPS],... (e.g. 40,60:30,100:15), got {text!r}") from None
-        if not (math.isfinite(L) and L > 0) or m < 1:
-            raise ValueError(f"--dagger-sizes: sizes must be > 0 metres and maps >= 1, got {part.strip()!r}")
-        if L in [s for s, _ in out]:
-            raise ValueError(f"--dagger-sizes names {L:g} m twice")
-        out.append((L, m))
-    return tuple(out)
 
 
 def round_folder(work: Path, k: int, size: float, dataset_size: float) -> Path:
@@ -133,7 +93,8 @@ class RolloutJob(MapJob):
 
 
 def rollouts(folder: Path, indices: Sequence[int], meta: dict, kind: str, weights: Path, beta: float,
-             workers: int = 1, progress: Progress | None = None, stage: str = "rollout") -> list[list]:
+             executor: ExecutorRequest = ExecutorRequest(workers=1), progress: Progress | None = None,
+             stage: str = "rollout") -> list[list]:
     """Roll the learner out on the given training-domain maps (resumable, parallel); return the
     samples of every map in index order."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -151,7 +112,7 @@ def rollouts(folder: Path, indices: Sequence[int], meta: dict, kind: str, weight
     spec = DatasetSpec(meta["profile"], float(meta["map_size"]), int(meta["seed"]))
     jobs = [RolloutJob(spec, i, str(folder), kind, str(weights), beta) for i in todo]
     cb = (lambda done, total, _decisions: progress(stage, done, total, "")) if progress else None
-    summary = run_maps(jobs, len(indices) - len(todo), len(indices), workers, cb)
+    summary = run_maps(jobs, len(indices) - len(todo), len(indices), executor, cb)
     if summary["failed"]:
         index, error = summary["failed"][0]
         raise ValueError(f"the rollout of training map {index} failed: {error}")
@@ -221,12 +182,13 @@ def _json_spec(obj):
 
 
 def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | None = None,
-              gcn_weights: Path | None = None, chosen_on: str = "") -> dict:
+              gcn_weights: Path | None = None, chosen_on: str = "", request: dict | None = None) -> dict:
     """Round 0 on the dataset's teacher decisions, then ``dc.rounds`` DAgger rounds (each on the map
     sizes of ``dc.round_sizes``); write ``out`` and its card (``.card.json``, ``.card.md``); evaluate on
     the held-out maps (teacher states and learner states) the gnn, the gcn (``gcn_weights``, default the
     shipped weights of the profile, skipped when they do not load) and the nearest frontier.
-    ``chosen_on``: what the settings were chosen on (recorded in the card with ``VALIDATION_SEED``).
+    ``chosen_on``: what the settings were chosen on (recorded in the card with ``VALIDATION_SEED``);
+    ``request``: the command's request, recorded in the card. The rollouts run on ``dc.executor``.
     Returns the card."""
     import torch
 
@@ -263,7 +225,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
                        "dagger": {k: v for k, v in asdict(dc).items()
-                                  if k != "workers" and not (k == "sizes" and not v)}})
+                                  if k != "executor" and not (k == "sizes" and not v)}})
     spec_path = work / "spec.json"
     if spec_path.exists() and json.loads(spec_path.read_text()) != spec:
         raise ValueError(f"{work} holds a DAgger run with other settings ({spec_path}); delete the folder "
@@ -293,7 +255,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         for size, n_maps in dc.round_sizes(meta["map_size"]):
             idx = [k * ROUND_STRIDE + i for i in range(n_maps)]
             got = [s for m in rollouts(round_folder(work, k, size, meta["map_size"]), idx, {**meta, "map_size": size},
-                                       "gnn", model_path, beta, dc.workers, progress, f"rollout {k} ({size:g} m)")
+                                       "gnn", model_path, beta, dc.executor, progress, f"rollout {k} ({size:g} m)")
                    for s in m]
             by_size.setdefault(size, []).extend(got)
             new_s += got
@@ -318,7 +280,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     evaluation: dict = {}
     if held_maps:
         t0 = time.perf_counter()
-        learner = [s for m in rollouts(work / "heldout_gnn", held_maps, meta, "gnn", model_path, 0.0, dc.workers,
+        learner = [s for m in rollouts(work / "heldout_gnn", held_maps, meta, "gnn", model_path, 0.0, dc.executor,
                                        progress, "held-out gnn") for s in m]
         gnn_choose = _gnn_chooser(model)
         evaluation["gnn"] = {"teacher_states": decision_measures(held_teacher, gnn_choose),
@@ -333,7 +295,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         except WeightsError as exc:
             evaluation["gcn"] = {"skipped": str(exc)}
         else:
-            gl = [s for m in rollouts(work / "heldout_gcn", held_maps, meta, "gcn", gw, 0.0, dc.workers, progress,
+            gl = [s for m in rollouts(work / "heldout_gcn", held_maps, meta, "gcn", gw, 0.0, dc.executor, progress,
                                       "held-out gcn") for s in m]
             evaluation["gcn"] = {"weights": gw.name, "weights_sha256": digest(gw),
                                  "teacher_states": decision_measures(held_teacher, gcn_choose),
@@ -344,7 +306,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
                 continue
             n_held = max(1, math.ceil(dc.heldout_fraction * dc.rounds * n_maps))
             own = [s for m in rollouts(work / f"heldout_gnn_{size:g}m", [HELDOUT_INDEX + i for i in range(n_held)],
-                                       {**meta, "map_size": size}, "gnn", model_path, 0.0, dc.workers, progress,
+                                       {**meta, "map_size": size}, "gnn", model_path, 0.0, dc.executor, progress,
                                        f"held-out gnn ({size:g} m)") for s in m]
             evaluation.setdefault("by_map_size", {})[f"{size:g}"] = {
                 "maps": n_held, "gnn_own_states": decision_measures(own, gnn_choose),
@@ -370,6 +332,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         "losses": losses,
         "heldout": evaluation,
         "versions": {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": np.__version__},
+        **({"request": request} if request is not None else {}),
     }
     write_weights_and_card(out, lambda tmp: save_weights(model, {**base_meta, "card": card}, tmp), card,
                            card_markdown(card, out.name))

@@ -1,10 +1,11 @@
 """GCN training data: EM-teacher runs on training seeds, stored one compact ``.npz`` per map.
 
 Training maps use the TRAIN seed domain (``explore.seeds.TRAIN``), so they never share a seed
-tree with evaluation trials. A folder holds ``dataset.json`` (profile, map size, root seed, versions)
-and ``map_00000.npz`` ...; generation is parallel and resumable (a map whose file exists is not
-redone; files are written through ``bench.files``). Each map is a ``MapJob`` of ``bench.worker``, so
-it runs on any executor of ``bench.executors`` (serial, the local process pool, Ray).
+tree with evaluation trials. A folder holds ``dataset.json`` (profile, map size, root seed, versions),
+``request.json`` (the last ``DatasetRequest`` that wrote to it) and ``map_00000.npz`` ...; generation
+is parallel and resumable (a map whose file exists is not redone; files are written through
+``bench.files``). Each map is a ``MapJob`` of ``bench.worker``, so it runs on any executor of
+``bench.executors`` (serial, the local process pool, Ray), chosen by an ``ExecutorRequest``.
 """
 
 from __future__ import annotations
@@ -19,21 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from bench.errors import UsageError
+from bench.learn.requests import FORMAT as FORMAT  # re-exported: where it lived before
+from bench.learn.requests import DatasetRequest
+from bench.learn.requests import DatasetSpec as DatasetSpec
+from bench.requests import ExecutorRequest, as_json
 from explore.config import make_config
 from explore.gcn import Sample
 from explore.graph import ExplorationGraph
-
-FORMAT = "explore-bench-dataset/1"
-
-
-@dataclass(frozen=True)
-class DatasetSpec:
-    profile: str = "paper"
-    map_size: float = 40.0
-    seed: int = 0
-
-    def to_json(self) -> dict:
-        return {"format": FORMAT, "profile": self.profile, "map_size": self.map_size, "seed": self.seed}
 
 
 def write_samples(path: Path, samples: list[Sample]) -> None:
@@ -152,12 +146,39 @@ class MapJob:
         return result
 
 
-def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
-             progress: Callable[[int, int, int], None] | None = None, executor: str | None = None,
-             address: str | None = None) -> dict:
-    """Generate maps 0..maps-1 into folder (skipping those already there) on an executor of
-    bench.executors (default: serial for one worker, else the local process pool). Returns a
-    summary; a map whose teacher run raised is listed under "failed" (the others go on).
+@dataclass(frozen=True)
+class DatasetResult:
+    """What ``make_dataset`` did: maps generated now, their decisions, and the maps that failed
+    ((index, one-line error); the others went on)."""
+
+    request: DatasetRequest
+    generated: int
+    decisions: int
+    failed: tuple[tuple[int, str], ...]
+
+
+def make_dataset(request: DatasetRequest, progress: Callable[[int, int, int], None] | None = None) -> DatasetResult:
+    """``explore-bench dataset``: generate the request's maps (resumable) and record the request in
+    the folder (``request.json``). A folder of another spec, or one that cannot be written, is a
+    UsageError (one line; nothing else written)."""
+    out = request.out
+    try:
+        summary = generate(out, request.maps, request.spec, request.executor, progress)
+        from bench.files import atomic_write_json
+
+        atomic_write_json(out / "request.json", as_json(request))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+    return DatasetResult(request, summary["generated"], summary["decisions_generated"], tuple(summary["failed"]))
+
+
+def generate(folder: Path, maps: int, spec: DatasetSpec, executor: ExecutorRequest = ExecutorRequest(workers=1),
+             progress: Callable[[int, int, int], None] | None = None) -> dict:
+    """Generate maps 0..maps-1 into folder (skipping those already there) on the executor of
+    ``executor`` (default: this process). Returns a summary; a map whose teacher run raised is
+    listed under "failed" (the others go on).
 
     A folder made for another spec is refused (ValueError) and left as it is."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -172,19 +193,14 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
 
         atomic_write_json(meta_path, {**meta, "python": platform.python_version()})
     todo = [i for i in range(maps) if not map_path(folder, i).exists()]
-    summary = run_maps([MapJob(spec, i, str(folder)) for i in todo], maps - len(todo), maps, workers, progress,
-                       executor, address)
+    summary = run_maps([MapJob(spec, i, str(folder)) for i in todo], maps - len(todo), maps, executor, progress)
     return {"maps": maps, **summary}
 
 
-def run_maps(jobs: Sequence[MapJob], done: int, total: int, workers: int = 1,
-             progress: Callable[[int, int, int], None] | None = None, executor: str | None = None,
-             address: str | None = None) -> dict:
-    """Run map jobs on an executor of bench.executors (default: serial for one worker, else the
-    local pool); ``progress(done, total, decisions)`` as they finish. A map whose run raised is
-    listed under "failed" (the others go on)."""
-    from bench.executors import make_executor
-
+def run_maps(jobs: Sequence[MapJob], done: int, total: int, executor: ExecutorRequest = ExecutorRequest(workers=1),
+             progress: Callable[[int, int, int], None] | None = None) -> dict:
+    """Run map jobs on the executor of ``executor``; ``progress(done, total, decisions)`` as they
+    finish. A map whose run raised is listed under "failed" (the others go on)."""
     if progress:
         progress(done, total, 0)
     counts = {"done": done, "decisions": 0}
@@ -201,7 +217,7 @@ def run_maps(jobs: Sequence[MapJob], done: int, total: int, workers: int = 1,
         if progress:
             progress(counts["done"], total, counts["decisions"])
 
-    pool = make_executor(executor or ("serial" if workers <= 1 else "local"), workers, address)
+    pool = executor.make()
     try:
         pool.run(jobs, event)
     finally:

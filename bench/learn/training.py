@@ -59,9 +59,10 @@ def write_weights_and_card(out: Path, write_weights: Callable[[Path], object], c
 
 
 def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction: float = 0.1,
-                       progress: Callable[[int, int, float], None] | None = None) -> dict:
+                       progress: Callable[[int, int, float], None] | None = None, request: dict | None = None) -> dict:
     """Train with ``tc`` on the training maps, evaluate on the held-out maps, write ``out`` (weights),
-    ``out``.loss.png and ``out``.card.json / .md. Returns the card."""
+    ``out``.loss.png and ``out``.card.json / .md. ``request``: the command's request, recorded in the
+    card. Returns the card."""
     import torch
 
     set_torch_threads(torch)
@@ -86,6 +87,7 @@ def train_from_dataset(data: Path, out: Path, tc: TrainConfig, heldout_fraction:
         "final_loss_mean_last_100": float(np.mean(losses[-100:])),
         "heldout_top1_label_rate": asdict(held) if held else None,
         "versions": {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": np.__version__},
+        **({"request": request} if request is not None else {}),
     }
     write_weights_and_card(out, lambda tmp: save_weights(model, weights_meta(cfg, tc, {"card": card}), tmp), card,
                            card_markdown(card, out.name),

@@ -33,16 +33,18 @@ import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from bench.errors import UsageError  # noqa: E402
-from explore.config import PROFILES, make_config  # noqa: E402
+from bench.parse import parse_int, parse_pairs, parse_sizes_list  # noqa: E402
+from bench.tools.requests import TimingRequest  # noqa: E402
+from explore.config import make_config  # noqa: E402
 from explore.episode import run_trial  # noqa: E402
 from explore.records import NullObserver, StepRecord  # noqa: E402
-from explore.registry import policy_names  # noqa: E402
 
 #: The pose range of issue 13's per-step targets (100 m random, trial 0).
 TARGET_POSES = (4500, 4900)
@@ -224,113 +226,75 @@ def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line and exit 2, like ``run``, not argparse's usage block
+    def error(self, message: str):  # one line and exit 2, like the CLI, not argparse's usage block
         raise UsageError(message)
 
 
-def _positive_int(text: str, option: str, minimum: int = 1) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise UsageError(f"{option} must be an integer, got {text!r}") from None
-    if value < minimum:
-        raise UsageError(f"{option} must be at least {minimum}, got {value}")
-    return value
-
-
-def parse_split(text: str) -> list[tuple[float, str]]:
-    """``"40:nearest,100:random"`` -> [(40.0, "nearest"), (100.0, "random")] (UsageError if bad)."""
-    known = policy_names()
-    out = []
-    for item in text.split(","):
-        size, sep, policy = item.strip().partition(":")
-        if not sep:
-            raise UsageError(f"--split items must be map_size:policy, got {item!r}")
-        try:
-            value = float(size)
-        except ValueError:
-            raise UsageError(f"--split map size must be a number, got {size!r}") from None
-        if not (value > 0 and value < float("inf")):
-            raise UsageError(f"--split map size must be a positive number, got {size!r}")
-        if policy not in known:
-            raise UsageError(f"--split: unknown policy {policy!r}; known: {', '.join(known)}")
-        out.append((value, policy))
-    return out
-
-
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = _Parser(prog="explore-bench timing", description=__doc__,
+def request_from_argv(argv: list[str] | None) -> TimingRequest:
+    """The request of ``python -m bench.tools.timing ARGS`` (the options of ``explore-bench timing``;
+    what is not given is the request's default)."""
+    ap = _Parser(prog="python -m bench.tools.timing", description=__doc__,
                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--profile", default="paper")
-    ap.add_argument("--trials", default="10", help="whole 40 m trials for the median")
-    ap.add_argument("--seed", default="0")
-    ap.add_argument("--split", default="40:nearest,100:random",
-                    help="map_size:policy pairs for the per-step split (random at 100 m passes 2000 poses)")
-    ap.add_argument("--bucket", default="500")
-    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON to FILE")
-    ap.add_argument("--gcn", default=None, help="map sizes for the GCN decision-time split, e.g. 40,100")
-    ap.add_argument("--gcn-trials", default="2", help="trials per map size of --gcn and --gnn")
-    ap.add_argument("--gnn", default=None, help="map sizes for the gnn decision-time split, e.g. 40,100")
-    ap.add_argument("--weights", default=None, help="GCN or gnn weights [default: the shipped ones]")
-    args = ap.parse_args(argv)
-    if args.profile not in PROFILES:
-        raise UsageError(f"unknown profile {args.profile!r}; known: {', '.join(PROFILES)}")
-    args.trials = _positive_int(args.trials, "--trials")
-    args.seed = _positive_int(args.seed, "--seed", 0)
-    args.bucket = _positive_int(args.bucket, "--bucket")
-    args.gcn_trials = _positive_int(args.gcn_trials, "--gcn-trials")
-    args.split = parse_split(args.split)
-    for name in ("gcn", "gnn"):
-        text = getattr(args, name)
-        if text:
-            try:
-                setattr(args, name, [float(x) for x in text.split(",")])
-            except ValueError:
-                raise UsageError(f"--{name} must be comma-separated map sizes, got {text!r}") from None
-    if args.json is not None:
-        parent = Path(args.json).resolve().parent
-        if not parent.is_dir():
-            raise UsageError(f"--json {args.json}: folder {parent} does not exist")
-    return args
+    for name in ("--profile", "--trials", "--seed", "--split", "--bucket", "--json", "--gcn", "--gcn-trials", "--gnn",
+                 "--weights"):
+        ap.add_argument(name, default=None, help="see explore-bench timing --help")
+    args = {k: v for k, v in vars(ap.parse_args(argv)).items() if v is not None}
+    for key in ("trials", "seed", "bucket", "gcn_trials"):
+        if key in args:
+            args[key] = parse_int(args[key], f"--{key.replace('_', '-')}", -2**63)
+    if "split" in args:
+        args["split"] = tuple(parse_pairs(args["split"], "--split"))
+    for key in ("gcn", "gnn"):
+        if key in args:
+            args[key] = parse_sizes_list(args[key], f"--{key}")
+    for key in ("json", "weights"):
+        if key in args:
+            args[key] = Path(args[key])
+    return TimingRequest(**args)
 
 
-def run(args: argparse.Namespace) -> dict:
-    """The timings of ``args`` (printed as they come); returns the JSON document."""
-    doc: dict = {"profile": args.profile, "seed": args.seed, "bucket": args.bucket}
-    if args.gcn or args.gnn:
-        if args.gcn:
-            print("\n".join(gcn_split(args.profile, args.gcn, args.gcn_trials, args.seed, args.weights)))
-        if args.gnn:
-            print("\n".join(gnn_split(args.profile, args.gnn, args.gcn_trials, args.seed, args.weights)))
-        return doc
-    run_trial(make_config(args.profile, 40), args.seed, 0, "nearest")  # warm the numba cache
-    walls, steps = whole_trials(args.profile, 40, "nearest", args.trials, args.seed)
-    print(f"{args.profile} 40 m nearest, {args.trials} trials: median wall {statistics.median(walls):.3f} s "
-          f"(min {min(walls):.3f}, max {max(walls):.3f}); steps median {statistics.median(steps):g} "
-          f"(min {min(steps)}, max {max(steps)})")
-    doc["whole_trials"] = {"map_size": 40.0, "policy": "nearest", "trials": args.trials, "wall_s": walls,
-                           "steps": steps}
-    doc["splits"], doc["buckets"] = [], []
-    for size, policy in args.split:
-        sp = run_split(args.profile, size, policy, 0, args.seed)
-        print("\n".join(split_lines(args.profile, sp, args.bucket)), flush=True)
-        doc["splits"].append({"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                              "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()})
-        doc["buckets"] += sp.buckets(args.bucket)
+def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> dict:
+    """The timings of ``request`` (each block handed to ``echo`` as it comes); returns the JSON
+    document (with the request under ``request``), also written to ``request.json`` when given."""
+    from bench.requests import as_json
+
+    r = request
+    weights = str(r.weights) if r.weights is not None else None
+    doc: dict = {"profile": r.profile, "seed": r.seed, "bucket": r.bucket, "request": as_json(r)}
+    if r.gcn or r.gnn:
+        if r.gcn:
+            echo("\n".join(gcn_split(r.profile, list(r.gcn), r.gcn_trials, r.seed, weights)))
+        if r.gnn:
+            echo("\n".join(gnn_split(r.profile, list(r.gnn), r.gcn_trials, r.seed, weights)))
+    else:
+        run_trial(make_config(r.profile, 40), r.seed, 0, "nearest")  # warm the numba cache
+        walls, steps = whole_trials(r.profile, 40, "nearest", r.trials, r.seed)
+        echo(f"{r.profile} 40 m nearest, {r.trials} trials: median wall {statistics.median(walls):.3f} s "
+             f"(min {min(walls):.3f}, max {max(walls):.3f}); steps median {statistics.median(steps):g} "
+             f"(min {min(steps)}, max {max(steps)})")
+        doc["whole_trials"] = {"map_size": 40.0, "policy": "nearest", "trials": r.trials, "wall_s": walls,
+                               "steps": steps}
+        doc["splits"], doc["buckets"] = [], []
+        for size, policy in r.split:
+            sp = run_split(r.profile, size, policy, 0, r.seed)
+            echo("\n".join(split_lines(r.profile, sp, r.bucket)))
+            doc["splits"].append({"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                                  "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()})
+            doc["buckets"] += sp.buckets(r.bucket)
+    if r.json is not None:
+        Path(r.json).write_text(json.dumps(doc, indent=1) + "\n")
     return doc
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Parse, time, print (and write ``--json``). Bad input: ``error: <message>`` on stderr and
-    SystemExit(2), before anything is timed or written."""
+    """``python -m bench.tools.timing``: parse, time, print (and write ``--json``). Bad input: one line
+    on stderr and SystemExit(2), before anything is timed or written."""
     try:
-        args = parse_args(argv)
+        request = request_from_argv(argv)
     except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"explore-bench: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
-    doc = run(args)
-    if args.json is not None:
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+    time_core(request, echo=lambda text: print(text, flush=True))
 
 
 if __name__ == "__main__":

@@ -8,29 +8,30 @@ from dataclasses import asdict, replace
 import numpy as np
 import pytest
 
+from bench.errors import UsageError
 from bench.learn.dagger import (
     VALIDATION_SEED,
     DaggerConfig,
     card_markdown,
     decision_measures,
-    parse_sizes,
     rollouts,
     train_gnn,
 )
 from bench.learn.dataset import DatasetSpec, generate, map_path
+from bench.parse import parse_sizes
 from explore.config import make_config
 from explore.gcn import Sample
 from explore.gnn import FEATURE_SET, INPUT_BOUNDS, GnnTrainConfig, load_weights
 
 TC = GnnTrainConfig(hidden=8, epochs=2, epochs_warm=1, batch_decisions=16, seed=2)
-DC = DaggerConfig(rounds=2, maps_per_round=1, beta=0.5, heldout_fraction=0.3, workers=1)
+DC = DaggerConfig(rounds=2, maps_per_round=1, beta=0.5, heldout_fraction=0.3)
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("dagger")
     data = root / "ds"
-    generate(data, 3, DatasetSpec(map_size=20.0, seed=3), workers=1)
+    generate(data, 3, DatasetSpec(map_size=20.0, seed=3))
     out = root / "w" / "gnn.pt"
     card = train_gnn(data, out, TC, DC)
     return data, out, card
@@ -223,9 +224,10 @@ def test_mixed_size_dagger_rolls_out_every_size_resumes_and_reproduces(tiny, tmp
 @pytest.mark.parametrize("text, needle", [("40,x", "SIZE[:MAPS]"), ("40,60:0", "maps >= 1"), ("0", "> 0 metres"),
                                           ("40,40", "twice"), ("40:", "SIZE[:MAPS]")])
 def test_dagger_sizes_refuse_bad_text(text, needle):
+    """The text's form is parse_sizes' rule, the sizes' bounds DaggerConfig's: both one line."""
     assert parse_sizes("40,60:30,100:15", 100) == ((40.0, 100), (60.0, 30), (100.0, 15))
-    with pytest.raises(ValueError, match=re.escape(needle)):
-        parse_sizes(text, 100)
+    with pytest.raises(UsageError, match=re.escape(needle)):
+        DaggerConfig(sizes=parse_sizes(text, 100))
 
 
 @pytest.mark.parametrize("option, value", [("--dagger-maps", "0"), ("--dagger-rounds", "-1"), ("--epochs-warm", "-1"),
@@ -257,22 +259,18 @@ def test_an_interrupted_gnn_train_exits_with_its_signal_and_says_how_to_resume(t
 
 
 def test_train_help_states_the_defaults_of_the_configs():
-    """The CLI's defaults are the configs' (None: not given); the numbers its help quotes must be theirs."""
+    """An option both models take has no default of its own (None: the model's); its help must quote
+    both configs' numbers. The others' defaults are the configs' (tests/bench/test_request_options.py)."""
     from typer.main import get_command
 
     from bench.cli import app
     from explore.gcn import TrainConfig
 
     helps = {p.opts[0]: p.help or "" for p in get_command(app).commands["train"].params}  # type: ignore[attr-defined]
-    g, d, t = GnnTrainConfig(), DaggerConfig(), TrainConfig()
-    for option, value in (("--rounds", t.rounds), ("--dagger-rounds", d.rounds), ("--dagger-maps", d.maps_per_round),
-                          ("--beta", d.beta), ("--epochs-warm", g.epochs_warm),
-                          ("--critical-weight", g.critical_weight), ("--stake-weight", g.stake_weight),
-                          ("--tau", g.tau), ("--heldout", d.heldout_fraction), ("--seed", g.seed)):
-        assert f"({value:g}" in helps[option] or f"{value:g})" in helps[option], (option, value, helps[option])
+    g, t = GnnTrainConfig(), TrainConfig()
+    assert f"({g.seed:g})" in helps["--seed"] and t.seed == g.seed
     for option, gcn_value, gnn_value in (("--batch-graphs", t.batch_graphs, g.batch_decisions),
                                          ("--epochs", t.epochs_per_round, g.epochs), ("--lr", t.lr, g.lr),
                                          ("--hidden", t.hidden, g.hidden)):
         assert f"gcn {gcn_value:g}" in helps[option] or f"({gcn_value:g})" in helps[option], (option, helps[option])
         assert f"gnn {gnn_value:g}" in helps[option] or f"({gnn_value:g})" in helps[option], (option, helps[option])
-    assert t.seed == g.seed and t.loss_nodes == "all" and "the default" in helps["--loss-nodes"]

@@ -14,6 +14,7 @@ import pytest
 
 from bench.learn.dataset import DatasetSpec, generate, load_dataset, map_path, read_samples
 from bench.learn.training import split_maps, train_from_dataset
+from bench.requests import ExecutorRequest
 from explore.config import make_config
 from explore.episode import run_episode, run_trial
 from explore.gcn import TeacherPolicy, TrainConfig, load_weights
@@ -23,7 +24,7 @@ from explore.seeds import TRAIN, TrialSeeds
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ds")
-    summary = generate(folder, 3, DatasetSpec(seed=5), workers=1)
+    summary = generate(folder, 3, DatasetSpec(seed=5))
     assert summary == {"maps": 3, "generated": 3, "decisions_generated": summary["decisions_generated"],
                        "failed": []}
     return folder
@@ -48,7 +49,7 @@ def test_a_truncated_map_file_is_one_line_and_exit_2(tiny_dataset, tmp_path):
 
 def test_datasets_run_on_the_shared_executors_with_the_same_maps(tiny_dataset, tmp_path):
     """The local process pool (the executor of `run`) writes the same map files as the serial run."""
-    summary = generate(tmp_path, 2, DatasetSpec(seed=5), workers=2, executor="local")
+    summary = generate(tmp_path, 2, DatasetSpec(seed=5), ExecutorRequest("local", 2))
     assert summary["generated"] == 2 and summary["failed"] == []
     for i in range(2):
         a, b = read_samples(map_path(tiny_dataset, i)), read_samples(map_path(tmp_path, i))
@@ -77,11 +78,11 @@ def test_files_round_trip_the_teacher_samples(tiny_dataset):
 
 def test_generation_resumes_and_refuses_another_spec(tiny_dataset):
     before = {p.name: p.stat().st_mtime_ns for p in tiny_dataset.glob("map_*.npz")}
-    summary = generate(tiny_dataset, 3, DatasetSpec(seed=5), workers=1)
+    summary = generate(tiny_dataset, 3, DatasetSpec(seed=5))
     assert summary["generated"] == 0
     assert before == {p.name: p.stat().st_mtime_ns for p in tiny_dataset.glob("map_*.npz")}
     with pytest.raises(ValueError, match="another spec"):
-        generate(tiny_dataset, 3, DatasetSpec(seed=6), workers=1)
+        generate(tiny_dataset, 3, DatasetSpec(seed=6))
     assert json.loads((tiny_dataset / "dataset.json").read_text())["seed"] == 5
 
 

@@ -11,41 +11,42 @@ from pathlib import Path
 import pytest
 
 from bench.errors import UsageError
-from bench.tools.timing import BUCKET_KEYS, parse_split
+from bench.parse import parse_pairs
+from bench.tools.timing import BUCKET_KEYS
 from tests.bench.harness_helpers import invoke
 
 
 @pytest.mark.parametrize("args, needle", [
     (["--profile", "bogus"], "unknown profile 'bogus'"),
     (["--trials", "0"], "--trials must be at least 1, got 0"),
-    (["--trials", "two"], "--trials must be an integer"),
+    (["--trials", "two"], "Invalid value for '--trials'"),
     (["--split", "100:nope"], "unknown policy 'nope'"),
     (["--split", "100"], "--split items must be map_size:policy"),
     (["--split", "big:random"], "--split map size must be a number"),
     (["--split=-40:random"], "--split map size must be a positive number"),
     (["--bucket", "0"], "--bucket must be at least 1"),
     (["--seed", "-1"], "--seed must be at least 0"),
-    (["--no-such-option"], "unrecognized arguments: --no-such-option"),
+    (["--no-such-option"], "No such option: --no-such-option"),
 ])
 def test_bad_values_are_one_line_and_exit_2(tmp_path, args, needle):
     out = tmp_path / "t.json"
     run = invoke("timing", "--json", str(out), *args)
     assert run.exit_code == 2, (run.stdout, run.stderr)
     lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], run.stderr
+    assert len(lines) == 1 and lines[0].startswith("explore-bench: error: ") and needle in lines[0], run.stderr
     assert run.stdout == ""
     assert not out.exists()
 
 
 def test_json_into_a_missing_folder_is_refused(tmp_path):
     run = invoke("timing", "--json", str(tmp_path / "missing" / "t.json"))
-    assert run.exit_code == 2 and run.stderr.startswith("error: --json") and run.stdout == ""
+    assert run.exit_code == 2 and run.stderr.startswith("explore-bench: error: --json") and run.stdout == ""
 
 
 def test_parse_split():
-    assert parse_split("40:nearest, 100:random") == [(40.0, "nearest"), (100.0, "random")]
+    assert parse_pairs("40:nearest, 100:random", "--split") == [(40.0, "nearest"), (100.0, "random")]
     with pytest.raises(UsageError, match="inf"):
-        parse_split("inf:random")
+        parse_pairs("inf:random", "--split")
 
 
 def test_timing_writes_json(tmp_path):

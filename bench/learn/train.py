@@ -1,0 +1,139 @@
+"""``explore-bench train`` as a library call: ``train(request, progress) -> TrainResult``.
+
+The request (``bench.learn.requests.TrainRequest``) is checked when it is made; here it is carried
+out: the trainer of its model (the paper's GCN: ``bench.learn.training``; the gnn with DAgger:
+``bench.learn.dagger``), SIGINT, SIGTERM and SIGHUP turned into one line and exit 128 + the signal
+(``Interrupted``), a full disk into ``DiskFull`` (exit 1), any other write error into one line. The
+model card records the request (``request``).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NoReturn
+
+from bench.errors import BenchError, DiskFull, Interrupted, UsageError, is_disk_full
+from bench.learn.requests import TrainRequest
+from bench.requests import as_json
+
+#: ``progress(stage, done, total, info)``: the stage ("training", "fit 0", "rollout 1 (40 m)", ...),
+#: its steps done and in all, and a short text (the loss).
+Progress = Callable[[str, int, int, str], None]
+STOPS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    request: TrainRequest
+    weights: Path
+    card: dict
+    work: Path | None = None
+    """The gnn's work folder (resumable rounds); None for the gcn."""
+
+    def lines(self) -> list[str]:
+        """What the command prints: the held-out measures and where the files are."""
+        out, card = self.weights, self.card
+        if self.request.model == "gcn":
+            h = card["heldout_top1_label_rate"]
+            head = ([f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
+                     f"random {h['random']:.3f}, nearest {h['nearest']:.3f}"] if h else [])
+            return [*head, f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve "
+                           f"{out.with_suffix('.loss.png')})"]
+        lines = []
+        g = card["heldout"].get("gnn")
+        for key in ("teacher_states", "own_states") if g else ():
+            m = g[key]
+            lines.append(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
+                         f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
+                         f"{m['critical_recall']:.3f}")
+        for size, m in (card["heldout"].get("by_map_size") or {}).items():
+            o = m["gnn_own_states"]
+            lines.append(f"held-out own states, {size} m: {o['decisions']} decisions, top-1 label rate "
+                         f"{o['top1_label_rate']:.3f}, mean regret {o['mean_regret']:.3f}, critical recall "
+                         f"{o['critical_recall']:.3f}")
+        return [*lines, f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {self.work})"]
+
+
+@contextmanager
+def stop_on_signals(message: str) -> Iterator[None]:
+    """While the block runs, SIGINT, SIGTERM and SIGHUP stop it with ``Interrupted`` (one line
+    ``message`` and exit 128 + the signal, as ``run`` does; SIGINT too, which Python never turns into
+    KeyboardInterrupt when the shell started it ignored). Off the main thread it changes nothing."""
+    from bench.worker import note_stop
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        for s in STOPS:
+            signal.signal(s, signal.SIG_IGN)
+        stop = Interrupted(signum, f"{message} (interrupted by {signal.Signals(signum).name})")
+        note_stop(stop)  # a map running here (one worker) re-raises it whatever C code made of it
+        raise stop
+
+    old = {s: signal.signal(s, handler) for s in STOPS}
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise Interrupted(signal.SIGINT, f"{message} (interrupted by SIGINT)") from None
+    finally:
+        note_stop(None)
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _os_error(exc: OSError, out: Path, kept: str) -> NoReturn:
+    if is_disk_full(exc):
+        raise DiskFull(f"no space left on the device of {out.parent}; {kept}; free space and run the same "
+                       "command again") from None
+    raise BenchError(f"cannot write {out}: {exc.strerror or exc}", 1) from None
+
+
+def train(request: TrainRequest, progress: Progress | None = None) -> TrainResult:
+    """Train the request's model; write its weights and card (which records the request)."""
+    from explore.weights import WeightsError
+
+    out, work = request.out, request.work
+    if request.model == "gcn":
+        stopped = (f"interrupted; nothing written to {out} (gcn training does not resume: run the command again "
+                   "to start over)")
+        kept = "nothing was written over the weights or their card"
+    else:
+        stopped = f"interrupted; run the same command again to resume from {work}"
+        kept = f"finished rounds are kept in {work}"
+    with stop_on_signals(stopped):
+        try:
+            card = _train_gcn(request, progress) if request.model == "gcn" else _train_gnn(request, progress)
+        except (ValueError, WeightsError) as exc:
+            raise UsageError(str(exc)) from None
+        except OSError as exc:
+            _os_error(exc, out, kept)
+    return TrainResult(request, out, card, work)
+
+
+def _train_gcn(request: TrainRequest, progress: Progress | None) -> dict:
+    from bench.learn.training import train_from_dataset
+
+    tc = request.gcn
+
+    def steps(step: int, total: int, loss: float) -> None:
+        if progress is not None and (step % 25 == 0 or step == total):
+            progress("training", step, total, f"loss {loss:.4f}")
+
+    if progress is not None:
+        progress("training", 0, tc.rounds * tc.epochs_per_round, "")
+    return train_from_dataset(request.data, request.out, tc, request.heldout_fraction, steps,
+                              request=as_json(request))
+
+
+def _train_gnn(request: TrainRequest, progress: Progress | None) -> dict:
+    from bench.learn.dagger import train_gnn
+
+    return train_gnn(request.data, request.out, request.gnn, request.dagger, progress, chosen_on=request.chosen_on,
+                     request=as_json(request))

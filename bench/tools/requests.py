@@ -1,0 +1,61 @@
+"""The request of ``explore-bench timing`` (issue 23): the one home of its defaults and bounds.
+
+Light (no numpy): the CLI declares the command's options with these defaults; ``bench.tools.timing``
+carries the request out (``time_core``). The policies named in ``split`` are checked against the
+registry when the request is made (that import loads numpy: make requests after
+``bench.tools.timing`` is imported, which pins the threads first).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.errors import UsageError
+from bench.requests import check
+from explore.config import PROFILES
+
+
+@dataclass(frozen=True)
+class TimingRequest:
+    """Whole 40 m nearest trials (``trials``), the per-step split of one trial per ``split`` pair
+    (map side, policy) bucketed by ``bucket`` poses; with ``gcn`` or ``gnn`` (map sizes) only the
+    decision-time split of that model instead, on ``gcn_trials`` trials per size with ``weights``
+    (default: the shipped ones). ``json``: also write the figures there."""
+
+    profile: str = "paper"
+    trials: int = 10
+    seed: int = 0
+    split: tuple[tuple[float, str], ...] = ((40.0, "nearest"), (100.0, "random"))
+    bucket: int = 500
+    json: Path | None = None
+    gcn: tuple[float, ...] = ()
+    gcn_trials: int = 2
+    gnn: tuple[float, ...] = ()
+    weights: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise UsageError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
+        for option, value, least in (("--trials", self.trials, 1), ("--seed", self.seed, 0),
+                                     ("--bucket", self.bucket, 1), ("--gcn-trials", self.gcn_trials, 1)):
+            check(value >= least, option, f"at least {least}", value)
+        from explore.registry import policy_names
+
+        known = policy_names()
+        for size, policy in self.split:
+            check(0 < size < float("inf"), "--split map size", "a positive number", size)
+            if policy not in known:
+                raise UsageError(f"--split: unknown policy {policy!r}; known: {', '.join(known)}")
+        for option, sizes in (("--gcn", self.gcn), ("--gnn", self.gnn)):
+            for size in sizes:
+                check(0 < size < float("inf"), option, "positive map sizes", size)
+        if self.json is not None:
+            parent = Path(self.json).resolve().parent
+            if not parent.is_dir():
+                raise UsageError(f"--json {self.json}: folder {parent} does not exist")
+
+
+def split_text(split: tuple[tuple[float, str], ...]) -> str:
+    """``split`` as the text of ``--split`` (``40:nearest,100:random``)."""
+    return ",".join(f"{size:g}:{policy}" for size, policy in split)

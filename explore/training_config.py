@@ -1,0 +1,99 @@
+"""The training settings of the learned models (``TrainConfig`` of the paper's GCN, ``GnnTrainConfig``
+of the message-passing gnn): the one home of their defaults and bounds.
+
+Light on purpose (no torch, no numpy): the command line declares its options with these defaults
+without loading torch. Every field with a bound carries it in its metadata (``bound``: a predicate and
+its words; ``option``: the command-line option that sets it); ``__post_init__`` refuses an impossible
+value with a ValueError of one line naming the option (the harness turns it into its usage error).
+``explore.gcn`` and ``explore.gnn`` re-export the classes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+LEGACY_FEATURE_SET = "gnn-features/1"
+"""The input set of the weights shipped before issue 22: log traces, log distances, ages in steps / 100
+and counts / 10 or / 100, which at 100 m reach 5-12 times their 40 m range."""
+FEATURE_SET = "gnn-features/2"
+"""The input set that new weights are trained with (issue 22): every input scale-free or bounded by
+construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m map."""
+ACCEPTED_FEATURE_SETS = (FEATURE_SET, LEGACY_FEATURE_SET)
+"""The input sets ``load_weights`` accepts. The legacy set stays until the shipped weights are
+retrained; then it is dropped here, and a file declaring it is refused with a line that says how
+to get new weights."""
+
+AT_LEAST_1 = (lambda v: v >= 1, ">= 1")
+AT_LEAST_0 = (lambda v: v >= 0, ">= 0")
+POSITIVE = (lambda v: math.isfinite(v) and v > 0, "> 0")
+NON_NEGATIVE = (lambda v: math.isfinite(v) and v >= 0, ">= 0")
+
+
+def bounded(default: Any, option: str, bound: tuple[Any, str] | None = None) -> Any:
+    """A dataclass field with its default, the option that sets it and its bound (checked by ``check_bounds``)."""
+    return field(default=default, metadata={"option": option, "bound": bound})
+
+
+def check_bounds(obj: Any) -> None:
+    """Refuse the first field of ``obj`` outside its bound: ValueError "<option> must be <what>, got <value>"."""
+    for f in fields(obj):
+        bound = f.metadata.get("bound")
+        if bound is None:
+            continue
+        ok, what = bound
+        v = getattr(obj, f.name)
+        if not ok(v):
+            shown = f"{v:g}" if isinstance(v, float) else repr(v) if isinstance(v, str) else str(v)
+            raise ValueError(f"{f.metadata['option']} must be {what}, got {shown}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's schedule by default: 20 rounds of 32 graphs, 500 epochs on each."""
+
+    rounds: int = bounded(20, "--rounds", AT_LEAST_1)
+    batch_graphs: int = bounded(32, "--batch-graphs", AT_LEAST_1)
+    epochs_per_round: int = bounded(500, "--epochs", AT_LEAST_1)
+    lr: float = bounded(1e-3, "--lr", POSITIVE)
+    positive_weight: float = bounded(21.0, "positive_weight", POSITIVE)
+    hidden: int = bounded(1000, "--hidden", AT_LEAST_1)
+    dropout: float = bounded(0.5, "dropout", (lambda v: 0 <= v < 1, "in [0, 1)"))
+    loss_nodes: str = bounded("all", "--loss-nodes", (lambda v: v in ("all", "frontiers"), "all or frontiers"))
+    """"all" nodes (labels of poses and landmarks are 0) or "frontiers" only."""
+    seed: int = bounded(0, "--seed", AT_LEAST_0)
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
+
+
+@dataclass(frozen=True)
+class GnnTrainConfig:
+    hidden: int = bounded(32, "--hidden", AT_LEAST_1)
+    layers: int = bounded(3, "layers", AT_LEAST_1)
+    lr: float = bounded(2e-3, "--lr", POSITIVE)
+    batch_decisions: int = bounded(64, "--batch-graphs", AT_LEAST_1)
+    epochs: int = bounded(8, "--epochs", AT_LEAST_1)
+    """Epochs of the first fit (teacher data); later DAgger rounds warm-start with ``epochs_warm``."""
+    epochs_warm: int = bounded(3, "--epochs-warm", AT_LEAST_0)
+    weight_decay: float = bounded(1e-5, "weight_decay", NON_NEGATIVE)
+    tau: float = bounded(0.05, "--tau", POSITIVE)
+    critical_weight: float = bounded(1.0, "--critical-weight", POSITIVE)
+    """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
+    stake_weight: float = bounded(10.0, "--stake-weight", NON_NEGATIVE)
+    """Weight a decision by what the nearest frontier would cost there: 1 + stake_weight * (r_max - r_nearest)
+    / S (raw EM rewards; S the median reward span r_max - r_min of the teacher decisions), times the critical
+    weight; 0 weighs every decision alike (the weights shipped before). See ``decision_weights``; the
+    default 10 is the shipped recipe (docs/gcn.md, "Stake-weighted loss")."""
+    feature_set: str = bounded(FEATURE_SET, "feature_set",
+                               (lambda v: v in ACCEPTED_FEATURE_SETS, " or ".join(ACCEPTED_FEATURE_SETS)))
+    """The input set (``FEATURE_NAMES``); ``LEGACY_FEATURE_SET`` is that of the weights shipped before issue 22."""
+    lr_decay: float = bounded(1.0, "lr_decay", (lambda v: math.isfinite(v) and 0 < v <= 1, "in (0, 1]"))
+    """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
+    the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
+    shipped weights) keeps it constant. Tried at 0.1 (docs/gcn.md): no better in trials."""
+    seed: int = bounded(0, "--seed", AT_LEAST_0)
+
+    def __post_init__(self) -> None:
+        check_bounds(self)

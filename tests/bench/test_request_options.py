@@ -1,0 +1,100 @@
+"""One home per option (issue 23): every option of ``dataset``, ``train`` and ``timing`` is listed from
+the command itself (typer's click command) and its default compared with the field of the request
+that owns it; an option with no default of its own (None) must be one that the request fills in."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from enum import Enum
+
+import pytest
+from typer.main import get_command
+
+from bench.cli import app
+from bench.errors import UsageError
+from bench.learn.requests import SHARED_TRAIN_OPTIONS, DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest
+from bench.parse import parse_pairs
+from bench.requests import ExecutorRequest, field_default
+from bench.tools.requests import TimingRequest
+from explore.training_config import GnnTrainConfig, TrainConfig
+
+EXECUTOR = {"workers": (ExecutorRequest, "workers"), "executor": (ExecutorRequest, "executor"),
+            "address": (ExecutorRequest, "address")}
+#: command -> {parameter name: (request class, field)}; every parameter of the command is listed.
+HOMES = {
+    "dataset": {"out": (DatasetRequest, "out"), "maps": (DatasetRequest, "maps"),
+                "map_size": (DatasetSpec, "map_size"), "profile": (DatasetSpec, "profile"),
+                "seed": (DatasetSpec, "seed"), **EXECUTOR},
+    "train": {"data": (TrainRequest, "data"), "model": (TrainRequest, "model"), "weights": (TrainRequest, "weights"),
+              "old_out": (TrainRequest, "weights"), "rounds": (TrainConfig, "rounds"),
+              "loss_nodes": (TrainConfig, "loss_nodes"), "dagger_rounds": (DaggerConfig, "rounds"),
+              "dagger_maps": (DaggerConfig, "maps_per_round"), "dagger_sizes": (DaggerConfig, "sizes"),
+              "beta": (DaggerConfig, "beta"), "epochs_warm": (GnnTrainConfig, "epochs_warm"),
+              "critical_weight": (GnnTrainConfig, "critical_weight"), "stake_weight": (GnnTrainConfig, "stake_weight"),
+              "tau": (GnnTrainConfig, "tau"), "heldout": (TrainRequest, "heldout_fraction"),
+              "chosen_on": (TrainRequest, "chosen_on"), **EXECUTOR,
+              **{name: (None, name) for name in SHARED_TRAIN_OPTIONS}},
+    "timing": {"profile": (TimingRequest, "profile"), "trials": (TimingRequest, "trials"),
+               "seed": (TimingRequest, "seed"), "split": (TimingRequest, "split"), "bucket": (TimingRequest, "bucket"),
+               "json_out": (TimingRequest, "json"), "gcn": (TimingRequest, "gcn"), "gnn": (TimingRequest, "gnn"),
+               "gcn_trials": (TimingRequest, "gcn_trials"), "weights": (TimingRequest, "weights")},
+}
+#: Parameters whose default None stands for the request's default, not for a value of None.
+NONE_MEANS_DEFAULT = {("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "gnn"), ("train", "old_out"),
+                      ("train", "weights")}
+
+
+def _params(command: str) -> dict:
+    return {p.name: p for p in get_command(app).commands[command].params}  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("command", sorted(HOMES))
+def test_every_option_default_is_its_requests(command):
+    params = _params(command)
+    assert set(params) == set(HOMES[command]), "list every option of the command with its home"
+    for name, p in params.items():
+        cls, field = HOMES[command][name]
+        if cls is None:  # both models take it: None, each model's config fills in its own
+            assert p.default is None, (command, name)
+            gcn_field, gnn_field = SHARED_TRAIN_OPTIONS[name]
+            assert field_default(TrainConfig, gcn_field) is not None
+            assert field_default(GnnTrainConfig, gnn_field) is not None
+            continue
+        if p.required:  # the request has no default either
+            with pytest.raises(KeyError):
+                field_default(cls, field)
+            continue
+        default = p.default.value if isinstance(p.default, Enum) else p.default
+        want = field_default(cls, field)
+        if (command, name) in NONE_MEANS_DEFAULT:
+            assert default is None, (command, name)
+        elif command == "timing" and name == "split":
+            assert tuple(parse_pairs(default, "--split")) == want
+        else:
+            assert default == want and type(default) is type(want), (command, name, default, want)
+
+
+def test_the_shared_options_set_the_fields_both_configs_have():
+    for gcn_field, gnn_field in SHARED_TRAIN_OPTIONS.values():
+        assert gcn_field in {f.name for f in fields(TrainConfig)}
+        assert gnn_field in {f.name for f in fields(GnnTrainConfig)}
+
+
+@pytest.mark.parametrize("make, needle", [
+    (lambda: TrainConfig(lr=0.0), "--lr must be > 0, got 0"),
+    (lambda: GnnTrainConfig(stake_weight=-1.0), "--stake-weight must be >= 0, got -1"),
+    (lambda: DaggerConfig(beta=1.5), "--beta must be in [0, 1], got 1.5"),
+    (lambda: DatasetRequest(maps=0), "--maps must be in [1, 1000000], got 0"),
+    (lambda: DatasetSpec(profile="nope"), "--profile must be one of paper, lab, got 'nope'"),
+    (lambda: ExecutorRequest("local", 0), "--workers must be at least 1, got 0"),
+    (lambda: ExecutorRequest("local", address="auto"), "--address is for --executor ray, not local"),
+    (lambda: ExecutorRequest(workers=10_000), "is more than 4 per core"),
+    (lambda: TimingRequest(split=((40.0, "nope"),)), "--split: unknown policy 'nope'"),
+])
+def test_requests_refuse_impossible_values_in_one_line(make, needle):
+    """The bounds live in the requests: a library caller meets the same refusal as the command line
+    (the science core's configs raise ValueError, which the harness shows as a usage error)."""
+    with pytest.raises((UsageError, ValueError)) as info:
+        make()
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
