@@ -16,8 +16,9 @@ marginal recovery per step against the median SLAM update per step of the same r
 median whole step against 15 ms). ``--json FILE`` writes the same figures as JSON: per (map size,
 policy) of ``--split`` the pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``,
 ``poses_hi``, ``steps``, ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``:
-median seconds per step), and the whole-trial wall times. Bad values are one line on stderr and
-exit code 2.
+median seconds per step), the whole-trial wall times, and the request (``request``). The options are
+the fields of ``bench.tools.requests.TimingRequest`` (their defaults and bounds); bad values are one
+line on stderr and exit code 2.
 
 Timings are measurements of this machine, never asserted in tests.
 """

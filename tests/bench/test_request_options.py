@@ -98,3 +98,26 @@ def test_requests_refuse_impossible_values_in_one_line(make, needle):
         make()
     assert needle in str(info.value) and "\n" not in str(info.value)
 
+
+
+def test_the_cli_imports_no_numpy_so_timing_pins_its_threads_first():
+    """The requests are light: importing the CLI (which declares every option with its request's
+    default) loads no numpy, so ``timing`` pins the threads before numpy reads them."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = "import sys\nimport bench.cli\nprint('numpy' in sys.modules)\n"
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
+
+
+def test_python_m_timing_builds_the_same_request():
+    from bench.tools.timing import request_from_argv
+
+    assert request_from_argv([]) == TimingRequest()
+    assert request_from_argv(["--split", "20:random", "--gnn", "40,100", "--trials", "3"]) == TimingRequest(
+        trials=3, split=((20.0, "random"),), gnn=(40.0, 100.0))
+    with pytest.raises(UsageError, match="--bucket must be at least 1, got 0"):
+        request_from_argv(["--bucket", "0"])

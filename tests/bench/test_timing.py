@@ -72,3 +72,15 @@ def test_timing_writes_json(tmp_path):
             assert all(b[k] >= 0 for k in ("slam_s", "marginals_s", "vmap_s", "metrics_s", "total_s"))
         assert split["wall_s"] > 0 and split["target"] is None  # 20 m trials never reach 4500 poses
     assert f"20 m random trial 0: {doc['splits'][1]['steps']} steps" in proc.stdout
+
+
+def test_the_timing_command_records_its_request(tmp_path):
+    """``explore-bench timing`` (the typer command) and ``python -m bench.tools.timing`` build the same
+    request; the JSON records it."""
+    out = tmp_path / "t.json"
+    run = invoke("timing", "--trials", "1", "--split", "20:nearest", "--bucket", "20", "--json", str(out))
+    assert run.exit_code == 0, run.stderr
+    doc = json.loads(out.read_text())
+    assert doc["request"] == {"profile": "paper", "trials": 1, "seed": 0, "split": [[20.0, "nearest"]], "bucket": 20,
+                              "json": str(out), "gcn": [], "gcn_trials": 2, "gnn": [], "weights": None}
+    assert doc["whole_trials"]["trials"] == 1 and "20 m nearest trial 0:" in run.stdout
