@@ -27,9 +27,11 @@ from typer.core import TyperGroup
 
 from bench.errors import BenchError
 from bench.learn.requests import DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest, train_request
+from bench.reference import ReferenceRequest
 from bench.report.spec import MARGIN as REPORT_MARGIN
 from bench.report.spec import Style as ReportStyle
-from bench.requests import ExecutorRequest
+from bench.reproduce import ReproduceRequest
+from bench.requests import ExecutorRequest, field_default
 from bench.tools.requests import TimingRequest, split_text
 from explore.training_config import GnnTrainConfig, TrainConfig
 
@@ -481,14 +483,15 @@ def reference_build(
                                           help="Finished run folders (any profiles; those of one profile must "
                                                "describe the same worlds)."),
     name: str = typer.Option(..., "--name", help="The reference's name, e.g. paper-v1."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Folder to write <name>/ into (default: bench/references, "
-                                                           "shipped with the package)."),
+    out: Optional[Path] = typer.Option(ReferenceRequest.out, "--out",
+                                       help="Folder to write <name>/ into (default: bench/references, shipped with "
+                                            "the package)."),
 ) -> None:
     """Build a reference (compact per-trial results with checksums) that `run --reference-results`
     pairs new policies against."""
     from bench.reference import build_reference
 
-    ref = build_reference(run_dirs, name, out, argv=["explore-bench", *sys.argv[1:]])
+    ref = build_reference(ReferenceRequest(tuple(run_dirs), name, out), argv=["explore-bench", *sys.argv[1:]])
     _show_reference(ref)
 
 
@@ -517,14 +520,14 @@ def _show_reference(ref: Any) -> None:
 @app.command()
 def reproduce(
     which: str = typer.Argument(..., metavar="paper|lab|PLAN.toml", help="The plan: paper, lab, or a plan file."),
-    trials: Optional[int] = typer.Option(None, "--trials", min=1, max=100_000,
+    trials: Optional[int] = typer.Option(ReproduceRequest.trials, "--trials",
                                          help="At most N trials per run: a quick partial check (default: the plan's)."),
-    out: Path = typer.Option(Path("recordings"), "--out", help="Folder of the run folders and <plan>-report/."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Worker processes (default: cores)."),
-    executor: ExecutorName = typer.Option(ExecutorName.local, "--executor", help="local, serial or ray."),
-    address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
-                                          help="Ray cluster for --executor ray (default: start a local Ray)."),
-    committed: Optional[Path] = typer.Option(None, "--committed", metavar="DIR",
+    out: Path = typer.Option(ReproduceRequest.out, "--out", help="Folder of the run folders and <plan>-report/."),
+    workers: Optional[int] = _EXEC["workers"],
+    executor: ExecutorName = typer.Option(ExecutorName(field_default(ReproduceRequest, "executor").executor),
+                                          "--executor", help="local, serial or ray."),
+    address: Optional[str] = _EXEC["address"],
+    committed: Optional[Path] = typer.Option(ReproduceRequest.committed, "--committed", metavar="DIR",
                                              help="Committed report to compare with (default: the plan's)."),
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
@@ -535,11 +538,11 @@ def reproduce(
     from bench.progress import RunProgress
     from bench.reproduce import describe, reproduce
 
+    request = ReproduceRequest(which, trials, out, _executor(executor, workers, address), committed)
     err = Console(stderr=True)
     note = lambda line: err.print(line, soft_wrap=True, markup=False, highlight=False)
     with RunProgress(err, interval_s=progress_interval) as progress:
-        result = reproduce(which, trials=trials, out=out, workers=workers, executor=executor.value, address=address,
-                           committed=committed, progress=progress, note=note)
+        result = reproduce(request, progress=progress, note=note)
     cmp = result.comparison
     if json_out:
         import json

@@ -209,23 +209,36 @@ def sign(path: Path) -> None:
 
 
 # -- building -----------------------------------------------------------------------------------------
-def build_reference(run_dirs: list[Path], name: str, out: Path | None = None,
-                    argv: list[str] | None = None) -> Reference:
-    """Build the reference ``name`` under ``out`` (default ``HOME``) from finished run folders (one
-    or more per profile; those of one profile must describe the same worlds, as for ``report``).
-    Nothing is written unless every check passes."""
+@dataclass(frozen=True)
+class ReferenceRequest:
+    """``explore-bench reference build``: the reference ``name`` from the finished ``run_dirs``, under
+    ``out`` (None: ``HOME``, shipped with the package). The one home of the command's checks."""
+
+    run_dirs: tuple[Path, ...]
+    name: str
+    out: Path | None = None
+
+    def __post_init__(self) -> None:
+        if not _NAME.match(self.name):
+            raise ReferenceError(f"--name {self.name!r}: 1-64 lowercase letters, digits, '.', '-', '_'")
+        if not self.run_dirs:
+            raise ReferenceError("no run folder given")
+
+
+def build_reference(asked: ReferenceRequest, argv: list[str] | None = None) -> Reference:
+    """Build the reference ``asked.name`` under ``asked.out`` from finished run folders (one or
+    more per profile; those of one profile must describe the same worlds, as for ``report``).
+    Nothing is written unless every check passes; the reference's meta records the request."""
     from bench.files import project_version
     from bench.report.load import ReportError, load_runs
+    from bench.requests import as_json
     from bench.store import read_manifest
 
-    if not _NAME.match(name):
-        raise ReferenceError(f"--name {name!r}: 1-64 lowercase letters, digits, '.', '-', '_'")
-    out = HOME if out is None else Path(out)
+    run_dirs, name = list(asked.run_dirs), asked.name
+    out = HOME if asked.out is None else Path(asked.out)
     dest = out / name
     if dest.exists():
         raise ReferenceError(f"--name {name}: {dest} exists already; choose another name or remove it")
-    if not run_dirs:
-        raise ReferenceError("no run folder given")
     groups: dict[str, list[Path]] = {}
     manifests = {}
     for p in run_dirs:
@@ -268,6 +281,7 @@ def build_reference(run_dirs: list[Path], name: str, out: Path | None = None,
             "spot_check": {"trials": SPOT_TRIALS, "rtol": RTOL, "atol": ATOL},
             "rows_per_trial": ROWS_PER_TRIAL,
             "command": " ".join(argv) if argv else "",
+            "request": as_json(asked),
             "profiles": {},
         }
         for profile, (data, request, info) in parts.items():

@@ -38,7 +38,7 @@ from typing import Any
 
 from bench.errors import Interrupted, UsageError
 from bench.report.spec import FINALS
-from bench.report.stats import FEW_PAIRS
+from bench.requests import ExecutorRequest, as_json, check
 
 __all__ = ["ALPHA", "PLANS", "Plan", "PlannedRun", "Comparison", "ReproduceOutcome", "load_plan", "compare_reports",
            "reproduce"]
@@ -243,6 +243,8 @@ def _verdict_check(c: dict[str, str], new: dict[str, str] | None) -> VerdictChec
     if new is None or int(new["n_pairs"]) == 0:
         return replace(base, note="missing from the new report")
     n, m, p = int(new["n_pairs"]), _num(new["mean_difference"]), _num(new["t_p_holm"])
+    from bench.report.stats import FEW_PAIRS  # here: the request above is read by the CLI without numpy
+
     v, want, of = verdict(m, p), base.committed_verdict, base.committed_pairs
     got = replace(base, pairs=n, mean=m, p=p, verdict=v)
     if n >= of:
@@ -300,6 +302,8 @@ def _result(agrees: bool | None, few: str = "too few pairs") -> str:
 
 def table(comparison: Comparison) -> list[str]:
     """The whole comparison as two Markdown tables (comparison.md)."""
+    from bench.report.stats import FEW_PAIRS
+
     cmp = comparison
     k = cmp.counts()
     lines = [f"# Comparison with the committed numbers ({cmp.committed})", "",
@@ -343,44 +347,69 @@ class ReproduceOutcome:
         return self.comparison.agrees and not self.failed
 
 
-def command_line(which: str | Path, trials: int | None, out: Path, workers: int | None, executor: str,
-                 address: str | None) -> str:
-    args = ["explore-bench", "reproduce", str(which), "--out", str(out), "--executor", executor]
-    if trials is not None:
-        args += ["--trials", str(trials)]
-    if workers is not None:
-        args += ["--workers", str(workers)]
-    if address is not None:
-        args += ["--address", address]
+#: At most this many trials per run of ``--trials`` (as ``run --trials``).
+MAX_TRIALS = 100_000
+
+
+@dataclass(frozen=True)
+class ReproduceRequest:
+    """``explore-bench reproduce``: the plan ``which`` (``paper``, ``lab`` or a plan file), at most
+    ``trials`` trials per run (None: the plan's), run folders and ``<plan>-report/`` under ``out``,
+    on ``executor``; ``committed``: the report to compare with (None: the plan's). The one home of
+    the command's defaults and bounds (the count of the plan is checked when it is loaded)."""
+
+    which: str
+    trials: int | None = None
+    out: Path = Path("recordings")
+    executor: ExecutorRequest = ExecutorRequest("local")
+    committed: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.trials is not None:
+            check(1 <= self.trials <= MAX_TRIALS, "--trials", f"in [1, {MAX_TRIALS}]", self.trials)
+
+
+def command_line(request: ReproduceRequest) -> str:
+    """The command that resumes ``request``."""
+    ex = request.executor
+    args = ["explore-bench", "reproduce", str(request.which), "--out", str(request.out), "--executor", ex.name]
+    if request.trials is not None:
+        args += ["--trials", str(request.trials)]
+    if ex.workers is not None:
+        args += ["--workers", str(ex.workers)]
+    if ex.address is not None:
+        args += ["--address", ex.address]
+    if request.committed is not None:
+        args += ["--committed", str(request.committed)]
     return shlex.join(args)
 
 
-def reproduce(which: str | Path | Plan = "paper", *, trials: int | None = None, out: Path | str = "recordings",
-              workers: int | None = None, executor: str = "local", address: str | None = None,
-              committed: Path | str | None = None, progress: Any = None,
-              note: Callable[[str], None] | None = None, argv: list[str] | None = None) -> ReproduceOutcome:
-    """Run the plan ``which`` (a name, a plan file, or a ``Plan``), report, and compare. ``trials``:
-    at most that many trials per run (a partial check; a folder that holds more keeps them all).
-    ``committed`` overrides the plan's committed folder. ``progress``: a ``bench.progress.RunProgress``
-    (entered) for the whole plan. ``note(line)`` gets the runs' notes. UsageError before anything is
-    written for bad input; Interrupted (with the command that resumes) on a stop signal."""
+def reproduce(request: ReproduceRequest, progress: Any = None, note: Callable[[str], None] | None = None,
+              argv: list[str] | None = None, plan: Plan | None = None) -> ReproduceOutcome:
+    """Run the request's plan (or ``plan``, already loaded), report, and compare. ``trials``: at
+    most that many trials per run (a partial check; a folder that holds more keeps them all).
+    ``progress``: a ``bench.progress.RunProgress`` (entered) for the whole plan. ``note(line)`` gets
+    the runs' notes. UsageError before anything is written for bad input; Interrupted (with the
+    command that resumes) on a stop signal. ``comparison.json`` records the request."""
     from bench.report import build_report
     from bench.runner import execute, plan_run, release, start_executor
 
-    plan = which if isinstance(which, Plan) else load_plan(which)
+    plan = plan if plan is not None else load_plan(request.which)
+    trials, ex = request.trials, request.executor
     if trials is not None and not (1 <= trials <= plan.trials):
         raise UsageError(f"--trials must be between 1 and {plan.trials} (the plan's count), got {trials}")
-    where = Path(committed) if committed is not None else plan.committed
+    where = Path(request.committed) if request.committed is not None else plan.committed
     missing = [f for f in ("summary.csv", "paired.csv") if not (where / f).is_file()]
     if missing:
         raise UsageError(f"the committed numbers are missing: no {' or '.join(missing)} in {where}")
-    out = Path(out)
+    out = Path(request.out)
     say = note or (lambda _line: None)
     plans = [plan_run(trials=min(r.trials, trials or r.trials), policies=",".join(r.policies),
                       map_sizes=",".join(f"{s:g}" for s in r.map_sizes), profile=plan.profile, seed=plan.seed,
-                      out=out, name=r.name, workers=workers, executor=executor, record=plan.record, address=address)
+                      out=out, name=r.name, workers=ex.workers, executor=ex.name, record=plan.record,
+                      address=ex.address)
              for r in plan.runs]
-    resume = command_line(which.name if isinstance(which, Plan) else which, trials, out, workers, executor, address)
+    resume = command_line(request)
     if progress is not None:
         progress.expect(sum(len(p.request.specs()) for p in plans))
     failed: list[str] = []
@@ -406,7 +435,8 @@ def reproduce(which: str | Path | Plan = "paper", *, trials: int | None = None, 
     from bench.files import atomic_write_text
 
     atomic_write_text(report_dir / "comparison.md", "\n".join(table(comparison)))
-    atomic_write_text(report_dir / "comparison.json", json.dumps(comparison.to_dict(), indent=2, allow_nan=False))
+    atomic_write_text(report_dir / "comparison.json", json.dumps({**comparison.to_dict(), "request": as_json(request)},
+                                                                 indent=2, allow_nan=False))
     return ReproduceOutcome(plan, [p.path for p in plans], report_dir, comparison, failed)
 
 

@@ -116,7 +116,7 @@ def test_thinned_steps_keep_every_summary_number(made, tmp_path, monkeypatch):
     still the full run's: the to-target step is kept and the finals come from the trials table."""
     run, _ = made
     monkeypatch.setattr(reference, "ROWS_PER_TRIAL", 7)
-    built = reference.build_reference([run], "thin", tmp_path / "refs")
+    built = reference.build_reference(reference.ReferenceRequest((run,), "thin", tmp_path / "refs"))
     part = built.part("paper")
     steps = pq.read_table(part.path / "steps.parquet")
     n_trials = 4

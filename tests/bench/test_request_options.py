@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import fields
 from enum import Enum
+from pathlib import Path
 
 import pytest
 from typer.main import get_command
@@ -14,13 +15,18 @@ from bench.cli import app
 from bench.errors import UsageError
 from bench.learn.requests import SHARED_TRAIN_OPTIONS, DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest
 from bench.parse import parse_pairs
+from bench.reference import ReferenceRequest
+from bench.reproduce import ReproduceRequest
 from bench.requests import ExecutorRequest, field_default
 from bench.tools.requests import TimingRequest
 from explore.training_config import GnnTrainConfig, TrainConfig
 
 EXECUTOR = {"workers": (ExecutorRequest, "workers"), "executor": (ExecutorRequest, "executor"),
             "address": (ExecutorRequest, "address")}
-#: command -> {parameter name: (request class, field)}; every parameter of the command is listed.
+#: How a command shows its work (not part of what it computes): no request field.
+PRESENTATION = (None, None)
+#: command -> {parameter name: (request class, field), or (a function giving the default, None)};
+#: every parameter of the command is listed.
 HOMES = {
     "dataset": {"out": (DatasetRequest, "out"), "maps": (DatasetRequest, "maps"),
                 "map_size": (DatasetSpec, "map_size"), "profile": (DatasetSpec, "profile"),
@@ -38,6 +44,13 @@ HOMES = {
                "seed": (TimingRequest, "seed"), "split": (TimingRequest, "split"), "bucket": (TimingRequest, "bucket"),
                "json_out": (TimingRequest, "json"), "gcn": (TimingRequest, "gcn"), "gnn": (TimingRequest, "gnn"),
                "gcn_trials": (TimingRequest, "gcn_trials"), "weights": (TimingRequest, "weights")},
+    "reproduce": {"which": (ReproduceRequest, "which"), "trials": (ReproduceRequest, "trials"),
+                  "out": (ReproduceRequest, "out"), "committed": (ReproduceRequest, "committed"),
+                  "workers": (ExecutorRequest, "workers"), "address": (ExecutorRequest, "address"),
+                  "executor": (lambda: field_default(ReproduceRequest, "executor").executor, None),
+                  "progress_interval": PRESENTATION, "json_out": PRESENTATION},
+    "reference build": {"run_dirs": (ReferenceRequest, "run_dirs"), "name": (ReferenceRequest, "name"),
+                        "out": (ReferenceRequest, "out")},
 }
 #: Parameters whose default None stands for the request's default, not for a value of None.
 NONE_MEANS_DEFAULT = {("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "gnn"), ("train", "old_out"),
@@ -45,7 +58,10 @@ NONE_MEANS_DEFAULT = {("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "
 
 
 def _params(command: str) -> dict:
-    return {p.name: p for p in get_command(app).commands[command].params}  # type: ignore[attr-defined]
+    cmd = get_command(app)
+    for word in command.split():
+        cmd = cmd.commands[word]  # type: ignore[attr-defined]
+    return {p.name: p for p in cmd.params}
 
 
 @pytest.mark.parametrize("command", sorted(HOMES))
@@ -54,6 +70,11 @@ def test_every_option_default_is_its_requests(command):
     assert set(params) == set(HOMES[command]), "list every option of the command with its home"
     for name, p in params.items():
         cls, field = HOMES[command][name]
+        if (cls, field) == PRESENTATION:
+            continue
+        if field is None:  # the default of a nested request
+            assert (p.default.value if isinstance(p.default, Enum) else p.default) == cls(), (command, name)
+            continue
         if cls is None:  # both models take it: None, each model's config fills in its own
             assert p.default is None, (command, name)
             gcn_field, gnn_field = SHARED_TRAIN_OPTIONS[name]
@@ -90,6 +111,8 @@ def test_the_shared_options_set_the_fields_both_configs_have():
     (lambda: ExecutorRequest("local", address="auto"), "--address is for --executor ray, not local"),
     (lambda: ExecutorRequest(workers=10_000), "is more than 4 per core"),
     (lambda: TimingRequest(split=((40.0, "nope"),)), "--split: unknown policy 'nope'"),
+    (lambda: ReproduceRequest("paper", trials=0), "--trials must be in [1, 100000], got 0"),
+    (lambda: ReferenceRequest((Path("r"),), "Paper"), "--name 'Paper': 1-64 lowercase letters"),
 ])
 def test_requests_refuse_impossible_values_in_one_line(make, needle):
     """The bounds live in the requests: a library caller meets the same refusal as the command line
