@@ -97,6 +97,11 @@ def _os_error(exc: OSError, out: Path, kept: str) -> NoReturn:
 
 def train(request: TrainRequest, progress: Progress | None = None) -> TrainResult:
     """Train the request's model; write its weights and card (which records the request)."""
+    # the trainers and what they load (torch, numba, the SLAM stack) first, before the stop handler:
+    # a signal landing inside an import could be swallowed by a library's `except Exception`
+    import bench.learn.dagger
+    import bench.learn.training  # noqa: F401
+    import explore.gnn  # noqa: F401
     from explore.weights import WeightsError
 
     out, work = request.out, request.work

@@ -102,6 +102,24 @@ def test_rollout_folder_refuses_another_learner(tiny, tmp_path):
         rollouts(work / "round_1", [100_000], meta, "gnn", work / "model_1.pt", 0.5)
 
 
+def test_rollouts_give_the_same_samples_on_every_executor(tiny, tmp_path):
+    """DAgger rollouts choose their executor (``DaggerConfig.executor``); the local pool of two
+    workers gives the maps that one process gives, bit for bit."""
+    from bench.requests import ExecutorRequest
+
+    data, out, _ = tiny
+    meta = json.loads((data / "dataset.json").read_text())
+    model = out.parent / "gnn.dagger" / "model_1.pt"
+    idx = [7 * 100_000, 7 * 100_000 + 1]
+    a = rollouts(tmp_path / "serial", idx, meta, "gnn", model, 0.5)
+    b = rollouts(tmp_path / "local", idx, meta, "gnn", model, 0.5, ExecutorRequest("local", 2))
+    assert [len(m) for m in a] == [len(m) for m in b] and sum(len(m) for m in a) > 0
+    for x, y in zip((s for m in a for s in m), (s for m in b for s in m)):
+        np.testing.assert_array_equal(x.graph.features, y.graph.features)
+        np.testing.assert_array_equal(x.rewards, y.rewards)
+        np.testing.assert_array_equal(x.labels, y.labels)
+
+
 def test_decision_measures_by_hand():
     from explore.graph import ExplorationGraph
 
@@ -150,6 +168,9 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
     card = json.loads(out.with_suffix(".card.json").read_text())  # what was not given comes from the configs
     assert card["schedule"] == asdict(replace(GnnTrainConfig(), hidden=8, epochs=2, batch_decisions=16, epochs_warm=1,
                                               seed=2))
+    request = card["request"]  # the whole request is recorded, the executor of the rollouts with it
+    assert request["model"] == "gnn" and request["gnn"] == card["schedule"] and request["weights"] == str(out)
+    assert request["dagger"]["executor"] == {"executor": None, "workers": 1, "address": None}
     assert {k: card["dagger"][k] for k in ("rounds", "maps_per_round", "beta", "heldout_fraction", "sizes")} == {
         "rounds": 2, "maps_per_round": 1, "beta": DaggerConfig().beta, "heldout_fraction": 0.3, "sizes": []}
     res = r.invoke(app, ["train", str(data), "--model", "nope"])

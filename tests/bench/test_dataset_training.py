@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bench.learn.dataset import DatasetSpec, generate, load_dataset, map_path, read_samples
+from bench.learn.requests import TrainRequest
 from bench.learn.training import split_maps, train_from_dataset
 from bench.requests import ExecutorRequest
 from explore.config import make_config
@@ -45,6 +46,21 @@ def test_a_truncated_map_file_is_one_line_and_exit_2(tiny_dataset, tmp_path):
     assert lines[-1].startswith(f"explore-bench: error: {f} cannot be read as a dataset map: ")
     assert "Traceback" not in run.stderr
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_the_dataset_command_records_its_request(tmp_path):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    out = tmp_path / "d"
+    res = CliRunner().invoke(app, ["dataset", str(out), "--maps", "1", "--map-size", "20", "--seed", "4",
+                                   "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "request.json").read_text()) == {
+        "out": str(out), "maps": 1, "spec": {"profile": "paper", "map_size": 20.0, "seed": 4},
+        "executor": {"executor": None, "workers": 1, "address": None}}
+    assert [p.name for p in sorted(out.glob("map_*.npz"))] == ["map_00000.npz"]
 
 
 def test_datasets_run_on_the_shared_executors_with_the_same_maps(tiny_dataset, tmp_path):
@@ -205,6 +221,8 @@ def test_train_takes_its_defaults_from_train_config(tiny_dataset, tmp_path):
     card = json.loads(out.with_suffix(".card.json").read_text())
     assert card["schedule"] == asdict(replace(TrainConfig(), rounds=1, epochs_per_round=3, hidden=16))
     assert card["dataset"]["heldout_maps"] == 1  # train_from_dataset's held-out fraction, 0.1 of 3 maps
+    assert card["request"]["model"] == "gcn" and card["request"]["gcn"] == card["schedule"]
+    assert card["request"]["heldout_fraction"] == TrainRequest.heldout_fraction
 
 
 def _start_train(args: list[str]) -> subprocess.Popen:
