@@ -131,48 +131,91 @@ def start_trial(cfg: Config, seeds: TrialSeeds) -> tuple[TrialState, int, list[S
     )
 
 
+class Episode:
+    """One trial stepped one decision at a time: the single implementation of the loop that
+    ``run_episode`` drives and the Gymnasium environment (``explore.gym_env``) steps.
+
+    ``start()`` builds the world and runs the initial scan; then, while ``decision_state()`` returns a
+    state (None once the trial has ended: ``reason`` says why), the caller decides and hands the
+    decision to ``apply(decision, time_s)``, which plans, reports the decision and executes the steps;
+    ``finish()`` reports and returns the summary. ``simulator``: whether the decision state carries
+    the true simulator (``explore.policies.sees_simulator`` of the policy)."""
+
+    def __init__(self, cfg: Config, seeds: TrialSeeds, name: str, observer: Observer | None = None,
+                 simulator: bool = False) -> None:
+        self.cfg, self.seeds, self.name, self.simulator = cfg, seeds, name, simulator
+        self.obs = observer if observer is not None else NullObserver()
+        self.reason: str | None = None
+        self.decisions = 0
+        self._cands: Candidates | None = None
+
+    def start(self) -> None:
+        self._t_start = time.perf_counter()
+        self.state, self.attempt, scan = start_trial(self.cfg, self.seeds)
+        self.obs.on_start(EpisodeStart(self.cfg, self.state.grid, self.state.world, self.seeds, self.name,
+                                       self.attempt))
+        for rec in scan:
+            self.obs.on_step(rec)
+        self.reason = self.state.done_reason()
+
+    def decision_state(self) -> DecisionState | None:
+        """The belief at the next decision (candidate 0 the nearest), or None when the trial has ended
+        (``reason``: explored, max_steps or no_frontier). Computed once per decision."""
+        if self.reason is not None:
+            return None
+        state = self.state
+        if self._cands is None:
+            self._cands = state.candidates()
+        cands = self._cands
+        if len(cands) == 0:
+            self.reason = "no_frontier"
+            return None
+        assert state.marginals is not None and state.vmap is not None
+        return DecisionState(self.cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands,
+                             state.sim if self.simulator else None)
+
+    def apply(self, decision: Decision, time_s: float) -> str | None:
+        """Plan to ``decision.goal``, report the decision (``time_s``: its wall time) and execute the
+        plan until it ends or the trial does; returns the reason the trial ended, or None."""
+        state, cands = self.state, self._cands
+        assert self.reason is None and cands is not None, "apply() needs a decision_state() first"
+        commands = plan(self.cfg, state.slam.pose, decision.goal)
+        self.obs.on_decision(DecisionRecord(self.decisions, state.steps, cands.positions, cands.cells,
+                                            np.asarray(decision.scores, dtype=float), decision.choice,
+                                            np.asarray(decision.goal, dtype=float), time_s, commands,
+                                            decision.extras, decision.timings))
+        for u in commands:
+            self.obs.on_step(state.step(u, "policy", self.decisions))
+            self.reason = state.done_reason()
+            if self.reason is not None:
+                break
+        self.decisions += 1
+        self._cands = None
+        return self.reason
+
+    def finish(self) -> EpisodeSummary:
+        state = self.state
+        assert state.last is not None and self.reason is not None
+        summary = EpisodeSummary(self.name, self.reason, state.steps, self.decisions, state.distance,
+                                 time.perf_counter() - self._t_start, self.attempt, state.last.metrics)
+        self.obs.on_end(summary)
+        return summary
+
+
 def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observer | None = None,
                 name: str | None = None) -> EpisodeSummary:
     """Run one trial of ``policy`` to termination, reporting to ``observer``. ``name``: the policy's
     name in the records (default ``policy.name``; a run names an alias, e.g. "em-a3"). The policy
     gets the true simulator only if it opted in (``explore.policies.sees_simulator``)."""
-    obs = observer if observer is not None else NullObserver()
     name = policy.name if name is None else name
-    truth = sees_simulator(policy)
-    t_start = time.perf_counter()
-    state, attempt, scan = start_trial(cfg, seeds)
-    obs.on_start(EpisodeStart(cfg, state.grid, state.world, seeds, name, attempt))
-    for rec in scan:
-        obs.on_step(rec)
-    n_decisions = 0
-    reason = state.done_reason()
-    while reason is None:
-        cands = state.candidates()
-        if len(cands) == 0:
-            reason = "no_frontier"
-            break
-        assert state.marginals is not None and state.vmap is not None
-        ds = DecisionState(cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands,
-                           state.sim if truth else None)
+    episode = Episode(cfg, seeds, name, observer, sees_simulator(policy))
+    episode.start()
+    while (ds := episode.decision_state()) is not None:
         t0 = time.perf_counter()
         decision: Decision = policy.decide(ds)
         dt = time.perf_counter() - t0
-        commands = plan(cfg, state.slam.pose, decision.goal)
-        obs.on_decision(DecisionRecord(n_decisions, state.steps, cands.positions, cands.cells,
-                                       np.asarray(decision.scores, dtype=float), decision.choice,
-                                       np.asarray(decision.goal, dtype=float), dt, commands, decision.extras,
-                                       decision.timings))
-        for u in commands:
-            obs.on_step(state.step(u, "policy", n_decisions))
-            reason = state.done_reason()
-            if reason is not None:
-                break
-        n_decisions += 1
-    assert state.last is not None
-    summary = EpisodeSummary(name, reason, state.steps, n_decisions, state.distance,
-                             time.perf_counter() - t_start, attempt, state.last.metrics)
-    obs.on_end(summary)
-    return summary
+        episode.apply(decision, dt)
+    return episode.finish()
 
 
 def run_trial(cfg: Config, root_seed: int, trial: int, policy_name: str,
