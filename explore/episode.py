@@ -148,6 +148,7 @@ class Episode:
         self.reason: str | None = None
         self.decisions = 0
         self._cands: Candidates | None = None
+        self.commands = np.empty((0, 3))  # the plan of the last decision (T, 3)
 
     def start(self) -> None:
         self._t_start = time.perf_counter()
@@ -179,7 +180,7 @@ class Episode:
         plan until it ends or the trial does; returns the reason the trial ended, or None."""
         state, cands = self.state, self._cands
         assert self.reason is None and cands is not None, "apply() needs a decision_state() first"
-        commands = plan(self.cfg, state.slam.pose, decision.goal)
+        self.commands = commands = plan(self.cfg, state.slam.pose, decision.goal)
         self.obs.on_decision(DecisionRecord(self.decisions, state.steps, cands.positions, cands.cells,
                                             np.asarray(decision.scores, dtype=float), decision.choice,
                                             np.asarray(decision.goal, dtype=float), time_s, commands,

@@ -472,7 +472,11 @@ class NumpyScorer:
                      np.zeros(2, dtype=np.int64))
 
     def __call__(self, g: ExplorationGraph) -> np.ndarray:
-        gi = receptive_field(graph_inputs(g), self.layers)
+        return self.score_inputs(graph_inputs(g))
+
+    def score_inputs(self, inputs: GraphInputs) -> np.ndarray:
+        """One logit per frontier (K,) from the graph's inputs (e.g. a Gymnasium observation's)."""
+        gi = receptive_field(inputs, self.layers)
         n, hid = gi.n_nodes, self.h
         x = (gi.x - self.xm) / self.xs
         c = (gi.ctx - self.cm) / self.cs
