@@ -16,7 +16,7 @@ which draw y downwards.
   ``world/goal``, ``world/plan`` (robot to goal), one row per decision.
 * ``metrics/<name>`` (Scalars, one per StepMetrics field), ``decisions/time_s``,
   ``decisions/n_candidates``, ``decisions/timing/<part>`` (the policy's named parts of the decision
-  time, if any) (Scalars), ``log`` (TextLog of decisions and the end of the trial).
+  time, if any) (Scalars), ``log`` (TextLog of decisions, their extras as JSON (DEBUG lines), and the end of the trial).
 
 Cost. Every callback only copies what it needs into Python lists; the stream is created and all
 data is sent with ``send_columns`` when the trial ends (``close``). The whole-trajectory strips
@@ -43,6 +43,7 @@ import rerun.blueprint as rrb
 
 from bench.files import atomic_path, sha256_file
 from bench.palette import BLUE, GREEN, GREY, ORANGE, RED, VIRIDIS
+from bench.tables import extras_json
 from explore.metrics import StepMetrics
 from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 
@@ -304,6 +305,9 @@ class Recorder:
                          f"decision {r.decision} at step {r.step}: {k} candidates, {what}, goal "
                          f"({r.goal[0]:.1f}, {r.goal[1]:.1f}), {len(r.commands)} commands, "
                          f"{1e3 * r.time_s:.2f} ms"))
+        if r.extras:
+            self.log.append((int(r.step), int(r.decision), "DEBUG",
+                             f"decision {r.decision} extras: {extras_json(r.extras)}"))
         self.time_s += time.perf_counter() - t0
 
     def on_end(self, summary: EpisodeSummary) -> None:

@@ -9,13 +9,17 @@
   does not already hold (``distance``).
 
 A new metric is a new ``StepMetrics`` field: it becomes a ``steps`` column and a ``final_`` column of
-``trials`` with no change here. Rows are dicts keyed by column name; ``columns`` turns them into
-the column lists a ``pyarrow`` table is made of.
+``trials`` (its unit and description go in ``METRIC_DOCS``, a test checks every column has both).
+Every field of the three schemas carries ``unit`` and ``description`` in its Parquet field metadata
+(``column_docs`` reads them back; docs/metrics.md is the same text). Rows are dicts keyed by column
+name; ``columns`` turns them into the column lists a ``pyarrow`` table is made of.
 """
 
 from __future__ import annotations
 
+import json
 import typing
+from collections.abc import Mapping
 from dataclasses import fields
 from typing import Any
 
@@ -43,6 +47,87 @@ POSE_COLUMNS = ("x", "y", "theta", "true_x", "true_y", "true_theta")
 #: ``EpisodeSummary`` fields of the trials table (``policy`` is part of the key, ``final`` is spread).
 SUMMARY_FIELDS: tuple[tuple[str, type], ...] = tuple(_fields_of(EpisodeSummary, frozenset({"policy"})))
 
+#: Unit and one-line description of every metric column (docs/metrics.md has the definitions).
+METRIC_DOCS: dict[str, tuple[str, str]] = {
+    "distance": ("m", "distance driven so far: sum of the translation of every executed command"),
+    "explored": ("fraction", "inner cells with p < 0.49 or p > 0.6 over all inner cells; the trial ends above 0.85"),
+    "map_entropy": ("nats", "the lab code's map entropy: only the -p ln p half of the binary entropy, summed over "
+                            "all cells, minus 1/2 ln 2 per border cell (quirk Q6); not the binary entropy, see "
+                            "map_entropy_true"),
+    "map_entropy_true": ("nats", "binary entropy of the occupancy probabilities summed over the inner cells"),
+    "landmark_error": ("m", "mean over all true landmarks of the estimate error; an unmapped landmark costs sigma0"),
+    "landmark_uncertainty": ("m^2", "mean over all true landmarks of the marginal covariance trace; an unmapped "
+                                    "landmark counts 2 sigma0^2"),
+    "max_pose_uncertainty": ("m^2 + rad^2", "max over the trajectory of the trace of the 3x3 pose marginal (Q18)"),
+    "n_landmarks_mapped": ("count", "landmarks with at least one measurement"),
+    "trajectory_error": ("m", "RMSE of the online position estimates so far against the true positions (ATE)"),
+}
+_KEY_DOCS = {
+    "map_size": ("m", "side L of the square environment E"),
+    "trial": ("-", "trial index within the map size: every policy of one index sees the same world and noise"),
+    "policy": ("-", "the policy's name in the request (an alias names its setting)"),
+}
+_STEP_DOCS = {
+    "step": ("-", "pose index of the step: 1-4 the initial scan, policy steps from 5"),
+    "phase": ("-", "scan or policy"),
+    "decision": ("-", "index of the decision whose plan the step executes, -1 in the scan"),
+    "x": ("m", "estimated x of the robot after the step (the online estimate)"),
+    "y": ("m", "estimated y of the robot after the step"),
+    "theta": ("rad", "estimated heading after the step"),
+    "true_x": ("m", "true x of the robot after the step"),
+    "true_y": ("m", "true y of the robot after the step"),
+    "true_theta": ("rad", "true heading after the step"),
+}
+_DECISION_DOCS = {
+    "decision": ("-", "index of the decision within its trial, from 0"),
+    "step": ("-", "steps executed before the decision (its pose index)"),
+    "decision_time_s": ("s", "wall time of the policy's decide call alone (not planning or driving)"),
+    "n_candidates": ("count", "frontier candidates K offered to the policy"),
+    "chosen": ("-", "index of the chosen candidate; -1 for a frontier cell outside the candidate set"),
+    "chosen_score": ("policy's", "the policy's score of the chosen candidate; NaN when chosen is -1"),
+    "goal_x": ("m", "x of the goal the plan drives to"),
+    "goal_y": ("m", "y of the goal the plan drives to"),
+    "n_commands": ("count", "commands of the straight-line plan (executed until it ends or the trial does)"),
+    "candidate_x": ("m", "x of each candidate (K,), candidate 0 the frontier nearest the robot"),
+    "candidate_y": ("m", "y of each candidate (K,)"),
+    "scores": ("policy's", "the policy's score of each candidate (K,), higher is better"),
+    "timings": ("s", "named parts of the decision time the policy reports (e.g. graph_s, forward_s)"),
+    "extras": ("JSON", "the policy's Decision.extras as a JSON object (arrays as lists); {} when none"),
+}
+_TRIAL_DOCS = {
+    "profile": ("-", "constants profile: paper or lab"),
+    "seed": ("-", "root seed of the run"),
+    "status": ("-", "done or failed"),
+    "reason": ("-", "why the trial ended: explored, max_steps or no_frontier"),
+    "steps": ("count", "steps executed, the initial scan included"),
+    "decisions": ("count", "decisions taken"),
+    "wall_time_s": ("s", "wall time of the episode (simulation, SLAM and decisions)"),
+    "record_time_s": ("s", "wall time spent writing the recording"),
+    "world_attempt": ("-", "world redraws before one mapped a landmark in its initial scan (0 usually)"),
+    "error": ("-", "why a failed trial failed; null when done"),
+    "rrd": ("-", "the recording's path in the run folder; null without one"),
+}
+_FINAL_DOCS = {f"final_{k}": (u, f"at the last step: {d}") for k, (u, d) in METRIC_DOCS.items()}
+_DOCS = {"steps": {**_KEY_DOCS, **_STEP_DOCS, **METRIC_DOCS}, "decisions": {**_KEY_DOCS, **_DECISION_DOCS},
+         "trials": {**_KEY_DOCS, **_TRIAL_DOCS, "distance": METRIC_DOCS["distance"], **_FINAL_DOCS}}
+
+
+def _documented(table: str, schema: pa.Schema) -> pa.Schema:
+    """``schema`` with ``unit`` and ``description`` in every field's metadata."""
+    docs = _DOCS[table]
+    return pa.schema([f.with_metadata({"unit": docs[f.name][0], "description": docs[f.name][1]}) for f in schema])
+
+
+def column_docs(schema: pa.Schema) -> dict[str, tuple[str, str]]:
+    """(unit, description) of every column, read from the field metadata of ``schema`` (e.g.
+    ``pyarrow.parquet.read_schema(path)``); a column without metadata gives ("", "")."""
+    out = {}
+    for f in schema:
+        m = f.metadata or {}
+        out[f.name] = (m.get(b"unit", b"").decode(), m.get(b"description", b"").decode())
+    return out
+
+
 STEPS_SCHEMA = pa.schema(list(KEY_FIELDS) + [
     ("step", pa.int64()), ("phase", pa.string()), ("decision", pa.int64()),
     *[(name, _ARROW[tp]) for name, tp in METRIC_FIELDS],
@@ -55,6 +140,7 @@ DECISIONS_SCHEMA = pa.schema(list(KEY_FIELDS) + [
     ("candidate_x", pa.list_(pa.float64())), ("candidate_y", pa.list_(pa.float64())),
     ("scores", pa.list_(pa.float64())),
     ("timings", pa.map_(pa.string(), pa.float64())),
+    ("extras", pa.string()),
 ])
 _SUMMARY_NAMES = frozenset(name for name, _ in SUMMARY_FIELDS)
 _SUMMARY_ORDER = ("reason", "steps", "decisions", "distance", "wall_time_s")
@@ -66,7 +152,11 @@ TRIALS_SCHEMA = pa.schema(list(KEY_FIELDS) + [
     *[(f"final_{name}", _ARROW[tp]) for name, tp in METRIC_FIELDS if name not in _SUMMARY_NAMES],
     ("error", pa.string()), ("rrd", pa.string()),
 ])
+STEPS_SCHEMA, DECISIONS_SCHEMA, TRIALS_SCHEMA = (_documented(t, s) for t, s in (
+    ("steps", STEPS_SCHEMA), ("decisions", DECISIONS_SCHEMA), ("trials", TRIALS_SCHEMA)))
 TABLES = {"steps": STEPS_SCHEMA, "decisions": DECISIONS_SCHEMA, "trials": TRIALS_SCHEMA}
+#: The most bytes one decision's extras may take as JSON (docs/policies.md).
+EXTRAS_LIMIT_BYTES = 32 * 1024
 #: The row order of each table (after the key).
 ORDER = {"steps": "step", "decisions": "decision", "trials": None}
 #: Columns that are wall-clock measurements: they differ between two runs of the same request.
@@ -99,6 +189,29 @@ def step_row(r: StepRecord) -> dict[str, Any]:
             "true_x": float(t[0]), "true_y": float(t[1]), "true_theta": float(t[2])}
 
 
+def _json_value(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
+
+
+def extras_json(extras: Mapping[str, Any]) -> str:
+    """A decision's ``extras`` as compact JSON text (numpy arrays as lists, numpy scalars as numbers;
+    NaN and infinities as JSON's NaN / Infinity tokens, which Python and pandas read). ValueError
+    when a value is not JSON-serialisable or the text is over ``EXTRAS_LIMIT_BYTES``."""
+    try:
+        text = json.dumps(dict(extras), default=_json_value, separators=(",", ":"))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"Decision.extras must hold JSON-serialisable values (numbers, strings, lists, "
+                         f"dicts, numpy arrays): {e}") from None
+    if len(text.encode()) > EXTRAS_LIMIT_BYTES:
+        raise ValueError(f"Decision.extras is {len(text.encode())} bytes as JSON, over the limit of "
+                         f"{EXTRAS_LIMIT_BYTES} bytes per decision (bench.tables.EXTRAS_LIMIT_BYTES)")
+    return text
+
+
 def decision_row(r: DecisionRecord) -> dict[str, Any]:
     scores = np.asarray(r.scores, dtype=float)
     k = int(r.candidates.shape[0])
@@ -109,7 +222,8 @@ def decision_row(r: DecisionRecord) -> dict[str, Any]:
             "candidate_x": [float(v) for v in r.candidates[:, 0]],
             "candidate_y": [float(v) for v in r.candidates[:, 1]],
             "scores": [float(v) for v in scores],
-            "timings": sorted((str(name), float(v)) for name, v in r.timings.items())}
+            "timings": sorted((str(name), float(v)) for name, v in r.timings.items()),
+            "extras": extras_json(r.extras)}
 
 
 def summary_values(s: EpisodeSummary) -> dict[str, Any]:

@@ -11,7 +11,7 @@ the harness records that flag. EM and the learned policies fit the same protocol
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -49,13 +49,15 @@ class DecisionState:
 class Decision:
     """choice: index into the candidates; scores (K,) one per candidate (higher is better);
     goal (2,) where to go (the chosen candidate's cell centre unless the policy picked a frontier
-    cell outside the reduced set); extras: further per-candidate arrays for the record; timings:
+    cell outside the reduced set); extras: small JSON-serialisable values for the record (per-candidate
+    arrays, numbers, strings; at most 32 KiB as JSON), written to decisions.parquet's ``extras`` column
+    and the recording's decision log; timings:
     named parts of the decision's wall time, seconds (e.g. the GCN's graph build and forward pass)."""
 
     choice: int
     scores: np.ndarray
     goal: np.ndarray
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 

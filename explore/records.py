@@ -10,7 +10,7 @@ is made; an observer that keeps them past the call should still copy what it kee
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -78,8 +78,8 @@ class StepRecord:
 @dataclass(frozen=True)
 class DecisionRecord:
     """One decision: candidates (K, 2) and cells (K,), one score each, the choice, the goal, the
-    wall time of ``policy.decide`` alone, the planned commands (T, 3), any extra per-candidate
-    arrays and any named parts of the decision time."""
+    wall time of ``policy.decide`` alone, the planned commands (T, 3), the policy's extras (small
+    JSON-serialisable values, e.g. per-candidate arrays) and any named parts of the decision time."""
 
     decision: int
     step: int
@@ -90,7 +90,7 @@ class DecisionRecord:
     goal: np.ndarray
     time_s: float
     commands: np.ndarray
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 
