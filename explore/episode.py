@@ -1,5 +1,8 @@
 """One trial: initial scan, then decide -> plan -> step until termination (docs/algorithm.md §1.3-1.7).
 
+The loop is ``Episode`` (start, decision_state, apply, finish); ``run_episode`` drives it with a
+policy, ``explore.gym_env`` steps it one decision at a time for a learning agent.
+
 The episode does no I/O: it hands per-step and per-decision records to an observer. Records hold
 arrays owned by the episode that may be replaced but are never mutated after the record is made;
 an observer that keeps them past the call should still copy what it keeps.

@@ -83,6 +83,7 @@ def returns_to_go(rewards: list[float], gamma: float) -> np.ndarray:
 
 def train(seconds: float, out: Path, *, seed: int = 0, map_size: float = 40.0, reward: str = "utility",
           batch: int = 4, lr: float = 3e-3, gamma: float = 0.95, entropy: float = 0.01, hidden: int = 32,
+          prior: float = 3.0,
           max_steps: int | None = None, log=print) -> dict[str, float]:
     config = {"termination": {"max_steps": max_steps}} if max_steps else None
     env = gym.make(ENV_ID, map_size=map_size, reward=reward, config=config)  # the train domain
@@ -97,7 +98,7 @@ def train(seconds: float, out: Path, *, seed: int = 0, map_size: float = 40.0, r
     allf = np.concatenate([f for ep in first for f in ep[0]])
     mean, std = allf.mean(0), allf.std(0)
     std = np.where(std > 1e-6, std, 1.0).astype(np.float32)
-    net = Net(hidden, gen, mean.astype(np.float32), std)
+    net = Net(hidden, gen, mean.astype(np.float32), std, prior)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     nearest_return = float(np.mean([sum(ep[2]) for ep in first]))
     log(f"nearest-frontier return on {batch} train trials: {nearest_return:.1f}")
@@ -154,10 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--max-steps", type=int, default=None, help="a step cap for short episodes (CI)")
+    p.add_argument("--prior", type=float, default=3.0, help="the starting weight of the is_nearest input")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     train(a.seconds, a.out, seed=a.seed, map_size=a.map_size, reward=a.reward, batch=a.batch, lr=a.lr,
-          max_steps=a.max_steps)
+          max_steps=a.max_steps, prior=a.prior)
     return 0
 
 
