@@ -50,3 +50,10 @@ def test_a_short_training_writes_weights_the_plugin_decides_with(rl, tmp_path):
     assert d.extras["probability"].shape == (len(env.state.candidates),)
     with pytest.raises(ValueError, match="rl takes weights"):
         rl.make_policy(make_config("paper", 30), np.random.default_rng(0), bogus=1)
+
+
+def test_a_fixed_number_of_updates_gives_the_same_weights_twice(rl, tmp_path):
+    for name in ("a.npz", "b.npz"):
+        rl.train.train(0.0, tmp_path / name, map_size=30, batch=1, max_steps=12, updates=2, log=lambda s: None)
+    a, b = rl.load(tmp_path / "a.npz"), rl.load(tmp_path / "b.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in a)

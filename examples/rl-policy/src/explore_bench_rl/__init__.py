@@ -3,7 +3,7 @@
 The network scores each frontier candidate alone: an MLP over the candidate's node inputs (the
 16 ``explore.gnn.NODE_FEATURES`` of its node in the exploration graph) and the graph's 9 context
 features, standardised with statistics stored beside the weights, plus a learned weight on the
-``is_nearest`` input (it starts at 3, so the untrained policy is close to nearest-frontier and
+``is_nearest`` input (it starts at 1.5, so the untrained policy is close to nearest-frontier and
 training explores around it); a softmax over the candidates is the policy it was trained as
 (``train.py``). In a benchmark it takes the arg-max.
 

@@ -1,9 +1,11 @@
 """Train the ``rl`` policy: REINFORCE with a masked softmax over the frontier candidates, in
 explore-bench's Gymnasium environment (``explore_bench/Frontiers-v0``), on the training seed tree.
 
-``python -m explore_bench_rl.train --seconds 240 --out policy.npz`` (options: ``--help``). Each
-update runs ``--batch`` episodes (trials 0, 1, 2, ... of root ``--seed`` in the *train* domain,
-never an evaluation world), samples an action per decision from softmax(logits) over the
+``python -m explore_bench_rl.train --seconds 240 --out policy.npz`` (options: ``--help``;
+``--updates N`` trains exactly N updates: the same seed gives the same weights, tested). Each
+update runs ``--batch`` episodes of at most ``--max-steps`` steps (100: the start of a 40 m trial,
+which takes about 170; trials 0, 1, 2, ... of root ``--seed`` in the *train* domain, never an
+evaluation world), samples an action per decision from softmax(logits) over the
 candidates the action mask allows, and steps the policy gradient of the discounted return-to-go
 minus the batch's mean at that decision index, divided by the batch's standard deviation, with an
 entropy bonus. The input standardisation comes from the first batch (nearest-frontier rollouts).
@@ -82,9 +84,9 @@ def returns_to_go(rewards: list[float], gamma: float) -> np.ndarray:
 
 
 def train(seconds: float, out: Path, *, seed: int = 0, map_size: float = 40.0, reward: str = "utility",
-          batch: int = 4, lr: float = 3e-3, gamma: float = 0.95, entropy: float = 0.01, hidden: int = 32,
-          prior: float = 3.0,
-          max_steps: int | None = None, log=print) -> dict[str, float]:
+          batch: int = 4, lr: float = 1e-2, gamma: float = 0.95, entropy: float = 0.01, hidden: int = 32,
+          prior: float = 1.5, updates: int | None = None,
+          max_steps: int | None = 100, log=print) -> dict[str, float]:
     config = {"termination": {"max_steps": max_steps}} if max_steps else None
     env = gym.make(ENV_ID, map_size=map_size, reward=reward, config=config)  # the train domain
     rng = np.random.default_rng(seed)
@@ -109,8 +111,8 @@ def train(seconds: float, out: Path, *, seed: int = 0, map_size: float = 40.0, r
         p = np.exp(z - z.max())
         return int(rng.choice(len(p), p=p / p.sum()))
 
-    updates, history = 0, []
-    while updates == 0 or time.perf_counter() - t0 < seconds:  # at least one update
+    done, history = 0, []
+    while (done < updates) if updates is not None else (done == 0 or time.perf_counter() - t0 < seconds):
         eps = []
         for _ in range(batch):
             eps.append(rollout(env, seed, trial, sample))
@@ -133,14 +135,14 @@ def train(seconds: float, out: Path, *, seed: int = 0, map_size: float = 40.0, r
         opt.zero_grad()
         (loss / n).backward()
         opt.step()
-        updates += 1
+        done += 1
         mean_ret = float(np.mean([sum(ep[2]) for ep in eps]))
         history.append(mean_ret)
-        log(f"update {updates}: {trial} episodes, {time.perf_counter() - t0:.0f} s, mean return {mean_ret:.1f} "
+        log(f"update {done}: {trial} episodes, {time.perf_counter() - t0:.0f} s, mean return {mean_ret:.1f} "
             f"(nearest {nearest_return:.1f}), mean steps {np.mean([ep[3]['steps'] for ep in eps]):.0f}")
     np.savez(out, **net.export())
-    log(f"wrote {out}: {updates} updates, {trial} episodes in {time.perf_counter() - t0:.0f} s")
-    return {"updates": updates, "episodes": trial, "nearest_return": nearest_return,
+    log(f"wrote {out}: {done} updates, {trial} episodes in {time.perf_counter() - t0:.0f} s")
+    return {"updates": done, "episodes": trial, "nearest_return": nearest_return,
             "last_return": history[-1] if history else float("nan")}
 
 
@@ -148,18 +150,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m explore_bench_rl.train", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=240.0,
                    help="training wall time (the last update finishes; at least one update)")
+    p.add_argument("--updates", type=int, default=None, help="exactly this many updates instead (reproducible)")
     p.add_argument("--out", type=Path, default=WEIGHTS, help="the .npz to write (default: the package's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--map-size", type=float, default=40.0)
     p.add_argument("--reward", default="utility")
     p.add_argument("--batch", type=int, default=4)
-    p.add_argument("--lr", type=float, default=3e-3)
-    p.add_argument("--max-steps", type=int, default=None, help="a step cap for short episodes (CI)")
-    p.add_argument("--prior", type=float, default=3.0, help="the starting weight of the is_nearest input")
+    p.add_argument("--lr", type=float, default=1e-2)
+    p.add_argument("--max-steps", type=int, default=100, help="the training episodes' step cap (the first 100 steps)")
+    p.add_argument("--prior", type=float, default=1.5, help="the starting weight of the is_nearest input")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     train(a.seconds, a.out, seed=a.seed, map_size=a.map_size, reward=a.reward, batch=a.batch, lr=a.lr,
-          max_steps=a.max_steps, prior=a.prior)
+          max_steps=a.max_steps, prior=a.prior, updates=a.updates)
     return 0
 
 
