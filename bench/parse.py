@@ -14,6 +14,8 @@ from bench.errors import UsageError
 MAX_SEED = 2**63
 #: Run folder names: a plain, portable folder name.
 NAME_RULE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
+#: Largest ``--config`` file read, bytes (every field of every section takes a few kB).
+MAX_CONFIG_BYTES = 1 << 20
 
 
 def parse_int(text: str | int, option: str, minimum: int, maximum: int | None = None) -> int:
@@ -100,9 +102,15 @@ def read_config_file(path: str | Path, option: str = "--config") -> dict[str, di
     """A TOML file of config sections (``[sensor]\\nmax_range = 8``) -> {section: {field: value}};
     UsageError (one line) when it cannot be read, is not TOML, or is not made of tables."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as f:  # at most the limit: /dev/zero or a huge file must not fill memory
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise UsageError(f"{option} {path} cannot be read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise UsageError(f"{option} {path} is larger than {MAX_CONFIG_BYTES // 1024} KiB; a config file holds "
+                         "a few sections of fields")
+    try:
+        text = raw.decode()
     except UnicodeDecodeError:
         raise UsageError(f"{option} {path} is not a text file") from None
     try:

@@ -195,9 +195,30 @@ class Config:
         return dataclasses.asdict(self)
 
 
+#: Most cells the grid (and the virtual map on it) may have. The largest map the CLI takes (1000 m,
+#: the lab's 20 m border, 2 m cells) has 270,400; a million is about four times that. Above it one
+#: step's virtual-map rebuild and the EM's forward simulations (a copy of the map per candidate) grow
+#: into seconds and gigabytes: 0.01 m cells on 40 m would be 27 million cells.
+MAX_GRID_CELLS = 1_000_000
+#: Largest |em.alpha_start|, |em.alpha_end|, em.angle_weight: the reward U_0 - U_a - alpha D_a must
+#: stay finite (alpha = 1e308 times a path cost is inf, and the normalised rewards NaN); past 1e6 the
+#: path cost alone decides, so a larger value means nothing more.
+MAX_EM_WEIGHT = 1e6
+
+
 def _positive(name: str, value: float) -> None:
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def _within(name: str, value: float, lo: float, hi: float, why: str = "") -> None:
+    if not (isinstance(value, (int, float)) and lo <= value <= hi):
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}]{why}, got {value!r}")
+
+
+def grid_cells_per_side(map_size: float, border: float, resolution: float) -> int:
+    """Cells per side of the grid over the extended map (``explore.geometry.Grid.n`` uses this)."""
+    return int(math.floor((map_size + 2 * border) / resolution + 1e-9))
 
 
 def validate(cfg: Config) -> None:
@@ -213,8 +234,11 @@ def validate(cfg: Config) -> None:
         raise ValueError(
             f"world.landmark_density {w.landmark_density} gives no landmark on a {w.map_size} m map"
         )
-    if w.landmark_keepout < 0:
-        raise ValueError(f"world.landmark_keepout must be >= 0, got {w.landmark_keepout!r}")
+    # a start can be the centre of E, where a keep-out of half the diagonal covers all of E and the
+    # rejection sampling of the landmarks never ends; up to L/2 (the inscribed disc) at least
+    # 1 - pi/4 = 21 % of E stays open whatever the start, so the sampling ends after a few batches
+    _within("world.landmark_keepout", w.landmark_keepout, 0.0, w.map_size / 2,
+            f" (half the {w.map_size:g} m map: a larger keep-out can cover the map around a central start)")
     if w.start_pose is not None:
         x, y = w.start_pose[0], w.start_pose[1]
         half = w.map_size / 2
@@ -228,22 +252,45 @@ def validate(cfg: Config) -> None:
     _positive("motion.sigma_xy", cfg.motion.sigma_xy)
     _positive("motion.sigma_theta", cfg.motion.sigma_theta)
     _positive("motion.max_translation", cfg.motion.max_translation)
+    _positive("motion.max_rotation", cfg.motion.max_rotation)  # the planner splits turns into steps of it
+    for i, sigma in enumerate(cfg.motion.prior_sigmas):  # the prior's information is 1 / sigma^2
+        _positive(f"motion.prior_sigmas[{i}]", sigma)
+    if not cfg.motion.initial_scan:  # the first decision needs the map of at least one step
+        raise ValueError("motion.initial_scan must hold at least one step")
+    # beyond pi every bearing is seen, at 0 none is (every world would be degenerate)
+    _within("sensor.bearing_limit", s.bearing_limit, math.nextafter(0.0, 1.0), math.pi)
     _positive("map.resolution", m.resolution)
     _positive("map.sigma0", m.sigma0)
-    if int(math.floor((w.map_size + 2 * w.border) / m.resolution + 1e-9)) < 1:
+    n = grid_cells_per_side(w.map_size, w.border, m.resolution)
+    if n < 1:
         raise ValueError(f"map.resolution {m.resolution} is larger than the whole map")
+    if n * n > MAX_GRID_CELLS:
+        raise ValueError(f"the grid of a {w.map_size:g} m map with world.border {w.border:g} and map.resolution "
+                         f"{m.resolution:g} has {n * n:,} cells, more than the {MAX_GRID_CELLS:,} allowed")
+    # a range past the grid's diagonal sees nothing more, and its sensor stencil ((2 r / res)^2 cells
+    # per pose) would outgrow the grid: 1e6 m needs 10^12 cells
+    diagonal = math.sqrt(2) * (w.map_size + 2 * w.border)
+    if s.max_range > diagonal:
+        raise ValueError(f"sensor.max_range {s.max_range:g} is longer than the grid's diagonal ({diagonal:.4g} m)")
+    _within("map.explored_low", m.explored_low, 0.0, 1.0)
+    _within("map.explored_high", m.explored_high, m.explored_low, 1.0, " (explored_low to 1)")
     if not (m.logodds_min < 0 < m.logodds_max):
         raise ValueError("map.logodds_min must be < 0 < map.logodds_max")
     if cfg.em.mode not in ("belief", "oracle"):
         raise ValueError(f"em.mode must be belief or oracle, got {cfg.em.mode!r}")
     if cfg.em.reward_cells not in ("inner", "all"):
         raise ValueError(f"em.reward_cells must be inner or all, got {cfg.em.reward_cells!r}")
+    for name in ("alpha_start", "alpha_end"):
+        _within(f"em.{name}", getattr(cfg.em, name), -MAX_EM_WEIGHT, MAX_EM_WEIGHT)
+    _within("em.angle_weight", cfg.em.angle_weight, 0.0, MAX_EM_WEIGHT)  # under a square root
     if cfg.graph.angle_feature not in ("absolute", "relative"):
         raise ValueError(f"graph.angle_feature must be absolute or relative, got {cfg.graph.angle_feature!r}")
     if not (0 < cfg.termination.explored_target <= 1):
         raise ValueError("termination.explored_target must be in (0, 1]")
     if cfg.termination.max_steps < 1:
         raise ValueError("termination.max_steps must be >= 1")
+    if cfg.termination.max_world_attempts < 1:
+        raise ValueError("termination.max_world_attempts must be >= 1")
 
 
 def make_config(profile: str = "paper", map_size: float = 40.0) -> Config:

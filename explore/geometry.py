@@ -8,7 +8,7 @@ from functools import cached_property
 
 import numpy as np
 
-from explore.config import Config
+from explore.config import Config, grid_cells_per_side
 
 TWO_PI = 2.0 * math.pi
 
@@ -59,7 +59,7 @@ class Grid:
     @property
     def n(self) -> int:
         """Cells per side."""
-        return int(math.floor((self.map_size + 2 * self.border) / self.resolution + 1e-9))
+        return grid_cells_per_side(self.map_size, self.border, self.resolution)
 
     @property
     def shape(self) -> tuple[int, int]:

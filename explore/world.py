@@ -43,11 +43,10 @@ def draw_start(cfg: Config, rng: np.random.Generator) -> np.ndarray:
 
 
 def draw_landmarks(cfg: Config, start_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """N = int(L^2 density) uniform points in E, rejecting any within the keep-out of the start."""
+    """N = int(L^2 density) uniform points in E, rejecting any within the keep-out of the start
+    (``explore.config.validate`` bounds the keep-out so that a fifth of E stays open)."""
     w = cfg.world
     n, half = w.n_landmarks, w.map_size / 2
-    if w.landmark_keepout > 0 and (w.map_size ** 2 <= math.pi * w.landmark_keepout ** 2 / 4):
-        raise ValueError("world.landmark_keepout leaves no room for landmarks on this map")
     out = np.empty((0, 2))
     while out.shape[0] < n:
         batch = rng.uniform(-half, half, size=(2 * n, 2))
