@@ -31,7 +31,7 @@ from explore.metrics import (
     max_pose_uncertainty,
 )
 from explore.planner import plan
-from explore.policies import Decision, DecisionState, Policy, sees_simulator
+from explore.policies import Decision, DecisionState, Policy, check_decision, sees_simulator
 from explore.records import (
     DecisionRecord,
     EpisodeStart,
@@ -157,6 +157,7 @@ def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observ
         t0 = time.perf_counter()
         decision: Decision = policy.decide(ds)
         dt = time.perf_counter() - t0
+        check_decision(decision, len(cands), name)
         commands = plan(cfg, state.slam.pose, decision.goal)
         obs.on_decision(DecisionRecord(n_decisions, state.steps, cands.positions, cands.cells,
                                        np.asarray(decision.scores, dtype=float), decision.choice,

@@ -69,6 +69,40 @@ class Policy(Protocol):
     def decide(self, state: DecisionState) -> Decision: ...
 
 
+class InvalidDecision(ValueError):
+    """A policy returned a Decision the episode cannot use (the trial fails, naming the policy)."""
+
+
+def check_decision(decision: object, n_candidates: int, policy_name: str) -> None:
+    """Refuse a ``Decision`` that cannot be used or stored, naming the policy (``InvalidDecision``):
+    not a Decision; ``choice`` not an integer in [-1, K) (-1: a frontier cell outside the candidate
+    set, whose goal is the ``goal``, as ``RandomFrontier`` with ``random_from_all_cells``);
+    ``scores`` not K finite numbers; ``goal`` not two finite numbers. Called by the episode on every
+    decision, before it is planned or recorded."""
+    def refuse(what: str) -> InvalidDecision:
+        return InvalidDecision(f"policy {policy_name!r} returned an invalid decision: {what}")
+
+    if not isinstance(decision, Decision):
+        raise refuse(f"{type(decision).__name__} instead of an explore.policies.Decision")
+    choice = decision.choice
+    if isinstance(choice, (bool, np.bool_)) or not isinstance(choice, (int, np.integer)):
+        raise refuse(f"choice {choice!r} is not an integer")
+    if not -1 <= int(choice) < n_candidates:
+        raise refuse(f"choice {int(choice)} is not a candidate (0..{n_candidates - 1}, or -1 for a cell outside "
+                     "the candidate set)")
+    for what, value, shape in (("scores", decision.scores, (n_candidates,)), ("goal", decision.goal, (2,))):
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise refuse(f"{what} are not numbers") from None
+        if arr.shape != shape:
+            raise refuse(f"{what} have shape {arr.shape}, expected {shape} ({n_candidates} candidates)"
+                         if what == "scores" else f"goal has shape {arr.shape}, expected (2,)")
+        if not np.isfinite(arr).all():
+            raise refuse(f"{what} hold {'NaN' if np.isnan(arr).any() else 'inf'}"
+                         if what == "scores" else "goal is not finite")
+
+
 def sees_simulator(policy: object) -> bool:
     """Whether the policy opted in to the true simulator (its ``uses_simulator`` attribute)."""
     return bool(getattr(policy, "uses_simulator", False))

@@ -14,6 +14,7 @@ import pytest
 from explore import registry
 from explore.policies import NearestFrontier
 from tests.bench.harness_helpers import invoke
+from tests.bench.test_plugin_faults import check_listing
 
 
 @pytest.fixture
@@ -54,8 +55,7 @@ def installed_plugin(tmp_path, monkeypatch):
 def test_an_entry_point_plugin_is_listed_runs_and_is_recorded(installed_plugin, tmp_path):
     listed = invoke("policies")
     assert listed.exit_code == 0, listed.stderr
-    assert "toy      plugin toyplugin:factory (toyplugin 0.3.1)" in listed.stdout
-    assert "nearest  built-in" in listed.stdout
+    check_listing(listed.stdout, {"toy": "plugin toyplugin:factory (toyplugin 0.3.1)"})  # any plugin beside it
     run = invoke("run", "--trials", "1", "--policies", "toy,toy-peek,nearest", "--no-record", "--out",
                  str(tmp_path / "o"), "--name", "r", "--executor", "local", "--workers", "2",  # workers find it too
                  "--policy-alias", "toy-peek=toy", "--policy-arg", "toy-peek.peek=true")
