@@ -16,7 +16,8 @@ which draw y downwards.
   ``world/goal``, ``world/plan`` (robot to goal), one row per decision.
 * ``metrics/<name>`` (Scalars, one per StepMetrics field), ``decisions/time_s``,
   ``decisions/n_candidates``, ``decisions/timing/<part>`` (the policy's named parts of the decision
-  time, if any) (Scalars), ``log`` (TextLog of decisions and the end of the trial).
+  time, if any) (Scalars), ``log`` (TextLog of decisions, the end of the trial and a SLAM fallback to
+  QR at its step).
 
 Cost. Every callback only copies what it needs into Python lists; the stream is created and all
 data is sent with ``send_columns`` when the trial ends (``close``). The whole-trajectory strips
@@ -310,6 +311,10 @@ class Recorder:
         t0 = time.perf_counter()
         self.summary = summary
         last = self.steps[-1] if self.steps else 0
+        if summary.qr_fallback_step >= 0:
+            self.log.append((summary.qr_fallback_step, None, "WARN",
+                             f"SLAM fallback: iSAM2's Cholesky found the system indeterminate at step "
+                             f"{summary.qr_fallback_step}; the step was redone with QR, which the trial kept"))
         self.log.append((last, None, "INFO",
                          f"end: {summary.reason} after {summary.steps} steps, {summary.decisions} decisions, "
                          f"{summary.distance:.1f} m, explored {summary.final.explored:.3f}"))

@@ -171,7 +171,7 @@ def run_episode(cfg: Config, seeds: TrialSeeds, policy: Policy, observer: Observ
         n_decisions += 1
     assert state.last is not None
     summary = EpisodeSummary(name, reason, state.steps, n_decisions, state.distance,
-                             time.perf_counter() - t_start, attempt, state.last.metrics)
+                             time.perf_counter() - t_start, attempt, state.last.metrics, state.slam.qr_fallback_step)
     obs.on_end(summary)
     return summary
 

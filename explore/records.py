@@ -104,6 +104,9 @@ class EpisodeSummary:
     wall_time_s: float
     world_attempt: int
     final: StepMetrics
+    qr_fallback_step: int = -1
+    """The step at which iSAM2's Cholesky found the system indeterminate and the trial went on with
+    QR (``explore.slam.Slam._rebuild_with_qr``); -1: it never did."""
 
 
 class Observer(Protocol):

@@ -437,6 +437,7 @@ class Slam:
         self.cfg = cfg
         self.incremental = incremental
         self._qr = False  # iSAM2 factorises by Cholesky until a step needs QR (_rebuild_with_qr)
+        self.qr_fallback_step = -1  # the pose index of the step that fell back to QR (-1: none)
         self._inc: IncrementalState | None = None
         self._inc_owned = True
         self._pending: _Pending | None = None
@@ -547,7 +548,7 @@ class Slam:
         start.insert(values)
         params = gtsam.ISAM2Params()
         params.setFactorization("QR")
-        self.isam, self._qr = gtsam.ISAM2(params), True
+        self.isam, self._qr, self.qr_fallback_step = gtsam.ISAM2(params), True, n_poses - 1
         try:
             result = self.isam.update(graph, start)
             est = self.isam.calculateEstimate()

@@ -319,6 +319,7 @@ def test_an_indeterminate_cholesky_step_falls_back_to_qr_and_the_marginals_stay_
         state["steps"] += 1
         if state["steps"] == 150:
             slam.isam = Failing(slam.isam)
+            state["fails_at"] = slam.n_poses  # the pose index of the next step
         if slam._qr:
             state["after"] += 1
             if state["after"] in (1, 2, 7, 40):  # right after the rebuild, and incremental steps later
@@ -326,6 +327,7 @@ def test_an_indeterminate_cholesky_step_falls_back_to_qr_and_the_marginals_stay_
 
     slam = drive_random(cfg, TrialSeeds(5, 60, 1), 300, on_step)
     assert slam._qr and state["after"] >= 40 and slam.n_poses >= 250
+    assert slam.qr_fallback_step == state["fails_at"]  # the episode's summary carries it (issue 27)
     assert isinstance(slam.isam, gtsam.ISAM2)
 
 
