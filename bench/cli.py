@@ -14,8 +14,10 @@ need them, so ``--help``, ``policies`` and ``view`` start fast.
 from __future__ import annotations
 
 import math
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, Optional
@@ -90,6 +92,19 @@ def _fail(message: str, code: int = 2) -> None:
     raise BenchError(message, code)
 
 
+@contextmanager
+def _bar_vanishes_on_error(progress: Any) -> Iterator[None]:
+    """Inside a ``rich.progress.Progress`` block: when the block raises, the bar is not left (nor,
+    without a terminal, printed once) above the one error line."""
+    try:
+        yield
+    except BaseException:
+        progress.live.transient = True
+        progress.live.stop()
+        progress.disable = True  # Progress.stop would print an empty line without a terminal
+        raise
+
+
 def _version(value: bool) -> None:
     if value:
         from bench.files import project_version
@@ -98,10 +113,23 @@ def _version(value: bool) -> None:
         raise typer.Exit(0)
 
 
+def quiet_native_logs() -> None:
+    """Rerun's native (Rust) log lines, such as the file sink's ERROR on a full disk, would come
+    before the one error line the CLI prints, with colour codes even into a log file: off unless the
+    user sets ``RUST_LOG``, and no colour when stderr is no terminal. Set before rerun is imported
+    (the commands import it lazily) and inherited by the workers."""
+    os.environ.setdefault("RUST_LOG", "off")
+    if not sys.stderr.isatty():
+        os.environ.setdefault("NO_COLOR", "1")
+
+
 @app.callback(context_settings={"help_option_names": ["-h", "--help"]})
-def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+def main(ctx: typer.Context,
+         version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                       help="Print the version and exit.")) -> None:
     """Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019)."""
+    if ctx.invoked_subcommand != "view":  # the viewer's own messages stay
+        quiet_native_logs()
 
 
 @app.command()
@@ -302,7 +330,7 @@ def dataset(
     err = Console(stderr=True)
     columns = (TextColumn("[bold]maps"), BarColumn(), MofNCompleteColumn(),
                TextColumn("decisions {task.fields[decisions]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress:
+    with Progress(*columns, console=err) as progress, _bar_vanishes_on_error(progress):
         task = progress.add_task("maps", total=maps, decisions=0)
 
         def prog(done: int, total: int, decisions: int) -> None:
@@ -484,7 +512,7 @@ def report(
     err = Console(stderr=True)
     columns = (TextColumn("[bold]report"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stage]}"),
                TimeElapsedColumn())
-    with Progress(*columns, console=err, transient=True) as progress:
+    with Progress(*columns, console=err, transient=True) as progress, _bar_vanishes_on_error(progress):
         task = progress.add_task("report", total=None, stage="reading tables")
 
         def stage(name: str) -> None:

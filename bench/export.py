@@ -36,9 +36,12 @@ def export_run(run_dir: Path, out: Path, fmt: str = "tum") -> list[Path]:
         raise UsageError(f"{run_dir} holds no finished run tables")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is not a folder")
-    trials = read_table(run_dir, "trials", ["map_size", "trial", "policy", "status"]).to_pylist()
-    steps = read_table(run_dir, "steps", ["map_size", "trial", "policy", "step", "x", "y", "theta", "true_x",
-                                          "true_y", "true_theta"])
+    try:
+        trials = read_table(run_dir, "trials", ["map_size", "trial", "policy", "status"]).to_pylist()
+        steps = read_table(run_dir, "steps", ["map_size", "trial", "policy", "step", "x", "y", "theta", "true_x",
+                                              "true_y", "true_theta"])
+    except (OSError, ValueError) as exc:  # a damaged or foreign Parquet file (pyarrow's errors derive from these)
+        raise UsageError(f"{run_dir} holds tables that cannot be read: {type(exc).__name__}: {exc}") from None
     cols = {c: steps.column(c).to_numpy(zero_copy_only=False) for c in steps.column_names}
     written: list[Path] = []
     try:

@@ -84,6 +84,15 @@ def atomic_write_text(path: Path | str, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
+def read_json(path: Path | str) -> Any:
+    """The JSON value of the file ``path``; a file that is not JSON is a ValueError naming it (the
+    decoder's own message names only a line and column)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc})".splitlines()[0]) from None
+
+
 def atomic_write_json(path: Path | str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 

@@ -122,6 +122,9 @@ class TrialEntry:
         return {name: values.get(name) for name in TRIALS_SCHEMA.names}
 
 
+_JSON_KIND = {str: "string", dict: "object", list: "array"}
+
+
 @dataclass
 class Manifest:
     """``manifest.json``: what the run is (request, config), what produced it (command, versions,
@@ -160,9 +163,13 @@ class Manifest:
     def from_json(cls, d: dict[str, Any]) -> Manifest:
         if d.get("format") != FORMAT:
             raise ValueError(f"a run of another format ({d.get('format')!r}, this is {FORMAT})")
-        for k in ("name", "request", "config", "trials"):
+        for k, kind in (("name", str), ("request", dict), ("config", dict), ("trials", list)):
             if k not in d:
                 raise ValueError(f"no {k!r}")
+            if not isinstance(d[k], kind):  # a hand-edited manifest: say so here, not as an AttributeError later
+                raise ValueError(f"{k!r} is a {type(d[k]).__name__}, not a JSON {_JSON_KIND[kind]}")
+        if not all(isinstance(v, dict) for v in d["config"].values()):
+            raise ValueError("'config' must map each map size to its config object")
         return cls(name=d["name"], request=d["request"], config=d["config"], command=d.get("command", ""),
                    argv=list(d.get("argv", [])), versions=dict(d.get("versions", {})),
                    trials=[TrialEntry.from_json(e) for e in d["trials"]], status=d.get("status", "running"),

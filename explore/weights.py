@@ -10,11 +10,15 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import torch
+
+#: Most characters of torch's account of a state dict that does not fit kept in the one-line error.
+MAX_DETAIL = 400
 
 
 class WeightsError(ValueError):
@@ -39,7 +43,9 @@ def unpack(path: Path | str, fmt: str, label: str) -> tuple[dict, Any, Path]:
     if not p.is_file():
         raise WeightsError(f"{label} weights not found: {p}")
     try:
-        blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # e.g. a plain pickle: torch warns in 2 lines before it fails
+            warnings.simplefilter("ignore")
+            blob = torch.load(io.BytesIO(p.read_bytes()), map_location="cpu", weights_only=True)
     except Exception as exc:
         raise WeightsError(f"{label} weights file {p} is corrupt or not a torch file ({type(exc).__name__})") \
             from None
@@ -64,5 +70,9 @@ def load_state(model: torch.nn.Module, state_dict: Any, label: str, path: Path) 
     try:
         model.load_state_dict(state_dict)
     except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise WeightsError(f"{label} weights {path} do not match the model: {str(exc).splitlines()[0]}") from None
+        # torch says what differs on the lines after "Error(s) in loading state_dict for GCN:"
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        what = "; ".join(lines[1:] if len(lines) > 1 else lines)
+        what = what if len(what) <= MAX_DETAIL else what[:MAX_DETAIL - 3] + "..."
+        raise WeightsError(f"{label} weights {path} do not match the model: {what}") from None
     model.eval()

@@ -17,7 +17,6 @@ refuses to be resumed by anything else.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import platform
 import time
@@ -27,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.files import atomic_path, atomic_write_json, atomic_write_text
+from bench.files import atomic_path, atomic_write_json, atomic_write_text, read_json
 from bench.learn.dataset import DatasetSpec, MapJob, load_dataset, map_path, read_samples, run_maps
 from bench.learn.training import split_maps
 from bench.worker import set_torch_threads
@@ -100,7 +99,7 @@ def rollouts(folder: Path, indices: Sequence[int], meta: dict, kind: str, weight
             "seed": meta["seed"], "learner": kind, "weights_sha256": digest(weights), "beta": beta}
     info_path = folder / "rollout.json"
     if info_path.exists():
-        old = json.loads(info_path.read_text())
+        old = read_json(info_path)
         if old != info:
             raise ValueError(f"{folder} holds rollouts of another learner or spec ({old}); delete it or use "
                              f"another --out")
@@ -204,7 +203,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     spec = {"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
             "train": train_spec, "dagger": {k: v for k, v in asdict(dc).items() if k != "workers"}}
     spec_path = work / "spec.json"
-    if spec_path.exists() and json.loads(spec_path.read_text()) != spec:
+    if spec_path.exists() and read_json(spec_path) != spec:
         raise ValueError(f"{work} holds a DAgger run with other settings ({spec_path}); delete the folder "
                          f"to start again, or use another --out")
     atomic_write_json(spec_path, spec)

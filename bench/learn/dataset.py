@@ -9,7 +9,6 @@ it runs on any executor of ``bench.executors`` (serial, the local process pool, 
 
 from __future__ import annotations
 
-import json
 import platform
 import tempfile
 from collections.abc import Callable, Sequence
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.files import read_json
 from explore.config import make_config
 from explore.gcn import Sample
 from explore.graph import ExplorationGraph
@@ -164,7 +164,7 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, workers: int = 1,
     meta_path = folder / "dataset.json"
     meta = spec.to_json()
     if meta_path.exists():
-        old = json.loads(meta_path.read_text())
+        old = read_json(meta_path)
         if {k: old.get(k) for k in meta} != meta:
             raise ValueError(f"{folder} holds a dataset for another spec ({old}); use another folder")
     else:
@@ -215,7 +215,7 @@ def load_dataset(folder: Path) -> tuple[dict, list[list[Sample]]]:
     meta_path = folder / "dataset.json"
     if not meta_path.is_file():
         raise ValueError(f"{folder} is not a dataset folder (no dataset.json)")
-    meta = json.loads(meta_path.read_text())
+    meta = read_json(meta_path)
     files = sorted(folder.glob("map_*.npz"))
     if not files:
         raise ValueError(f"{folder} holds no map files")
