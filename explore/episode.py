@@ -34,7 +34,7 @@ from explore.metrics import (
     max_pose_uncertainty,
 )
 from explore.planner import plan
-from explore.policies import Decision, DecisionState, Policy, sees_simulator
+from explore.policies import Decision, DecisionState, Policy, check_decision, sees_simulator
 from explore.records import (
     DecisionRecord,
     EpisodeStart,
@@ -183,6 +183,7 @@ class Episode:
         plan until it ends or the trial does; returns the reason the trial ended, or None."""
         state, cands = self.state, self._cands
         assert self.reason is None and cands is not None, "apply() needs a decision_state() first"
+        check_decision(decision, len(cands), self.name)  # a policy's answer is checked before it acts
         self.commands = commands = plan(self.cfg, state.slam.pose, decision.goal)
         self.obs.on_decision(DecisionRecord(self.decisions, state.steps, cands.positions, cands.cells,
                                             np.asarray(decision.scores, dtype=float), decision.choice,
@@ -201,7 +202,8 @@ class Episode:
         state = self.state
         assert state.last is not None and self.reason is not None
         summary = EpisodeSummary(self.name, self.reason, state.steps, self.decisions, state.distance,
-                                 time.perf_counter() - self._t_start, self.attempt, state.last.metrics)
+                                 time.perf_counter() - self._t_start, self.attempt, state.last.metrics,
+                                 state.slam.qr_fallback_step)
         self.obs.on_end(summary)
         return summary
 
