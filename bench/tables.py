@@ -104,6 +104,8 @@ _TRIAL_DOCS = {
     "wall_time_s": ("s", "wall time of the episode (simulation, SLAM and decisions)"),
     "record_time_s": ("s", "wall time spent writing the recording"),
     "world_attempt": ("-", "world redraws before one mapped a landmark in its initial scan (0 usually)"),
+    "qr_fallback_step": ("step", "the step at which iSAM2's Cholesky failed and the step was redone with QR "
+                                 "(kept for the rest of the trial); -1 when it never happened"),
     "error": ("-", "why a failed trial failed; null when done"),
     "rrd": ("-", "the recording's path in the run folder; null without one"),
 }
@@ -115,6 +117,10 @@ _DOCS = {"steps": {**_KEY_DOCS, **_STEP_DOCS, **METRIC_DOCS}, "decisions": {**_K
 def _documented(table: str, schema: pa.Schema) -> pa.Schema:
     """``schema`` with ``unit`` and ``description`` in every field's metadata."""
     docs = _DOCS[table]
+    missing = [f.name for f in schema if f.name not in docs]
+    if missing:  # a new record field must say what it is: its unit and description live here
+        raise TypeError(f"{table}.parquet column(s) {', '.join(missing)} have no unit and description "
+                        "in bench/tables.py")
     return pa.schema([f.with_metadata({"unit": docs[f.name][0], "description": docs[f.name][1]}) for f in schema])
 
 
