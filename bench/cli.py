@@ -20,7 +20,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, NoReturn, Optional
 
 import typer
 from rich.console import Console
@@ -90,7 +90,7 @@ app = typer.Typer(name=PROG, cls=BenchGroup, add_completion=True, no_args_is_hel
                   help="Benchmark robot exploration policies under SLAM uncertainty (Chen et al., ISRR 2019).")
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     raise BenchError(message, code)
 
 

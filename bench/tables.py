@@ -35,8 +35,16 @@ KEY_NAMES = tuple(name for name, _ in KEY_FIELDS)
 _ARROW = {int: pa.int64(), float: pa.float64(), str: pa.string()}
 
 
+def _column_type(hint: Any) -> Any:
+    """The Python type of a column: a ``Literal`` of strings (a status, a reason) is a string column."""
+    if typing.get_origin(hint) is typing.Literal:
+        kinds = {type(v) for v in typing.get_args(hint)}
+        return kinds.pop() if len(kinds) == 1 else hint
+    return hint
+
+
 def _fields_of(cls: type, skip: frozenset[str] = frozenset()) -> list[tuple[str, type]]:
-    hints = typing.get_type_hints(cls)
+    hints = {k: _column_type(v) for k, v in typing.get_type_hints(cls).items()}
     return [(f.name, hints[f.name]) for f in fields(cls) if f.name not in skip and hints[f.name] in _ARROW]
 
 

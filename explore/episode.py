@@ -41,6 +41,8 @@ from explore.records import (
     EpisodeSummary,
     NullObserver,
     Observer,
+    Phase,
+    Reason,
     StepRecord,
     StepTiming,
 )
@@ -72,7 +74,7 @@ class TrialState:
     def steps(self) -> int:
         return self.slam.n_poses - 1
 
-    def step(self, u: np.ndarray, phase: str, decision: int) -> StepRecord:
+    def step(self, u: np.ndarray, phase: Phase, decision: int) -> StepRecord:
         u = np.asarray(u, dtype=float)
         t0 = time.perf_counter()
         self.sim.move(u)
@@ -104,7 +106,7 @@ class TrialState:
                                slam.landmark_ids, slam.landmarks, marg.landmark_cov, vmap, metrics, timing)
         return self.last
 
-    def done_reason(self) -> str | None:
+    def done_reason(self) -> Reason | None:
         t = self.cfg.termination
         if self.vmap is not None and self.vmap.explored > t.explored_target:
             return "explored"
@@ -148,7 +150,7 @@ class Episode:
                  simulator: bool = False) -> None:
         self.cfg, self.seeds, self.name, self.simulator = cfg, seeds, name, simulator
         self.obs = observer if observer is not None else NullObserver()
-        self.reason: str | None = None
+        self.reason: Reason | None = None
         self.decisions = 0
         self._cands: Candidates | None = None
         self.commands = np.empty((0, 3))  # the plan of the last decision (T, 3)

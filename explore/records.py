@@ -10,7 +10,7 @@ is made; an observer that keeps them past the call should still copy what it kee
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol, TypeAlias
 
 import numpy as np
 
@@ -19,6 +19,11 @@ from explore.geometry import Grid
 from explore.metrics import StepMetrics
 from explore.seeds import TrialSeeds
 from explore.world import World
+
+#: What a step belongs to: the initial scan or the execution of a decision.
+Phase: TypeAlias = Literal["scan", "policy"]
+#: Why a trial ended (docs/algorithm.md §1.7): the explored target, the step cap, no frontier left.
+Reason: TypeAlias = Literal["explored", "max_steps", "no_frontier"]
 
 if TYPE_CHECKING:
     from explore.virtual_map import VirtualMap  # numba: the records only name its type
@@ -57,7 +62,7 @@ class StepRecord:
     landmark_cov (M, 2, 2); pose_cov (P, 3, 3)."""
 
     step: int
-    phase: str
+    phase: Phase
     decision: int
     command: np.ndarray
     true_pose: np.ndarray
@@ -97,7 +102,7 @@ class DecisionRecord:
 @dataclass(frozen=True)
 class EpisodeSummary:
     policy: str
-    reason: str
+    reason: Reason
     steps: int
     decisions: int
     distance: float
