@@ -16,7 +16,8 @@ which draw y downwards.
   ``world/goal``, ``world/plan`` (robot to goal), one row per decision.
 * ``metrics/<name>`` (Scalars, one per StepMetrics field), ``decisions/time_s``,
   ``decisions/n_candidates``, ``decisions/timing/<part>`` (the policy's named parts of the decision
-  time, if any) (Scalars), ``log`` (TextLog of decisions and the end of the trial).
+  time, if any) (Scalars), ``log`` (TextLog of decisions, their extras as JSON (DEBUG lines), the
+  end of the trial and a SLAM fallback to QR at its step).
 
 Cost. Every callback only copies what it needs into Python lists; the stream is created and all
 data is sent with ``send_columns`` when the trial ends (``close``). The whole-trajectory strips
@@ -43,6 +44,7 @@ import rerun.blueprint as rrb
 
 from bench.files import atomic_path, sha256_file
 from bench.palette import BLUE, GREEN, GREY, ORANGE, RED, VIRIDIS
+from bench.tables import extras_json
 from explore.metrics import StepMetrics
 from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 
@@ -304,12 +306,19 @@ class Recorder:
                          f"decision {r.decision} at step {r.step}: {k} candidates, {what}, goal "
                          f"({r.goal[0]:.1f}, {r.goal[1]:.1f}), {len(r.commands)} commands, "
                          f"{1e3 * r.time_s:.2f} ms"))
+        if r.extras:
+            self.log.append((int(r.step), int(r.decision), "DEBUG",
+                             f"decision {r.decision} extras: {extras_json(r.extras)}"))
         self.time_s += time.perf_counter() - t0
 
     def on_end(self, summary: EpisodeSummary) -> None:
         t0 = time.perf_counter()
         self.summary = summary
         last = self.steps[-1] if self.steps else 0
+        if summary.qr_fallback_step >= 0:
+            self.log.append((summary.qr_fallback_step, None, "WARN",
+                             f"SLAM fallback: iSAM2's Cholesky found the system indeterminate at step "
+                             f"{summary.qr_fallback_step}; the step was redone with QR, which the trial kept"))
         self.log.append((last, None, "INFO",
                          f"end: {summary.reason} after {summary.steps} steps, {summary.decisions} decisions, "
                          f"{summary.distance:.1f} m, explored {summary.final.explored:.3f}"))

@@ -10,7 +10,7 @@ is made; an observer that keeps them past the call should still copy what it kee
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol, TypeAlias
 
 import numpy as np
 
@@ -19,6 +19,11 @@ from explore.geometry import Grid
 from explore.metrics import StepMetrics
 from explore.seeds import TrialSeeds
 from explore.world import World
+
+#: What a step belongs to: the initial scan or the execution of a decision.
+Phase: TypeAlias = Literal["scan", "policy"]
+#: Why a trial ended (docs/algorithm.md §1.7): the explored target, the step cap, no frontier left.
+Reason: TypeAlias = Literal["explored", "max_steps", "no_frontier"]
 
 if TYPE_CHECKING:
     from explore.virtual_map import VirtualMap  # numba: the records only name its type
@@ -57,7 +62,7 @@ class StepRecord:
     landmark_cov (M, 2, 2); pose_cov (P, 3, 3)."""
 
     step: int
-    phase: str
+    phase: Phase
     decision: int
     command: np.ndarray
     true_pose: np.ndarray
@@ -78,8 +83,8 @@ class StepRecord:
 @dataclass(frozen=True)
 class DecisionRecord:
     """One decision: candidates (K, 2) and cells (K,), one score each, the choice, the goal, the
-    wall time of ``policy.decide`` alone, the planned commands (T, 3), any extra per-candidate
-    arrays and any named parts of the decision time."""
+    wall time of ``policy.decide`` alone, the planned commands (T, 3), the policy's extras (small
+    JSON-serialisable values, e.g. per-candidate arrays) and any named parts of the decision time."""
 
     decision: int
     step: int
@@ -90,20 +95,23 @@ class DecisionRecord:
     goal: np.ndarray
     time_s: float
     commands: np.ndarray
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class EpisodeSummary:
     policy: str
-    reason: str
+    reason: Reason
     steps: int
     decisions: int
     distance: float
     wall_time_s: float
     world_attempt: int
     final: StepMetrics
+    qr_fallback_step: int = -1
+    """The step at which iSAM2's Cholesky found the system indeterminate and the trial went on with
+    QR (``explore.slam.Slam._rebuild_with_qr``); -1: it never did."""
 
 
 class Observer(Protocol):

@@ -145,6 +145,7 @@ STATIONS = {
     "tools": (("bench.tools",), frozenset()),
     "view": (("bench.viewer",), frozenset({"bench.viewer"})),
     "export": (("bench.export",), frozenset({"bench.export"})),
+    "api": (("bench.api",), frozenset({"bench.api"})),  # the Python front door, beside the CLI
     "cli": (("bench.cli",), frozenset()),
 }
 

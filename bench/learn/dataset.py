@@ -10,7 +10,6 @@ is parallel and resumable (a map whose file exists is not redone; files are writ
 
 from __future__ import annotations
 
-import json
 import platform
 import tempfile
 from collections.abc import Callable, Sequence
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from bench.errors import UsageError
+from bench.files import read_json
 from bench.learn.requests import FORMAT as FORMAT  # re-exported: where it lived before
 from bench.learn.requests import DatasetRequest
 from bench.learn.requests import DatasetSpec as DatasetSpec
@@ -185,7 +185,7 @@ def generate(folder: Path, maps: int, spec: DatasetSpec, executor: ExecutorReque
     meta_path = folder / "dataset.json"
     meta = spec.to_json()
     if meta_path.exists():
-        old = json.loads(meta_path.read_text())
+        old = read_json(meta_path)
         if {k: old.get(k) for k in meta} != meta:
             raise ValueError(f"{folder} holds a dataset for another spec ({old}); use another folder")
     else:
@@ -231,7 +231,7 @@ def load_dataset(folder: Path) -> tuple[dict, list[list[Sample]]]:
     meta_path = folder / "dataset.json"
     if not meta_path.is_file():
         raise ValueError(f"{folder} is not a dataset folder (no dataset.json)")
-    meta = json.loads(meta_path.read_text())
+    meta = read_json(meta_path)
     files = sorted(folder.glob("map_*.npz"))
     if not files:
         raise ValueError(f"{folder} holds no map files")
