@@ -108,7 +108,8 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 def run(
     trials: int = typer.Option(2, "--trials", min=1, max=100_000, help="Trials (seeded worlds) per map size."),
     policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
-                                           help="Comma-separated policies (default: every registered policy)."),
+                                           help="Comma-separated policies (default: the paper's, nearest, random, "
+                                                "em, gcn, gnn; all: every registered one, plugins included)."),
     map_sizes: str = typer.Option("40", "--map-sizes", metavar="L1,L2", help="Comma-separated map sides, metres."),
     profile: Profile = typer.Option(Profile.paper, "--profile", help="Constants profile (explore/config.py)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1, help="Root seed of the whole run."),
@@ -144,6 +145,13 @@ def run(
     progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
     json_out: bool = typer.Option(False, "--json", help="Print the final summary as JSON on stdout."),
+    trial_timeout: Optional[float] = typer.Option(None, "--trial-timeout", metavar="SECONDS",
+                                                  help="Stop a trial after this many seconds, record it failed "
+                                                       "and go on (0: no limit; default: 30 minutes, "
+                                                       "bench.runner.RunPlan)."),
+    allow_code_change: bool = typer.Option(False, "--allow-code-change",
+                                           help="Resume or grow a run although a policy's code changed (the "
+                                                "change is recorded in the manifest)."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
     from bench.progress import RunProgress
@@ -152,7 +160,8 @@ def run(
     plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile.value, seed=seed,
                     out=out, name=name, workers=workers, executor=executor.value, record=record,
                     em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address,
-                    policy_args=policy_arg, policy_aliases=policy_alias, sets=set_, config_file=config_file)
+                    policy_args=policy_arg, policy_aliases=policy_alias, sets=set_, config_file=config_file,
+                    trial_timeout=trial_timeout, allow_code_change=allow_code_change)
     # a local Ray, or the connection to the cluster at --address, before anything is written
     pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
     err = Console(stderr=True)
@@ -592,6 +601,17 @@ def run_status(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A ru
     for (size, pol), c in sorted(by.items()):
         typer.echo(f"  {size:g} m {pol}: " + ", ".join(f"{c[s]} {s}" for s in ("done", "running", "failed", "pending")
                                                     if c.get(s)))
+    limit = m.sessions[-1].get("trial_timeout_s") if m.sessions else None
+    timed_out = sum(1 for e in m.trials if e.status == "failed" and (e.error or "").startswith("timed out after"))
+    if limit is not None:
+        typer.echo(f"time limit per trial: {f'{limit:g} s' if limit else 'none'}"
+                   + (f" ({timed_out} trials timed out; resume runs them again)" if timed_out else ""))
+    for change in m.code_changes:
+        before: dict[str, Any] = change.get("from") or {}
+        after: dict[str, Any] = change.get("to") or {}
+        typer.echo(f"code change: policy {change.get('policy')} ({before.get('sha256')} -> {after.get('sha256')}) "
+                   f"with {change.get('trials_done')} trials done, accepted with --allow-code-change "
+                   f"{change.get('at', '')}")
     for e in m.trials:
         if e.status == "failed":
             typer.echo(f"failed: {e.key}: {e.error}")

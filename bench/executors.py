@@ -5,12 +5,16 @@ An executor has one method, ``run(jobs, on_event) -> {job.key: result}`` over th
 when a job is sent to a worker and "done" when its result is back (a job that raises is a "done"
 event with a failed result: the others go on). The returned dict is keyed by job key; callers order
 it by key, never by completion order. Any other exception (a signal turned into ``Interrupted``, a
-full disk on the driver) stops the workers at once (``stop_pool``) and propagates.
+full disk on the driver) kills the workers at once (their whole process groups) and propagates.
+Every executor takes ``timeout_s``, the time limit of one job (0: none): a job past it fails with
+"timed out after N s" and the run goes on.
 
-* ``SerialExecutor``: in this process, one job after the other (debugging, tests, one core).
-* ``LocalExecutor``: a ``ProcessPoolExecutor`` with the spawn context and ``max_tasks_per_child``.
+* ``SerialExecutor``: in this process, one job after the other (debugging, tests, one core); the
+  time limit is SIGALRM (what it can and cannot stop: the class's docstring).
+* ``LocalExecutor``: worker processes of our own (spawned, ``bench.worker.worker_main``), one pipe
+  each, replaced after ``max_tasks_per_child`` jobs, when they die or when their job times out.
   Each worker is a fresh interpreter that uses one thread for numpy/BLAS, numba and torch: the
-  thread variables are set in this process's environment while the pool lives, so every worker
+  thread variables are set in this process's environment while a worker starts, so every worker
   (including those that replace retired ones) inherits them before it imports anything. At most
   ``workers`` jobs are in flight, so "running" in the progress bar is exact.
 
@@ -29,11 +33,13 @@ before their first trial, then warm up the numba kernels.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import importlib
 import importlib.util
+import multiprocessing as mp
 import os
+import pickle
 import re
+import signal
 import socket
 import time
 import traceback
@@ -45,7 +51,6 @@ from bench.worker import (
     PLUGINS_ENV,
     THREAD_ENV,
     Job,
-    init_worker,
     pending_stop,
     run_detached,
     run_job,
@@ -53,6 +58,7 @@ from bench.worker import (
     thread_env,
     warm,
     worker_context,
+    worker_main,
 )
 
 EventCallback = Callable[[str, Any, Any], None]
@@ -88,11 +94,28 @@ def _noop(kind: str, key: Any, result: Any) -> None:
     pass
 
 
-class SerialExecutor:
-    """Run every job in this process, in spec order."""
+def timed_out(timeout_s: float) -> str:
+    """The failure reason of a trial stopped by its time limit."""
+    return f"timed out after {timeout_s:g} s"
 
-    def __init__(self) -> None:
+
+class _TrialTimeout(BaseException):
+    """Raised by SIGALRM in the serial executor (a BaseException: the trial's own handlers, which
+    catch Exception, must not turn it into an ordinary failure)."""
+
+
+class SerialExecutor:
+    """Run every job in this process, in spec order.
+
+    ``timeout_s`` (0: none) is enforced with SIGALRM (main thread only): the handler raises between
+    Python bytecodes, so it stops a job busy in Python code or in a call that returns to Python on a
+    signal (``time.sleep``, most I/O); it cannot stop one blocked in a C call that never returns
+    (a native solver, a ctypes call, a lock), which then holds the run until it returns (use the
+    local executor, which kills the worker)."""
+
+    def __init__(self, timeout_s: float = 0.0) -> None:
         self.info: dict[str, Any] = {}
+        self.timeout_s = timeout_s
 
     def start(self) -> None:
         pass
@@ -101,21 +124,50 @@ class SerialExecutor:
         pass
 
     def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
+        import contextlib
+        import signal
+        import sys
+        import threading
+
         on_event = on_event or _noop
         results: dict[Any, Any] = {}
         if jobs:
             warm()
         set_progress(_Direct(on_event))
+        alarm = self.timeout_s > 0 and threading.current_thread() is threading.main_thread()
+        fired: list[bool] = []
+
+        def on_alarm(signum: int, frame: Any) -> None:
+            fired.append(True)
+            raise _TrialTimeout()
+
+        old = signal.signal(signal.SIGALRM, on_alarm) if alarm else None
         try:
             for job in jobs:
                 on_event("start", job.key, None)
-                result = run_job(job)
+                fired.clear()
+                try:
+                    with contextlib.redirect_stdout(sys.stderr):  # a plugin's prints: stdout is the run's
+                        if alarm:
+                            signal.setitimer(signal.ITIMER_REAL, self.timeout_s)
+                        try:
+                            result = run_job(job)
+                        finally:
+                            if alarm:
+                                signal.setitimer(signal.ITIMER_REAL, 0)
+                except _TrialTimeout:
+                    result = job.failed(timed_out(self.timeout_s), "")
+                if fired and getattr(result, "status", "failed") == "failed":  # C code swallowed the alarm
+                    result = job.failed(timed_out(self.timeout_s), "")
                 stop = pending_stop()
                 if stop is not None:  # the signal's exception was swallowed by C code inside the job
                     raise stop
                 results[job.key] = result
                 on_event("done", job.key, result)
         finally:
+            if alarm:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.signal(signal.SIGALRM, old)
             set_progress(None)
         return results
 
@@ -131,44 +183,85 @@ class _Direct:
         self.on_event("tick", None, None)
 
 
-def _drain(queue: Any, on_event: EventCallback) -> None:
-    """Forward the progress the workers reported, then a tick (for displays that print on a clock)."""
-    import queue as q
+def _exited(pid: int) -> int | None:
+    """The wait status code of a child that has exited (None while it runs), without reaping it, so
+    that its process group can still be killed safely (its pid is not reused until it is reaped)."""
+    try:
+        info = os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+    except ChildProcessError:
+        return -1
+    if info is None or info.si_pid == 0:
+        return None
+    return -info.si_status if info.si_code in (os.CLD_KILLED, os.CLD_DUMPED) else info.si_status
 
-    while True:
+
+def _death(code: int) -> str:
+    if code < 0:
         try:
-            key, step = queue.get_nowait()
-        except (q.Empty, OSError, ValueError):
-            break
-        on_event("progress", key, step)
-    on_event("tick", None, None)
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
-def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
-    """Stop a process pool now: cancel what has not started, terminate the workers (SIGTERM, then
-    SIGKILL after ``timeout_s``) and reap them, so that no worker outlives the run or writes into
-    its folder after the lock is released."""
-    procs = list((getattr(pool, "_processes", None) or {}).values())  # CPython's pool keeps them there
-    for p in procs:  # first, so that none is left half-started when the pool's queues close
-        if p.is_alive():
-            p.terminate()
-    deadline = time.monotonic() + timeout_s
-    for p in procs:
-        p.join(max(0.0, deadline - time.monotonic()))
-        if p.is_alive():
-            p.kill()
-            p.join(1.0)
-    pool.shutdown(wait=False, cancel_futures=True)
+class _Worker:
+    """One worker process of the local executor, its pipe, and the job it runs."""
+
+    def __init__(self) -> None:
+        parent, child = mp.Pipe(duplex=True)
+        ctx: Any = worker_context()
+        self.proc = ctx.Process(target=worker_main, args=(child, os.getpid()), name="explore-bench-worker")
+        self.proc.start()
+        child.close()
+        self.conn = parent
+        self.ready = False
+        self.job: Any = None
+        self.started = 0.0
+        self.count = 0
+
+    def kill(self) -> None:
+        """SIGKILL the worker's process group (the worker and what it started), then reap it."""
+        pid = self.proc.pid
+        if pid is not None and self.proc.exitcode is None:
+            try:
+                if os.getpgid(pid) == pid:
+                    os.killpg(pid, signal.SIGKILL)
+                else:  # still starting, not yet its own group leader
+                    os.kill(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        self.proc.join(5.0)
+        self.conn.close()
+
+    def retire(self) -> None:
+        """Ask an idle worker to end (it kills its own group), then reap it."""
+        try:
+            self.conn.send(None)
+        except OSError:
+            pass
+        self.proc.join(5.0)
+        self.kill()
+
+
+#: Workers in a row that die before they are ready, after which the jobs left fail instead.
+MAX_FAILED_STARTS = 3
 
 
 class LocalExecutor:
-    """A process pool of ``workers`` spawned interpreters."""
+    """``workers`` spawned interpreters of our own (``bench.worker.worker_main``), each with a pipe.
 
-    def __init__(self, workers: int | None = None, max_tasks_per_child: int = 25) -> None:
+    The driver knows which worker runs which job, so: a job past ``timeout_s`` (0: none) has its
+    worker's process group killed, fails with "timed out after N s" and the worker is replaced; a
+    worker that dies (a plugin's ``os._exit``, a segfault, the OOM killer) fails its own job only,
+    naming how it died, and is replaced; after ``max_tasks_per_child`` jobs a worker is replaced
+    (memory). A job starts when a warmed-up worker receives it, so "running" and the time limit
+    leave out the start-up of a worker."""
+
+    def __init__(self, workers: int | None = None, max_tasks_per_child: int = 25, timeout_s: float = 0.0) -> None:
         self.workers = max(1, workers or available_cores())
         self.max_tasks_per_child = max_tasks_per_child
+        self.timeout_s = timeout_s
         self.info: dict[str, Any] = {}
-        self._progress: Any = None
 
     def start(self) -> None:
         pass
@@ -176,59 +269,89 @@ class LocalExecutor:
     def close(self) -> None:
         pass
 
-    def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
-        return cf.ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(),
-                                      max_tasks_per_child=self.max_tasks_per_child, initializer=init_worker,
-                                      initargs=(self._progress,))
-
     def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
+        from multiprocessing.connection import wait
+
         on_event = on_event or _noop
         results: dict[Any, Any] = {}
         if not jobs:
             return results
-        queue = list(jobs)
-        queue.reverse()
-        workers = min(self.workers, len(jobs))
-        self._progress = worker_context().Queue()
-        with thread_env():
-            pool = self._pool(workers)
-            try:
-                in_flight: dict[cf.Future, Job] = {}
+        queue = list(reversed(jobs))
+        pool: list[_Worker] = []
+        failed_starts = 0
 
-                def submit() -> None:
-                    nonlocal pool
-                    while queue and len(in_flight) < workers:
-                        job = queue[-1]
-                        try:
-                            fut = pool.submit(run_job, job)
-                        except cf.process.BrokenProcessPool:  # a worker died: start a new pool
-                            stop_pool(pool)
-                            pool = self._pool(workers)
+        def spawn() -> None:
+            with thread_env():
+                pool.append(_Worker())
+
+        def finish(w: _Worker, result: Any) -> None:
+            job, w.job = w.job, None
+            results[job.key] = result
+            on_event("done", job.key, result)
+
+        try:
+            for _ in range(min(self.workers, len(jobs))):
+                spawn()
+            while queue or any(w.job is not None for w in pool):
+                for w in list(pool):  # hand out jobs to idle, warmed-up workers
+                    if w.ready and w.job is None and queue:
+                        if w.count >= self.max_tasks_per_child:
+                            pool.remove(w)
+                            w.retire()
+                            spawn()
                             continue
-                        queue.pop()
-                        in_flight[fut] = job
-                        on_event("start", job.key, None)
-
-                submit()
-                while in_flight:
-                    done, _ = cf.wait(in_flight, timeout=0.5, return_when=cf.FIRST_COMPLETED)
-                    _drain(self._progress, on_event)
-                    for fut in sorted(done, key=lambda f: in_flight[f].key):
-                        job = in_flight.pop(fut)
-                        try:
-                            result = fut.result()
-                        except Exception as exc:  # the worker died (killed, out of memory, crash)
-                            result = job.failed(f"worker failed: {one_line(exc)}", traceback.format_exc())
-                        results[job.key] = result
-                        on_event("done", job.key, result)
-                    submit()
-            except BaseException:  # a signal, a full disk, Ctrl-C: no worker may outlive this
-                stop_pool(pool)
-                raise
-            finally:
-                self._progress.close()
-                self._progress.cancel_join_thread()
-            pool.shutdown(wait=True)
+                        w.job, w.started = queue.pop(), time.monotonic()
+                        w.count += 1
+                        w.conn.send(w.job)
+                        on_event("start", w.job.key, None)
+                for conn in wait([w.conn for w in pool], timeout=0.25):
+                    w = next(x for x in pool if x.conn is conn)
+                    try:
+                        while w.conn.poll():
+                            kind, key, payload = w.conn.recv()
+                            if kind == "ready":
+                                w.ready, failed_starts = True, 0
+                            elif kind == "progress":
+                                on_event("progress", key, payload)
+                            elif kind == "done" and w.job is not None:
+                                finish(w, payload)
+                    except (EOFError, OSError, pickle.UnpicklingError):  # it died mid-message: below
+                        pass
+                now = time.monotonic()
+                for w in list(pool):
+                    code = _exited(w.proc.pid) if w.proc.pid is not None else -1
+                    late = w.job is not None and self.timeout_s > 0 and now - w.started > self.timeout_s
+                    if code is None and not late:
+                        continue
+                    if w.job is not None:
+                        why = (timed_out(self.timeout_s) if late else
+                               f"its worker died ({_death(code if code is not None else -1)}) while running it")
+                        job = w.job
+                        w.kill()
+                        finish(w, job.failed(why, ""))
+                    else:
+                        w.kill()
+                        if not w.ready:
+                            failed_starts += 1
+                            if failed_starts >= MAX_FAILED_STARTS:  # e.g. a plugin that crashes on import
+                                why = f"the worker could not start ({_death(code if code is not None else -1)})"
+                                while queue:
+                                    job = queue.pop()
+                                    results[job.key] = job.failed(why, "")
+                                    on_event("start", job.key, None)
+                                    on_event("done", job.key, results[job.key])
+                    pool.remove(w)
+                    if queue:
+                        spawn()
+                if queue and not pool:
+                    spawn()
+                on_event("tick", None, None)
+        except BaseException:  # a signal, a full disk, Ctrl-C: no worker may outlive this
+            for w in pool:
+                w.kill()
+            raise
+        for w in pool:
+            w.retire()
         return results
 
 
@@ -288,10 +411,12 @@ class RayExecutor:
     replaced after ``max_calls`` tasks. ``info`` says what was started or joined, and how long that
     took (the start-up overhead)."""
 
-    def __init__(self, workers: int | None = None, address: str | None = None, max_calls: int = 25) -> None:
+    def __init__(self, workers: int | None = None, address: str | None = None, max_calls: int = 25,
+                 timeout_s: float = 0.0) -> None:
         self.workers = workers
         self.address = address
         self.max_calls = max_calls
+        self.timeout_s = timeout_s
         self.info: dict[str, Any] = {}
         self._owns_ray = False
         self._started = False
@@ -370,14 +495,23 @@ class RayExecutor:
         cap = max(1, self.workers or self.info["cluster_cpus"])
         queue = list(reversed(jobs))
         in_flight: dict[Any, Any] = {}
+        started: dict[Any, float] = {}
         try:
             while queue or in_flight:
                 while queue and len(in_flight) < cap:
                     job = queue.pop()
-                    in_flight[self._task.remote(job)] = job
+                    ref = self._task.remote(job)
+                    in_flight[ref], started[ref] = job, time.monotonic()
                     on_event("start", job.key, None)
                 ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=0.5)
                 on_event("tick", None, None)
+                if self.timeout_s > 0:  # the time is counted from the submission (it includes queueing)
+                    now = time.monotonic()
+                    for ref in [r for r in in_flight if r not in ready and now - started[r] > self.timeout_s]:
+                        ray.cancel(ref, force=True)  # kills the worker process running it
+                        job = in_flight.pop(ref)
+                        results[job.key] = job.failed(timed_out(self.timeout_s), "")
+                        on_event("done", job.key, results[job.key])
                 for ref in ready:
                     job = in_flight.pop(ref)
                     try:
@@ -398,13 +532,15 @@ class RayExecutor:
         return results
 
 
-def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Executor:
+def make_executor(name: str, workers: int | None = None, address: str | None = None,
+                  timeout_s: float = 0.0) -> Executor:
+    """The executor ``name``; ``timeout_s``: the time limit of one job (0: none)."""
     if address is not None and name != "ray":
         raise ExecutorUnavailable(f"--address is for --executor ray, not {name!r}")
     if name == "serial":
-        return SerialExecutor()
+        return SerialExecutor(timeout_s)
     if name == "local":
-        return LocalExecutor(workers)
+        return LocalExecutor(workers, timeout_s=timeout_s)
     if name == "ray":
-        return RayExecutor(workers, address)
+        return RayExecutor(workers, address, timeout_s=timeout_s)
     raise ExecutorUnavailable(f"--executor must be one of {', '.join(EXECUTORS)}, got {name!r}")

@@ -23,11 +23,13 @@ data is sent with ``send_columns`` when the trial ends (``close``). The whole-tr
 and the landmark ellipses grow with the trial, so each of those series keeps every step until it
 holds ``budget_points`` points and then halves its step rate (every 2nd, 4th, ... step, and always
 the last one): files stay bounded on long trials. ``time_s`` is the wall time spent in this
-observer. The file is written under a temporary name and renamed when complete.
+observer. The recording is encoded in memory and written by the project's atomic writer (a
+temporary name, renamed when complete), never by the SDK's file sink.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -41,7 +43,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from bench.files import atomic_path, sha256_file
+from bench.files import atomic_path
 from bench.palette import BLUE, GREEN, GREY, ORANGE, RED, VIRIDIS
 from explore.metrics import StepMetrics
 from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
@@ -318,32 +320,42 @@ class Recorder:
 
     # -- writing ----------------------------------------------------------------------------------
     def close(self, error: str | None = None) -> None:
-        """Send everything buffered and write the file (``bench.files.atomic_path``); the file is
-        verified (``verify_rrd``) before it is renamed into place, so a recording cut short (a full
-        disk: the SDK's file sink drops what it cannot write) raises instead of passing as done.
-        With ``error`` (a trial that raised), the partial recording ends with an ERROR log line."""
+        """Send everything buffered into memory (``memory_recording``), then write the bytes with
+        ``bench.files.atomic_write_bytes``: a full or failing disk raises its OSError (ENOSPC) from
+        our own ``write``, where the SDK's file sink could block for ever waiting on its flush
+        (docs/design.md, "The run folder"). The file is verified (``verify_rrd``) before it is
+        renamed into place. With ``error`` (a trial that raised), the partial recording ends with an
+        ERROR log line."""
         if self.closed:
             return
         t0 = time.perf_counter()
         self.closed = True
         if error is not None:
             self.log.append((self.steps[-1] if self.steps else 0, None, "ERROR", f"trial failed: {error}"))
+        data = self.encode(error)
         with atomic_path(self.path) as tmp:
-            rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-            try:
-                lo, hi = self._bounds()
-                rec.save(tmp, default_blueprint=blueprint(lo, hi))
-                rec.send_recording_name(self.recording_name)
-                self._send_properties(rec, error)
-                self._send_static(rec)
-                self._send_steps(rec)
-                self._send_decisions(rec)
-                self._send_log(rec)
-            finally:
-                rec.disconnect()
+            with open(tmp, "wb") as f:
+                f.write(data)
             verify_rrd(tmp)
-            self.sha256 = sha256_file(tmp)
+        self.sha256 = hashlib.sha256(data).hexdigest()
         self.time_s += time.perf_counter() - t0
+
+    def encode(self, error: str | None = None) -> bytes:
+        """The whole recording as RRD bytes (blueprint, properties, every entity, the footer)."""
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        try:
+            memory = rec.memory_recording()
+            lo, hi = self._bounds()
+            rec.send_blueprint(blueprint(lo, hi))
+            rec.send_recording_name(self.recording_name)
+            self._send_properties(rec, error)
+            self._send_static(rec)
+            self._send_steps(rec)
+            self._send_decisions(rec)
+            self._send_log(rec)
+            return memory.drain_as_bytes()  # before disconnect, which drops what the sink holds
+        finally:
+            rec.disconnect()
 
     def finish(self) -> str | None:
         """The SHA-256 of the written recording (after the episode ended), or None."""

@@ -11,6 +11,8 @@ stops the run the same way and raises ``DiskFull`` (exit 1). Either way the same
 from __future__ import annotations
 
 import errno
+import hashlib
+import json
 import math
 import os
 import shlex
@@ -51,7 +53,7 @@ from bench.parse import (
 )
 from bench.store import RunFolder, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
-from bench.worker import PluginError, load_plugins, note_stop
+from bench.worker import PLUGINS_ENV, PluginError, load_plugins, note_stop
 from explore.config import PROFILES, Config, make_config, override
 from explore.policies import sees_simulator
 from explore.registry import check_name as check_policy_name
@@ -82,7 +84,14 @@ class RunPlan:
     address: str | None = None
     reserved: bool = False  # the run folder was created empty by plan_run (an automatic name)
     changes: dict[str, dict[str, Any]] = field(default_factory=dict)  # config overrides over the profile
-    policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator
+    policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator, code
+    trial_timeout_s: float = 1800.0
+    """The time limit of one trial, wall seconds (``run --trial-timeout``; 0: none). 30 minutes: the
+    longest paper-profile trial measured on the project's 2-core machine is random at 100 m, 149 s
+    (docs/reproducing.md), and the largest ``--workers`` allowed (4 per core) makes a trial up to
+    about 4 times slower: 1800 s leaves 3 times that margin, yet stops a stuck trial well within a
+    long run."""
+    code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
 
     @property
     def path(self) -> Path:
@@ -101,6 +110,8 @@ class RunPlan:
             args += ["--address", self.address]
         if not self.record:
             args.append("--no-record")
+        if self.trial_timeout_s != RunPlan.trial_timeout_s:
+            args += ["--trial-timeout", f"{self.trial_timeout_s:g}"]
         for p, d in sorted(self.request.definitions.items()):
             if d.get("factory", p) != p:
                 args += ["--policy-alias", f"{p}={d['factory']}"]
@@ -108,7 +119,8 @@ class RunPlan:
                 args += ["--policy-arg", f"{p}.{k}={toml_value(v)}"]
         for section, values in sorted(self.changes.items()):  # --config, --set, --em-mode and --weights, resolved
             args += [a for k, v in sorted(values.items()) for a in ("--set", f"{section}.{k}={toml_value(v)}")]
-        return shlex.join(args)
+        plugins = os.environ.get(PLUGINS_ENV, "").strip()
+        return (f"{PLUGINS_ENV}={shlex.quote(plugins)} " if plugins else "") + shlex.join(args)
 
     def config_dicts(self) -> dict[str, Any]:
         return {f"{size:g}": cfg.to_dict() for size, cfg in self.configs.items()}
@@ -162,10 +174,86 @@ def policy_problem(name: str, request: RunRequest, configs: dict[float, Config])
     return None, sees
 
 
+#: The policies of a run without ``--policies`` (the paper's, where they can be built here).
+PAPER_POLICIES = ("nearest", "random", "em", "gcn", "gnn")
+#: ``--policies all``: every registered policy, plugins included.
+ALL_POLICIES = "all"
+
+
+def _hash_files(files: list[Path], root: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(files):
+        try:
+            data = f.read_bytes()
+        except OSError:
+            continue
+        h.update(str(f.relative_to(root)).encode() + b"\0" + hashlib.sha256(data).digest())
+    return h.hexdigest()[:16]
+
+
+def code_fingerprint(factory: str) -> dict[str, Any]:
+    """The identity of the code behind a registered policy, recorded per policy in the manifest.
+    Built-in: the project version (with its commit and dirty flag) and ``sha256``, a hash of the
+    science core's files (explore/, its shipped weights included), so that commits that only
+    touch the harness keep the fingerprint. A plugin: a hash of the Python files of its module's
+    top-level package (or of its one module file), and the distribution's direct-url record (an
+    editable install's source folder) where there is one. ``sha256`` None: unknown (not compared)."""
+    import sys
+    from importlib import metadata
+
+    from bench.files import project_version
+    from explore import registry
+
+    source = policy_source(factory)
+    if source.get("kind") == "built-in":
+        root = Path(__file__).resolve().parents[1] / "explore"
+        files = [f for f in root.rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+        return {"version": project_version(), "sha256": _hash_files(files, root.parent)}
+    fn = getattr(registry, "_REGISTRY", {}).get(factory)
+    module = sys.modules.get(getattr(fn, "__module__", "") or "")
+    out: dict[str, Any] = {"version": source.get("version", ""), "sha256": None}
+    path = getattr(module, "__file__", None)
+    if module is None or not path:
+        return out
+    top = sys.modules.get(module.__name__.split(".")[0])
+    top_file = getattr(top, "__file__", None)
+    if top is not module and top_file and Path(top_file).name == "__init__.py":
+        root = Path(top_file).resolve().parent
+        out["sha256"] = _hash_files([f for f in root.rglob("*.py") if "__pycache__" not in f.parts], root.parent)
+    else:
+        f = Path(path).resolve()
+        out["sha256"] = _hash_files([f], f.parent)
+    if source.get("distribution"):
+        try:
+            direct = metadata.distribution(source["distribution"]).read_text("direct_url.json")
+        except metadata.PackageNotFoundError:
+            direct = None
+        if direct:
+            out["direct_url"] = json.loads(direct).get("url", "")
+    return out
+
+
+def code_change_problems(existing: Any, policies: tuple[str, ...], info: dict[str, dict[str, Any]]
+                         ) -> list[dict[str, Any]]:
+    """The policies of the run folder whose code fingerprint differs from the one recorded:
+    {"policy", "from", "to", "trials_done"} each. A policy recorded without a fingerprint (a run
+    folder made before fingerprints) is not compared."""
+    changes = []
+    for p in policies:
+        before = (existing.policies.get(p) or {}).get("code") or {}
+        now = (info.get(p) or {}).get("code") or {}
+        if before.get("sha256") and now.get("sha256") and before["sha256"] != now["sha256"]:
+            done = sum(1 for e in existing.trials if e.policy == p and e.status == "done")
+            changes.append({"policy": p, "from": before, "to": now, "trials_done": done})
+    return changes
+
+
 def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[str, dict[str, Any]]
                      ) -> tuple[list[str], dict[str, dict[str, Any]]]:
-    """The run's policy names (``--policies``, default every registered one plus the aliases) and
-    the definitions of those built otherwise than by their own name without arguments."""
+    """The run's policy names (``--policies``; by default the paper's policies, ``PAPER_POLICIES``,
+    plus the aliases; ``all``: every registered one plus the aliases) and the definitions of those
+    built otherwise than by their own name without arguments. A plugin joins only when named, or
+    with ``all``, so what is installed never changes what a default run means."""
     known = policy_names()
     for alias, target in aliases.items():
         try:
@@ -177,8 +265,13 @@ def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[s
                              f"({describe_source(alias)}); choose another name")
         if target not in known:
             raise UsageError(f"--policy-alias {alias}={target}: unknown policy {target!r}; known: {', '.join(known)}")
-    chosen = list(dict.fromkeys(parse_list(policies, "--policies") if policies is not None
-                                else known + list(aliases)))
+    if policies is None:
+        asked = [p for p in PAPER_POLICIES if p in known] + list(aliases)
+    elif policies.strip() == ALL_POLICIES:
+        asked = known + list(aliases)
+    else:
+        asked = parse_list(policies, "--policies")
+    chosen = list(dict.fromkeys(asked))
     for p in chosen:
         if p not in known and p not in aliases:
             raise UsageError(f"unknown policy {p!r}; known: {', '.join(known + list(aliases))}")
@@ -196,7 +289,8 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
              workers: str | int | None = None, executor: str = "local", record: bool = True,
              em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None,
              policy_args: list[str] | None = None, policy_aliases: list[str] | None = None,
-             sets: list[str] | None = None, config_file: str | Path | None = None) -> RunPlan:
+             sets: list[str] | None = None, config_file: str | Path | None = None,
+             trial_timeout: str | float | None = None, allow_code_change: bool = False) -> RunPlan:
     """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
     UsageError before writing anything, except creating ``out`` when it is missing. The plugins
     (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then known).
@@ -204,7 +298,9 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     the profile; ``policy_args`` (``NAME.KEY=VALUE``) go to the factory of policy NAME;
     ``policy_aliases`` (``ALIAS=POLICY``) add a name built by another policy's factory. A run
     folder of the same name that this request grows (more trials, map sizes or policies, all else
-    equal) is grown, with a note."""
+    equal) is grown, with a note. ``trial_timeout``: seconds (default ``RunPlan.trial_timeout_s``;
+    0: none). A policy whose code fingerprint (``code_fingerprint``) differs from the one the run
+    folder recorded is refused unless ``allow_code_change`` (then the change is recorded)."""
     try:
         load_plugins()
     except PluginError as exc:  # a plugin that cannot be loaded is bad input
@@ -226,6 +322,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             raise UsageError(f"--map-sizes must be at most {MAX_MAP_SIZE:g} m, got {item}")
         sizes.append(size)
     root = parse_seed(seed)
+    timeout_s = RunPlan.trial_timeout_s if trial_timeout is None else _parse_timeout(trial_timeout)
     if executor not in EXECUTORS:
         raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if workers is not None:
@@ -280,11 +377,12 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             usable.append(p)
             factory, args = request.definition(p)
             info[p] = {**policy_source(factory), **({"factory": factory} if factory != p else {}),
-                       **({"args": args} if args else {}), "simulator": sees}
+                       **({"args": args} if args else {}), "simulator": sees, "code": code_fingerprint(factory)}
         else:
             # the default "every policy": skip what cannot run here, and say so; but not a policy the
             # run holds already, nor one with arguments, and --weights must fit one learned policy
-            skip = policies is None and p not in definitions and p not in (grown_from.policies if grown_from else ())
+            skip = (policies is None or policies.strip() == ALL_POLICIES) and p not in definitions and p not in (
+                grown_from.policies if grown_from else ())
             if skip and weights is not None and p in LEARNED:
                 skip = weights_fit
             if not skip:
@@ -293,6 +391,23 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     if not usable:
         raise UsageError("no registered policy can run: " + "; ".join(notes))
     request = replace(request, policies=tuple(usable))
+    code_changes = []
+    if existing is not None:
+        code_changes = [c for c in code_change_problems(existing, request.policies, info) if c["trials_done"]]
+        if code_changes and not allow_code_change:
+            c = code_changes[0]
+            raise UsageError(f"policy {c['policy']!r} of run {name}: its code changed since its {c['trials_done']} "
+                             f"finished trials were made (fingerprint {c['from']['sha256']} there, "
+                             f"{c['to']['sha256']} here); run it under a new --name, or pass --allow-code-change "
+                             "to keep them beside trials of the new code (recorded in the manifest)")
+        for c in code_changes:
+            notes.append(f"policy {c['policy']!r}: its code changed (fingerprint {c['from']['sha256']} -> "
+                         f"{c['to']['sha256']}); --allow-code-change keeps its {c['trials_done']} finished trials "
+                         "and records the change in the manifest")
+        for p in request.policies:
+            if p in existing.policies and not (existing.policies[p] or {}).get("code"):
+                notes.append(f"run {name} records no code fingerprint for policy {p!r} (made before fingerprints): "
+                             "its finished trials are kept, and the current code's fingerprint is recorded")
     n_specs = len(request.map_sizes) * request.trials * len(usable)
     if n_specs > MAX_SPECS:
         raise UsageError(f"the request has {n_specs} trials in all (map sizes x trials x policies); at most "
@@ -302,7 +417,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
                      "cores (their wall times grow)")
     check_writable(out)
     plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, address,
-                   changes=changes, policy_info=info)
+                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes)
     if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts(), manifest=existing)
         if grown_from is not None and grown_from != request:
@@ -311,6 +426,16 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         plan.name = reserve_default_name(out)
         plan.reserved = True
     return plan
+
+
+def _parse_timeout(value: str | float) -> float:
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"--trial-timeout must be a number of seconds, got {value!r}") from None
+    if not (math.isfinite(t) and t >= 0):
+        raise UsageError(f"--trial-timeout must be 0 (no limit) or a positive number of seconds, got {value}")
+    return t
 
 
 #: The learned policies that take ``--weights``.
@@ -388,7 +513,7 @@ def start_executor(plan: RunPlan, on_start: Callable[[str], None] | None = None)
     that ``plan_run`` reserved is removed again. ``on_start(line)`` is told when a local Ray is
     about to be started (that takes seconds)."""
     try:
-        executor = make_executor(plan.executor, plan.workers, plan.address)
+        executor = make_executor(plan.executor, plan.workers, plan.address, plan.trial_timeout_s)
         existing = RunFolder.check(plan.path, plan.request.to_dict(), plan.config_dicts())
         if existing is None or any(e.status != "done" for e in existing.trials):
             if on_start is not None and plan.executor == "ray" and plan.address is None:
@@ -453,9 +578,11 @@ def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int
 def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan: Callable[[int, int], None] | None,
              argv: list[str] | None) -> RunOutcome:
     vers = versions()
-    session = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv), "versions": vers,
-               "executor": plan.executor, "workers": plan.workers, "pid": os.getpid(),
-               "policies": plan.policy_info}
+    session: dict[str, Any] = {"command": plan.command(), "argv": list(sys.argv if argv is None else argv),
+               "versions": vers, "executor": plan.executor, "workers": plan.workers, "pid": os.getpid(),
+               "policies": plan.policy_info, "trial_timeout_s": plan.trial_timeout_s}
+    if plan.code_changes:
+        session["code_changes"] = plan.code_changes
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()

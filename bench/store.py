@@ -140,7 +140,11 @@ class Manifest:
     sessions: list[dict[str, Any]] = field(default_factory=list)
     policies: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per policy of the run: where it comes from (built-in, or the plugin's distribution, version
-    and module), its factory and arguments, and ``simulator``: whether it read the true simulator."""
+    and module), its factory and arguments, ``simulator``: whether it read the true simulator, and
+    ``code``: the fingerprint of its code (``bench.runner.code_fingerprint``)."""
+    code_changes: list[dict[str, Any]] = field(default_factory=list)
+    """Fingerprint changes accepted with ``--allow-code-change``: policy, from, to, the trials it
+    had done then, when. Trials before and after such a change mix two versions of the code."""
     format: str = FORMAT
 
     @property
@@ -167,13 +171,13 @@ class Manifest:
                    argv=list(d.get("argv", [])), versions=dict(d.get("versions", {})),
                    trials=[TrialEntry.from_json(e) for e in d["trials"]], status=d.get("status", "running"),
                    created=d.get("created", ""), updated=d.get("updated", ""), sessions=list(d.get("sessions", [])),
-                   policies=dict(d.get("policies", {})))
+                   policies=dict(d.get("policies", {})), code_changes=list(d.get("code_changes", [])))
 
     def to_json(self) -> dict[str, Any]:
         return {"format": self.format, "name": self.name, "created": self.created, "updated": self.updated,
                 "status": self.status, "root_seed": self.root_seed, "request": self.request, "config": self.config,
                 "command": self.command, "argv": self.argv, "versions": self.versions, "policies": self.policies,
-                "sessions": self.sessions,
+                **({"code_changes": self.code_changes} if self.code_changes else {}), "sessions": self.sessions,
                 "counts": self.counts(), "trials": [e.to_json() for e in self.trials]}
 
 
@@ -308,6 +312,7 @@ class RunFolder:
                 manifest.trials += [TrialEntry.of(s) for s in specs if s.label not in have]
                 manifest.trials.sort(key=lambda e: (e.map_size, e.trial, e.policy))
             manifest.policies.update(_json_roundtrip(session.get("policies", {})))
+            manifest.code_changes += [{**c, "at": _now()} for c in _json_roundtrip(session.get("code_changes", []))]
             manifest.status = "running"
             manifest.command, manifest.argv = session["command"], session["argv"]
             manifest.versions = session["versions"]

@@ -210,6 +210,71 @@ def init_worker(progress: ProgressChannel | None = None) -> None:
     _warm_or_remember()
 
 
+class _PipeProgress:
+    """The progress channel of a local worker: ("progress", key, step) on its pipe to the driver."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+
+    def put(self, item: tuple[Any, int]) -> None:
+        self.conn.send(("progress", item[0], item[1]))
+
+
+def worker_main(conn: Any, parent_pid: int) -> None:
+    """The body of a local worker (``bench.executors.LocalExecutor``), one spawned interpreter.
+
+    It dies with its parent (PR_SET_PDEATHSIG, then a check that the parent is still the driver
+    that started it: a driver killed before the death signal was set leaves the worker to init,
+    which it notices), leads a process group of its own (so that the driver stops whatever the
+    worker started too: a plugin's fork), writes its stdout to stderr (the driver's stdout is the
+    run's, e.g. ``run --json``), ignores the driver's signals, warms up, says "ready", then runs
+    the jobs it is sent over ``conn`` one at a time, answering ("done", result). ``None`` ends it:
+    it kills its own process group, leaving nothing behind."""
+    import sys
+
+    _die_with_parent()
+    if os.getppid() != parent_pid:  # the driver died before the death signal was set
+        os._exit(0)
+    for s in DRIVER_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, DRIVER_SIGNALS)
+    try:
+        os.setpgid(0, 0)
+    except OSError:  # already a group leader
+        pass
+    sys.stdout.flush()
+    os.dup2(2, 1)
+    set_progress(_PipeProgress(conn))
+    _warm_or_remember()
+    try:
+        conn.send(("ready", None, None))
+        while True:
+            job = conn.recv()
+            if job is None:
+                break
+            result = run_job(job)
+            if os.getppid() != parent_pid:
+                break
+            try:
+                conn.send(("done", job.key, result))
+            except Exception as exc:  # a result that cannot be pickled: fail the job, not the worker
+                from bench.errors import one_line
+
+                conn.send(("done", job.key, job.failed(f"its result cannot be sent: {one_line(exc)}",
+                                                       traceback.format_exc())))
+    except (EOFError, OSError):  # the driver closed the pipe (it stopped or died)
+        pass
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        if os.getpgid(0) == os.getpid():
+            os.killpg(os.getpid(), signal.SIGKILL)  # this worker and anything it started
+        os._exit(0)
+
+
 #: The stop signal that hit this process while a job ran in it (the serial executor), so that the job
 #: re-raises it whatever C code (numba, GTSAM) made of the exception the signal handler raised.
 _STOP: BaseException | None = None

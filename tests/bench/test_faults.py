@@ -26,8 +26,8 @@ SLOW_ARGS = ["run", "--trials", "4", "--policies", "nearest", "--map-sizes", "80
              "--no-record"]
 
 
-def _start(args: list[str], out: Path, name: str) -> subprocess.Popen:
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(REPO))
+def _start(args: list[str], out: Path, name: str, **env_extra: str) -> subprocess.Popen:
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO), **env_extra}
     return subprocess.Popen([sys.executable, "-m", "bench.cli", *args, "--out", str(out), "--name", name],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -172,17 +172,22 @@ def test_an_interrupted_run_resumes_to_the_tables_of_an_uninterrupted_one(tmp_pa
         assert verify_rrd(rrd).returncode == 0, rrd
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A real 1.5 MB tmpfs (mounting needs root and a kernel that allows it; skipped elsewhere)."""
-    mnt = tmp_path / "disk"
+def _mount_tmpfs(mnt: Path, size: str) -> None:
     mnt.mkdir()
     if shutil.which("mount") is None:
         pytest.skip("no mount command here")
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mnt)], capture_output=True,
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True,
                           text=True)
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.strip()}")
+
+
+@pytest.fixture(params=["256k", "1m", "1500k", "8m"])
+def tiny_disk(tmp_path, request):
+    """A real tmpfs of several small sizes (mounting needs root and a kernel that allows it; skipped
+    elsewhere): the disk fills while a recording, a part file or the manifest is written."""
+    mnt = tmp_path / "disk"
+    _mount_tmpfs(mnt, request.param)
     try:
         yield mnt
     finally:
@@ -190,19 +195,30 @@ def tiny_disk(tmp_path):
 
 
 def test_a_full_disk_ends_the_run_with_one_line_and_resume_works_once_space_is_free(tiny_disk):
-    args = ["run", "--trials", "4", "--policies", "nearest,random", "--map-sizes", "40", "--workers", "2"]
+    """The SDK's file sink blocked for ever on a full disk (a 1 MB tmpfs hung the run): recordings
+    are encoded in memory and written by our own atomic writer, which raises ENOSPC at once."""
+    args = ["run", "--trials", "4", "--policies", "nearest,random", "--map-sizes", "40", "--workers", "1"]
     proc = _start(args, tiny_disk, "r")
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 1, err
-    ours = [line for line in err.splitlines() if line.startswith("explore-bench")]
-    assert len(ours) == 1 and ours[0].startswith("explore-bench: error: no space left on the device of "), err
-    assert "Traceback" not in err
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError("the run hung on the full disk") from None
     m = _manifest(tiny_disk / "r")  # whole and consistent: every done trial has its files
-    assert m["status"] in ("disk full", "running")
     for e in m["trials"]:
         if e["status"] == "done":
             assert (tiny_disk / "r" / e["rrd"]).is_file() and e["rrd_sha256"]
-    assert any(e["status"] != "done" for e in m["trials"])
+            assert verify_rrd(tiny_disk / "r" / e["rrd"]).returncode == 0
+    if proc.returncode == 0:  # the largest disk may hold the whole run
+        assert m["status"] == "done"
+    else:
+        assert proc.returncode == 1, err
+        ours = [line for line in err.splitlines() if line.startswith("explore-bench")]
+        assert len(ours) == 1 and ours[0].startswith("explore-bench: error: no space left on the device of "), err
+        assert "Traceback" not in err
+        assert m["status"] in ("disk full", "running")
+        assert any(e["status"] != "done" for e in m["trials"])
     subprocess.run(["mount", "-o", "remount,size=64m", str(tiny_disk)], check=True)
     again = _start(args, tiny_disk, "r")
     _, err = again.communicate(timeout=300)
@@ -212,6 +228,210 @@ def test_a_full_disk_ends_the_run_with_one_line_and_resume_works_once_space_is_f
     for e in m["trials"]:
         assert verify_rrd(tiny_disk / "r" / e["rrd"]).returncode == 0
     assert not list((tiny_disk / "r").rglob("*.tmp"))
+
+
+# -- hostile policies (tests/bench/hostile_policy.py) -------------------------------------------------
+HOSTILE = {"EXPLORE_BENCH_PLUGINS": "tests.bench.hostile_policy"}
+
+
+def _session_pids(sid: int) -> list[int]:
+    """The live processes of session ``sid`` (the driver started with start_new_session, so it and
+    everything it started, workers in their own process groups included)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid and fields[0] != "Z":
+                found.append(int(d.name))
+    return found
+
+
+def _run(args: list[str], out: Path, name: str, timeout_s: float = 120, **env: str) -> tuple[int, str, str]:
+    proc = _start(args, out, name, **{**HOSTILE, **env})
+    try:
+        stdout, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError(f"the run hung: {args}") from None
+    assert _left(set(_session_pids(proc.pid))) == [], "a process of the run outlived it"
+    return proc.returncode, stdout, err
+
+
+@pytest.mark.parametrize("policy, executor", [("sleeper", "local"), ("spinner", "local"), ("sleeper", "serial")])
+def test_a_trial_past_its_time_limit_fails_and_the_run_goes_on(tmp_path, policy, executor):
+    args = ["run", "--trials", "3", "--policies", f"nearest,{policy}", "--map-sizes", "40", "--workers", "1",
+            "--executor", executor, "--no-record", "--trial-timeout", "4"]
+    t0 = time.monotonic()
+    code, _, err = _run(args, tmp_path, "r")
+    assert code == 1, err
+    assert time.monotonic() - t0 < 100
+    m = _manifest(tmp_path / "r")
+    status = {e["key"]: (e["status"], e.get("error")) for e in m["trials"]}
+    assert status.pop(f"40m/trial1/{policy}") == ("failed", "timed out after 4 s")
+    assert {s for s, _ in status.values()} == {"done"}, status  # the others ran, after it too
+    assert f"failed: 40m/trial1/{policy}: timed out after 4 s" in err
+    assert m["sessions"][-1]["trial_timeout_s"] == 4
+    assert "--trial-timeout 4" in m["command"]
+    shown = invoke("status", str(tmp_path / "r"))
+    assert "time limit per trial: 4 s (1 trials timed out; resume runs them again)" in shown.stdout, shown.stdout
+    code, _, err = _run(args, tmp_path, "r", HOSTILE_OFF="1")  # resume retries it
+    assert code == 0, err
+    assert {e["status"] for e in _manifest(tmp_path / "r")["trials"]} == {"done"}
+
+
+def test_the_time_limit_default_is_the_plans_and_zero_means_none(tmp_path):
+    from bench.runner import RunPlan, plan_run
+
+    plan = plan_run(trials=1, policies="nearest", out=tmp_path, name="a")
+    assert plan.trial_timeout_s == RunPlan.trial_timeout_s == 1800
+    assert "--trial-timeout" not in plan.command()
+    assert plan_run(trials=1, policies="nearest", out=tmp_path, name="a", trial_timeout=0).trial_timeout_s == 0
+    for bad in ("-1", "nan", "soon"):
+        run = invoke("run", "--policies", "nearest", "--out", str(tmp_path), "--name", "b", "--trial-timeout", bad)
+        assert run.exit_code == 2 and "--trial-timeout" in run.stderr, run.stderr
+        assert not (tmp_path / "b").exists()
+
+
+def test_a_worker_killed_by_its_policy_fails_that_trial_alone(tmp_path):
+    """A plugin whose decide ends its worker (os._exit) failed other policies' trials in flight with
+    "BrokenProcessPool": only its own trial fails, naming how the worker died."""
+    args = ["run", "--trials", "3", "--policies", "nearest,random,killer", "--map-sizes", "40", "--workers", "2",
+            "--no-record"]
+    code, _, err = _run(args, tmp_path, "r")
+    assert code == 1, err
+    status = {e["key"]: (e["status"], e.get("error")) for e in _manifest(tmp_path / "r")["trials"]}
+    assert status.pop("40m/trial1/killer") == ("failed", "its worker died (exit code 3) while running it")
+    assert {s for s, _ in status.values()} == {"done"}, status
+    assert "BrokenProcessPool" not in err and "Traceback" not in err
+
+
+def test_a_policy_that_forks_does_not_hang_the_run_nor_leave_its_fork(tmp_path):
+    pidfile = tmp_path / "forks"
+    args = ["run", "--trials", "2", "--policies", "forker", "--map-sizes", "40", "--workers", "1", "--no-record"]
+    code, _, err = _run(args, tmp_path, "r", timeout_s=90, HOSTILE_PIDFILE=str(pidfile))
+    assert code == 0, err
+    forks = [int(x) for x in pidfile.read_text().split()]
+    assert forks and _left(set(forks)) == []
+
+
+def test_json_stays_json_when_a_plugin_prints(tmp_path):
+    args = ["run", "--trials", "1", "--policies", "printer,nearest", "--map-sizes", "40", "--workers", "1",
+            "--no-record", "--json"]
+    for executor in ("local", "serial"):
+        code, stdout, err = _run([*args, "--executor", executor], tmp_path, executor)
+        assert code == 0, err
+        assert json.loads(stdout)["status"] == "done"
+        assert "printer: deciding" in err
+
+
+def test_kill_9_of_the_driver_as_its_first_worker_spawns_leaves_no_worker(tmp_path):
+    """The worker set its death signal only after its start: a driver killed in between left
+    workers (ppid 1) that ran their trials into the unlocked folder."""
+    args = ["run", "--trials", "4", "--policies", "nearest", "--map-sizes", "40", "--workers", "2"]
+    proc = _start(args, tmp_path, "r")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not _children(proc.pid) - {proc.pid}:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate()
+    left = _left(set(_session_pids(proc.pid)), grace_s=30)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert left == [], "a worker outlived its killed driver"
+    assert not list((tmp_path / "r").rglob("*.rrd"))
+
+
+def test_sigint_while_workers_are_replaced_prints_no_traceback(tmp_path):
+    args = ["run", "--trials", "6", "--policies", "killer_all", "--map-sizes", "40", "--workers", "2",
+            "--no-record"]
+    proc = _start(args, tmp_path, "r", **HOSTILE)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:  # the first worker died: its replacement is starting
+        try:
+            if any(e["status"] == "failed" for e in _manifest(tmp_path / "r")["trials"]):
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "TypeError" not in err, err
+    assert _left(set(_session_pids(proc.pid))) == []
+
+
+# -- code identity -----------------------------------------------------------------------------------
+PLUGIN_SOURCE = """
+from explore.policies import NearestFrontier
+from explore.registry import register
+
+
+class Mine(NearestFrontier):
+    name = "mine"
+
+
+register("mine", Mine)
+"""
+
+
+def test_a_changed_policy_code_is_refused_on_growth_unless_allowed(tmp_path):
+    plug = tmp_path / "plug"
+    plug.mkdir()
+    (plug / "myplug.py").write_text(PLUGIN_SOURCE)
+    env = {"PYTHONPATH": f"{REPO}:{plug}", "EXPLORE_BENCH_PLUGINS": "myplug"}
+    args = ["run", "--trials", "1", "--policies", "mine,nearest", "--map-sizes", "40", "--workers", "1", "--no-record"]
+    proc = _start(args, tmp_path, "r", **env)
+    assert proc.wait(120) == 0, proc.communicate()
+    m = _manifest(tmp_path / "r")
+    assert m["policies"]["mine"]["code"]["sha256"] and m["policies"]["nearest"]["code"]["sha256"]
+    assert m["command"].startswith("EXPLORE_BENCH_PLUGINS=myplug explore-bench run ")  # the "resume with:" line
+    (plug / "myplug.py").write_text(PLUGIN_SOURCE + "\n# an edit\n")
+    grow = [*args[:2], "2", *args[3:]]
+    before = (tmp_path / "r" / "manifest.json").read_bytes()
+    proc = _start(grow, tmp_path, "r", **env)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "policy 'mine' of run r: its code changed" in lines[0], err
+    assert "--name" in lines[0] and "--allow-code-change" in lines[0]
+    assert (tmp_path / "r" / "manifest.json").read_bytes() == before
+    proc = _start([*grow, "--allow-code-change"], tmp_path, "r", **env)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    m = _manifest(tmp_path / "r")
+    assert [(c["policy"], c["trials_done"]) for c in m["code_changes"]] == [("mine", 1)]
+    assert "code change: policy mine" in invoke("status", str(tmp_path / "r")).stdout
+
+
+def test_a_run_folder_from_before_fingerprints_still_resumes(base_copy):
+    mpath = base_copy / "manifest.json"
+    m = json.loads(mpath.read_text())
+    for p in m["policies"].values():
+        p.pop("code", None)
+    mpath.write_text(json.dumps(m))
+    run = _resume(base_copy)
+    assert run.exit_code == 0, run.stderr
+    assert "records no code fingerprint for policy 'nearest'" in run.stderr
+    assert _manifest(base_copy)["policies"]["nearest"]["code"]["sha256"]
+
+
+def test_the_default_policy_list_is_the_papers_and_plugins_join_when_named_or_with_all(tmp_path):
+    code = ("from bench.runner import plan_run\n"
+            "import sys\n"
+            "for policies in (None, 'all', 'printer,nearest'):\n"
+            "    print(','.join(plan_run(trials=1, policies=policies, out=sys.argv[1]).request.policies))\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO), **HOSTILE}
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    default, everything, named = [line.split(",") for line in done.stdout.split()]
+    assert default == ["em", "gcn", "gnn", "nearest", "random"]
+    assert {"sleeper", "printer", "killer"} <= set(everything) and set(default) < set(everything)
+    assert named == ["nearest", "printer"]
 
 
 # -- damaged files of a finished run ------------------------------------------------------------------

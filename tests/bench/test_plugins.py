@@ -62,7 +62,10 @@ def test_an_entry_point_plugin_is_listed_runs_and_is_recorded(installed_plugin, 
     assert run.exit_code == 0, run.stderr
     m = json.loads((tmp_path / "o" / "r" / "manifest.json").read_text())
     toy = {"kind": "plugin", "module": "toyplugin:factory", "distribution": "toyplugin", "version": "0.3.1"}
-    assert m["policies"] == m["sessions"][-1]["policies"] == {
+    assert m["policies"] == m["sessions"][-1]["policies"]
+    codes = {p: d.pop("code") for p, d in m["policies"].items()}  # the code fingerprints (tests/bench/test_faults.py)
+    assert codes["toy"] == codes["toy-peek"] and codes["toy"]["sha256"] and codes["nearest"]["sha256"]
+    assert m["policies"] == {
         "nearest": {"kind": "built-in", "simulator": False},
         "toy": {**toy, "simulator": False},
         "toy-peek": {**toy, "factory": "toy", "args": {"peek": True}, "simulator": True}}
