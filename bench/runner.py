@@ -360,6 +360,9 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     changes = merge_assignments(*layers)
     if name is not None:
         check_name(name)
+        if (Path(out) / name).is_symlink():  # it would grow the folder it points to under a second name
+            raise UsageError(f"--name {name}: {Path(out) / name} is a symbolic link (to "
+                             f"{os.readlink(Path(out) / name)}); give the run folder's own --out and --name")
     out = Path(out)
     request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(chosen)), root, definitions)
     notes: list[str] = []
@@ -367,6 +370,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     grown_from: RunRequest | None = None
     if existing is not None:  # the same run (resume) or one this request grows: plan the union
         grown_from, request = _union(existing.request, request)
+        _check_definitions_kept(name or "", grown_from, request, chosen, definitions)
     check_size_labels(list(request.map_sizes))
     configs = make_configs(profile, request.map_sizes, changes)
     usable, info = [], {}
@@ -408,6 +412,14 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             if p in existing.policies and not (existing.policies[p] or {}).get("code"):
                 notes.append(f"run {name} records no code fingerprint for policy {p!r} (made before fingerprints): "
                              "its finished trials are kept, and the current code's fingerprint is recorded")
+        done = [e for e in existing.trials if e.status == "done"]
+        with_rrd = sum(1 for e in done if e.rrd_written)
+        if record and len(done) > with_rrd:
+            notes.append(f"run {name}: {len(done) - with_rrd} of its finished trials have no recording (run with "
+                         "--no-record); the trials run now are recorded")
+        elif not record and with_rrd:
+            notes.append(f"run {name}: {with_rrd} of its finished trials have recordings; the trials run now "
+                         "will have none (--no-record)")
     n_specs = len(request.map_sizes) * request.trials * len(usable)
     if n_specs > MAX_SPECS:
         raise UsageError(f"the request has {n_specs} trials in all (map sizes x trials x policies); at most "
@@ -462,6 +474,21 @@ def _union(theirs: dict[str, Any], asked: RunRequest) -> tuple[RunRequest, RunRe
                         trials=max(old.trials, asked.trials),
                         policies=tuple(sorted(set(old.policies) | set(asked.policies))),
                         definitions={**old.definitions, **asked.definitions})
+
+
+def _check_definitions_kept(name: str, old: RunRequest | None, new: RunRequest, chosen: list[str],
+                            asked: dict[str, dict[str, Any]]) -> None:
+    """A policy of the run that this command names without the ``--policy-arg`` / ``--policy-alias``
+    it was run with is refused, as a left-out ``--set`` is (both must be given again, explicitly)."""
+    if old is None:
+        return
+    for p in chosen:
+        if p in old.policies and p in old.definitions and p not in asked:
+            factory, args = old.definition(p)
+            given = ([f"--policy-alias {p}={factory}"] if factory != p else []) + [
+                f"--policy-arg {p}.{k}={toml_value(v)}" for k, v in sorted(args.items())]
+            raise UsageError(f"run {name} ran policy {p!r} with {' '.join(given)}; give the same again to resume or "
+                             "grow it (or choose another --name)")
 
 
 def _growth_line(name: str, old: RunRequest, new: RunRequest) -> str:

@@ -154,7 +154,21 @@ def select(run_dir: Path | str, map_size: str | float | None = None, trial: str 
         chosen = list(dict.fromkeys(wanted))
     else:
         chosen = sorted(by_policy)
+    for p in chosen:
+        check_recording(by_policy[p])
     return Selection(run_dir, size, k, tuple(chosen), tuple(by_policy[p] for p in chosen), tuple(notes))
+
+
+def check_recording(path: Path) -> None:
+    """UsageError (one line) if a recording is damaged (no footer, unreadable), which the viewer
+    would otherwise show as an empty or partial recording without a word."""
+    from bench.recorder import verify_rrd
+
+    try:
+        verify_rrd(path)
+    except (OSError, RuntimeError) as exc:
+        why = str(exc) if isinstance(exc, RuntimeError) else (exc.strerror or str(exc))
+        raise UsageError(f"{path} is damaged ({why}); run the same `run` command again to redo its trial") from None
 
 
 # -- processes --------------------------------------------------------------------------------------
@@ -253,12 +267,49 @@ def descendants(pid: int) -> list[int]:
     return sorted(out)
 
 
+def _native_rerun(path: str) -> str:
+    """The ``rerun_cli`` binary behind the ``rerun`` console script, a Python wrapper that passes no
+    signal on: started directly, the server itself gets the death signal of :func:`start_group`."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("rerun_cli")
+    except (ImportError, ValueError):
+        return path
+    exe = Path(spec.origin).parent / "rerun" if spec is not None and spec.origin else None
+    return str(exe) if exe is not None and exe.is_file() and os.access(exe, os.X_OK) else path
+
+
+def _dies_with(parent: int) -> Callable[[], None]:
+    """A ``preexec_fn``: the child gets SIGKILL when ``parent`` (this process) dies, even by
+    ``kill -9`` (Linux PR_SET_PDEATHSIG, checked against a parent that died before it was set)."""
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl  # loaded before the fork
+    except (OSError, AttributeError):  # not Linux: stop() at our exit has to do
+        prctl = None
+
+    def preexec() -> None:
+        if prctl is not None:
+            prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:
+            os._exit(1)
+
+    return preexec
+
+
 def start_group(args: Sequence[str], log: Path) -> subprocess.Popen:
     """Start ``args`` as the leader of a new session and process group (so a terminal's Ctrl-C
-    reaches only us, and :func:`stop` can end the whole tree), output appended to ``log``."""
+    reaches only us, and :func:`stop` can end the whole tree), output appended to ``log``. It dies
+    with this process, also when this one is killed outright (``kill -9`` left the server
+    listening on its ports); the ``rerun`` wrapper script is replaced by its binary for that."""
+    args = list(args)
+    if args and args[0] == rerun_binary():
+        args[0] = _native_rerun(args[0])
     with open(log, "ab") as fh:
-        return subprocess.Popen(list(args), stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        return subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                start_new_session=True, preexec_fn=_dies_with(os.getpid()))
 
 
 def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:

@@ -434,6 +434,80 @@ def test_the_default_policy_list_is_the_papers_and_plugins_join_when_named_or_wi
     assert named == ["nearest", "printer"]
 
 
+# -- resuming and growing ----------------------------------------------------------------------------
+def test_resuming_a_recorded_run_with_no_record_says_so(base_copy):
+    run = invoke(*BASE_ARGS[:2], "3", *BASE_ARGS[3:], "--out", str(base_copy.parent), "--name", base_copy.name,
+                 "--workers", "2", "--no-record", "--executor", "serial")
+    assert run.exit_code == 0, run.stderr
+    assert "run base: 4 of its finished trials have recordings; the trials run now will have none (--no-record)" \
+        in run.stderr
+    again = invoke(*BASE_ARGS[:2], "4", *BASE_ARGS[3:], "--out", str(base_copy.parent), "--name", base_copy.name,
+                   "--workers", "2", "--executor", "serial")
+    assert again.exit_code == 0, again.stderr
+    assert "run base: 2 of its finished trials have no recording (run with --no-record)" in again.stderr
+
+
+def test_growing_without_a_policy_arg_is_refused_like_a_left_out_set(tmp_path):
+    """Leaving out a --set was refused, leaving out a --policy-arg kept the old one silently: both
+    must now be given again."""
+    args = ["--policies", "em", "--map-sizes", "40", "--executor", "serial", "--no-record", "--out", str(tmp_path),
+            "--name", "r"]
+    first = invoke("run", "--trials", "1", *args, "--policy-arg", "em.alpha_start=3")
+    assert first.exit_code == 0, first.stderr
+    before = (tmp_path / "r" / "manifest.json").read_bytes()
+    grow = invoke("run", "--trials", "2", *args)
+    assert grow.exit_code == 2, grow.stderr
+    assert grow.stderr.strip() == ("explore-bench: error: run r ran policy 'em' with --policy-arg em.alpha_start=3; "
+                                   "give the same again to resume or grow it (or choose another --name)"), grow.stderr
+    assert (tmp_path / "r" / "manifest.json").read_bytes() == before
+    grow = invoke("run", "--trials", "2", *args, "--policy-arg", "em.alpha_start=3")
+    assert grow.exit_code == 0, grow.stderr
+
+
+def test_a_symlinked_name_is_refused(base_copy):
+    link = base_copy.parent / "alias"
+    link.symlink_to(base_copy)
+    before = {p: p.read_bytes() for p in base_copy.rglob("*") if p.is_file()}
+    run = invoke(*BASE_ARGS[:2], "3", *BASE_ARGS[3:], "--out", str(base_copy.parent), "--name", "alias")
+    assert run.exit_code == 2 and "is a symbolic link" in run.stderr, run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+    assert {p: p.read_bytes() for p in base_copy.rglob("*") if p.is_file()} == before
+
+
+# -- view ----------------------------------------------------------------------------------------------
+def test_view_says_one_line_for_a_corrupt_recording(base_copy):
+    rrd = base_copy / "rrd" / "40m" / "trial0" / "random.rrd"
+    rrd.write_bytes(rrd.read_bytes()[: rrd.stat().st_size // 2])
+    run = invoke("view", str(base_copy), "--web")
+    assert run.exit_code == 2, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{rrd} is damaged (recording random.rrd failed verification: no RRD footer" in lines[0]
+
+
+def test_a_killed_view_leaves_no_server_listening(base_run):
+    from bench import viewer
+
+    web = viewer.free_port()
+    grpc = viewer.free_port(exclude=[web])
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "view", str(base_run.path), "--web-port", str(web),
+                             "--grpc-port", str(grpc)], cwd=REPO, env={**env, "PYTHONPATH": str(REPO)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("open http://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
+        served = viewer.descendants(proc.pid)
+        assert served
+    finally:
+        proc.kill()  # kill -9: no clean-up of its own
+        proc.wait()
+    left = _left(set(served), grace_s=10)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert left == [], "the rerun server outlived its killed view"
+    assert viewer.port_is_free(web) and viewer.port_is_free(grpc)
+
+
 # -- damaged files of a finished run ------------------------------------------------------------------
 def _resume(path: Path):
     return invoke(*BASE_ARGS, "--out", str(path.parent), "--name", path.name, "--workers", "2")

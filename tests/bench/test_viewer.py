@@ -160,9 +160,9 @@ def test_view_serves_the_web_viewer_and_ctrl_c_stops_every_process(base_run, dis
         assert _listening(grpc_port)
         started = viewer.descendants(proc.pid)
         cmds = [_cmdline(p) for p in started]
-        # the console-script wrapper and the rerun_cli binary it runs, both serving every policy
-        assert len(started) == 2, cmds
-        assert any("/bin/rerun --serve-web" in c for c in cmds), cmds
+        # the rerun_cli binary itself (not its console-script wrapper, which would not pass the death
+        # signal on: tests/bench/test_faults.py), serving every policy
+        assert len(started) == 1, cmds
         assert any("rerun_cli/rerun --serve-web" in c for c in cmds), cmds
         for c in cmds:
             assert "--bind 127.0.0.1" in c
