@@ -208,7 +208,9 @@ def test_default_policies_skip_what_cannot_be_built(tmp_path, monkeypatch):
 
     monkeypatch.setattr(explore.registry, "_REGISTRY", {"nearest": explore.policies.NearestFrontier,
                                                         "needs_weights": _NeedsWeights})
-    run = invoke("run", "--trials", "1", "--out", str(tmp_path), "--name", "d", "--executor", "serial")
+    # --policies all: every registered policy (the default list is the paper's, which skips the same way)
+    run = invoke("run", "--trials", "1", "--policies", "all", "--out", str(tmp_path), "--name", "d", "--executor",
+                 "serial")
     assert run.exit_code == 0, run.stderr
     assert "skipping policy 'needs_weights': ValueError: weights not found" in run.stderr
     import json
