@@ -162,6 +162,9 @@ def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
                      "status": man.status, "counts": man.counts(), "command": man.command})
         if man.status != "done":
             notes.append(f"run {path.name} has status {man.status!r}: only its finished trials are used")
+        for c in man.code_changes:  # accepted with run --allow-code-change
+            notes.append(f"run {path.name} mixes two versions of policy {c.get('policy')}'s code: its "
+                         f"{c.get('trials_done')} trials finished before {c.get('at', '?')} ran other code")
         t = _read(path, "trials", TRIALS_SCHEMA, TRIALS_SCHEMA.names)
         run_keys: list[tuple[float, int, str]] = []
         for i in range(len(t["trial"])):

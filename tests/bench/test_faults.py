@@ -405,6 +405,9 @@ def test_a_changed_policy_code_is_refused_on_growth_unless_allowed(tmp_path):
     m = _manifest(tmp_path / "r")
     assert [(c["policy"], c["trials_done"]) for c in m["code_changes"]] == [("mine", 1)]
     assert "code change: policy mine" in invoke("status", str(tmp_path / "r")).stdout
+    rep = invoke("report", str(tmp_path / "r"), "--out", str(tmp_path / "rep"), "--no-rrd")
+    assert rep.exit_code == 0, rep.stderr
+    assert "run r mixes two versions of policy mine's code: its 1 trials finished before" in rep.stderr
 
 
 def test_a_run_folder_from_before_fingerprints_still_resumes(base_copy):
