@@ -183,13 +183,17 @@ class _Direct:
         self.on_event("tick", None, None)
 
 
-def _exited(pid: int) -> int | None:
-    """The wait status code of a child that has exited (None while it runs), without reaping it, so
-    that its process group can still be killed safely (its pid is not reused until it is reaped)."""
+def _exit_code(proc: Any) -> int | None:
+    """The exit code of a worker that has exited (negative: the signal that killed it), None while
+    it runs. It is read without reaping the process, so that its process group can still be killed
+    safely (its pid is not reused until it is reaped); one that multiprocessing reaped already
+    (it does when it starts another process) has its exit code there."""
+    if proc.exitcode is not None or proc.pid is None:
+        return proc.exitcode if proc.exitcode is not None else -signal.SIGKILL
     try:
-        info = os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
-    except ChildProcessError:
-        return -1
+        info = os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+    except ChildProcessError:  # reaped in between
+        return proc.exitcode if proc.exitcode is not None else -signal.SIGKILL
     if info is None or info.si_pid == 0:
         return None
     return -info.si_status if info.si_code in (os.CLD_KILLED, os.CLD_DUMPED) else info.si_status
@@ -284,6 +288,20 @@ class LocalExecutor:
             with thread_env():
                 pool.append(_Worker())
 
+        def read(w: _Worker) -> None:
+            nonlocal failed_starts
+            try:
+                while w.conn.poll():
+                    kind, key, payload = w.conn.recv()
+                    if kind == "ready":
+                        w.ready, failed_starts = True, 0
+                    elif kind == "progress":
+                        on_event("progress", key, payload)
+                    elif kind == "done" and w.job is not None:
+                        finish(w, payload)
+            except (EOFError, OSError, pickle.UnpicklingError):  # it died mid-message: see its exit code
+                pass
+
         def finish(w: _Worker, result: Any) -> None:
             job, w.job = w.job, None
             results[job.key] = result
@@ -300,32 +318,28 @@ class LocalExecutor:
                             w.retire()
                             spawn()
                             continue
-                        w.job, w.started = queue.pop(), time.monotonic()
+                        job = queue.pop()
+                        try:
+                            w.conn.send(job)
+                        except OSError:  # it died since it said ready: the job waits for another worker
+                            queue.append(job)
+                            continue
+                        w.job, w.started = job, time.monotonic()
                         w.count += 1
-                        w.conn.send(w.job)
-                        on_event("start", w.job.key, None)
+                        on_event("start", job.key, None)
                 for conn in wait([w.conn for w in pool], timeout=0.25):
-                    w = next(x for x in pool if x.conn is conn)
-                    try:
-                        while w.conn.poll():
-                            kind, key, payload = w.conn.recv()
-                            if kind == "ready":
-                                w.ready, failed_starts = True, 0
-                            elif kind == "progress":
-                                on_event("progress", key, payload)
-                            elif kind == "done" and w.job is not None:
-                                finish(w, payload)
-                    except (EOFError, OSError, pickle.UnpicklingError):  # it died mid-message: below
-                        pass
+                    read(next(x for x in pool if x.conn is conn))
                 now = time.monotonic()
                 for w in list(pool):
-                    code = _exited(w.proc.pid) if w.proc.pid is not None else -1
+                    code = _exit_code(w.proc)
+                    if code is not None:
+                        read(w)  # what it sent before it exited (its result, maybe)
                     late = w.job is not None and self.timeout_s > 0 and now - w.started > self.timeout_s
                     if code is None and not late:
                         continue
                     if w.job is not None:
-                        why = (timed_out(self.timeout_s) if late else
-                               f"its worker died ({_death(code if code is not None else -1)}) while running it")
+                        why = (timed_out(self.timeout_s) if late or code is None else
+                               f"its worker died ({_death(code)}) while running it")
                         job = w.job
                         w.kill()
                         finish(w, job.failed(why, ""))
@@ -334,7 +348,8 @@ class LocalExecutor:
                         if not w.ready:
                             failed_starts += 1
                             if failed_starts >= MAX_FAILED_STARTS:  # e.g. a plugin that crashes on import
-                                why = f"the worker could not start ({_death(code if code is not None else -1)})"
+                                died = _death(code if code is not None else -signal.SIGKILL)
+                                why = f"the worker could not start ({died})"
                                 while queue:
                                     job = queue.pop()
                                     results[job.key] = job.failed(why, "")

@@ -309,6 +309,18 @@ def test_a_worker_killed_by_its_policy_fails_that_trial_alone(tmp_path):
     assert "BrokenProcessPool" not in err and "Traceback" not in err
 
 
+def test_workers_that_die_as_they_start_fail_the_trials_instead_of_respawning_for_ever(tmp_path):
+    plug = tmp_path / "plug"
+    plug.mkdir()
+    (plug / "crashplug.py").write_text("import multiprocessing, os\n"
+                                       "if multiprocessing.parent_process() is not None:\n    os._exit(5)\n")
+    args = ["run", "--trials", "2", "--policies", "nearest", "--map-sizes", "40", "--workers", "1", "--no-record"]
+    code, _, err = _run(args, tmp_path, "r", PYTHONPATH=f"{REPO}:{plug}", EXPLORE_BENCH_PLUGINS="crashplug")
+    assert code == 1, err
+    errors = {e["error"] for e in _manifest(tmp_path / "r")["trials"]}
+    assert errors == {"the worker could not start (exit code 5)"}, errors
+
+
 def test_a_policy_that_forks_does_not_hang_the_run_nor_leave_its_fork(tmp_path):
     pidfile = tmp_path / "forks"
     args = ["run", "--trials", "2", "--policies", "forker", "--map-sizes", "40", "--workers", "1", "--no-record"]
