@@ -11,6 +11,7 @@ stops the run the same way and raises ``DiskFull`` (exit 1). Either way the same
 from __future__ import annotations
 
 import errno
+import functools
 import hashlib
 import json
 import math
@@ -191,6 +192,15 @@ def _hash_files(files: list[Path], root: Path) -> str:
     return h.hexdigest()[:16]
 
 
+@functools.lru_cache(maxsize=1)
+def _project_fingerprint() -> dict[str, Any]:
+    from bench.files import project_version
+
+    root = Path(__file__).resolve().parents[1] / "explore"
+    files = [f for f in root.rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+    return {"version": project_version(), "sha256": _hash_files(files, root.parent)}
+
+
 def code_fingerprint(factory: str) -> dict[str, Any]:
     """The identity of the code behind a registered policy, recorded per policy in the manifest.
     Built-in: the project version (with its commit and dirty flag) and ``sha256``, a hash of the
@@ -201,14 +211,11 @@ def code_fingerprint(factory: str) -> dict[str, Any]:
     import sys
     from importlib import metadata
 
-    from bench.files import project_version
     from explore import registry
 
     source = policy_source(factory)
     if source.get("kind") == "built-in":
-        root = Path(__file__).resolve().parents[1] / "explore"
-        files = [f for f in root.rglob("*") if f.is_file() and "__pycache__" not in f.parts]
-        return {"version": project_version(), "sha256": _hash_files(files, root.parent)}
+        return dict(_project_fingerprint())
     fn = getattr(registry, "_REGISTRY", {}).get(factory)
     module = sys.modules.get(getattr(fn, "__module__", "") or "")
     out: dict[str, Any] = {"version": source.get("version", ""), "sha256": None}
