@@ -340,16 +340,29 @@ def test_json_stays_json_when_a_plugin_prints(tmp_path):
         assert "printer: deciding" in err
 
 
-def test_kill_9_of_the_driver_as_its_first_worker_spawns_leaves_no_worker(tmp_path):
+@pytest.mark.parametrize("delay_s", [0.0, 0.05, 0.1, 0.2, 0.4])
+def test_kill_9_of_the_driver_as_its_first_worker_spawns_leaves_no_worker(tmp_path, delay_s):
     """The worker set its death signal only after its start: a driver killed in between left
     workers (ppid 1) that ran their trials into the unlocked folder."""
     args = ["run", "--trials", "4", "--policies", "nearest", "--map-sizes", "40", "--workers", "2"]
     proc = _start(args, tmp_path, "r")
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not _children(proc.pid) - {proc.pid}:
-        time.sleep(0.005)
+
+    def worker_started() -> bool:  # a spawned worker, not multiprocessing's resource tracker
+        for pid in _children(proc.pid):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"spawn_main" in cmd and b"resource_tracker" not in cmd:
+                return True
+        return False
+
+    while time.monotonic() < deadline and not worker_started():
+        time.sleep(0.002)
+    time.sleep(delay_s)  # the worker is importing, before (or just after) it sets its death signal
     os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate()
+    proc.wait()  # not communicate(): a surviving worker holds the pipes open
     left = _left(set(_session_pids(proc.pid)), grace_s=30)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
