@@ -91,7 +91,8 @@ class RunPlan:
     longest paper-profile trial measured on the project's 2-core machine is random at 100 m, 149 s
     (docs/reproducing.md), and the largest ``--workers`` allowed (4 per core) makes a trial up to
     about 4 times slower: 1800 s leaves 3 times that margin, yet stops a stuck trial well within a
-    long run."""
+    long run. (Measured again at load 5-9 on the 2 cores: random's 100 m trial 0, which runs to
+    the 5000-step cap, took 328 s with its recording.)"""
     code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
 
     @property
