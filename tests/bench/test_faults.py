@@ -370,7 +370,8 @@ def test_kill_9_of_the_driver_as_its_first_worker_spawns_leaves_no_worker(tmp_pa
     assert not list((tmp_path / "r").rglob("*.rrd"))
 
 
-def test_sigint_while_workers_are_replaced_prints_no_traceback(tmp_path):
+@pytest.mark.parametrize("delay_s", [0.0, 0.1, 0.3, 0.6, 1.0])
+def test_sigint_while_workers_are_replaced_prints_no_traceback(tmp_path, delay_s):
     args = ["run", "--trials", "6", "--policies", "killer_all", "--map-sizes", "40", "--workers", "2",
             "--no-record"]
     proc = _start(args, tmp_path, "r", **HOSTILE)
@@ -382,6 +383,7 @@ def test_sigint_while_workers_are_replaced_prints_no_traceback(tmp_path):
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
+    time.sleep(delay_s)
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
