@@ -212,19 +212,26 @@ class _Worker:
     """One worker process of the local executor, its pipe, and the job it runs."""
 
     def __init__(self) -> None:
-        parent, child = mp.Pipe(duplex=True)
+        self.conn, self._child = mp.Pipe(duplex=True)
         ctx: Any = worker_context()
-        self.proc = ctx.Process(target=worker_main, args=(child, os.getpid()), name="explore-bench-worker")
-        self.proc.start()
-        child.close()
-        self.conn = parent
+        self.proc = ctx.Process(target=worker_main, args=(self._child, os.getpid()), name="explore-bench-worker")
         self.ready = False
         self.job: Any = None
         self.started = 0.0
         self.count = 0
 
+    def start(self) -> None:
+        """Start the process (call it once the worker is in the pool: a signal that lands as the
+        process starts must find it there, or it would be left waiting for its first job while
+        multiprocessing's exit handler waits for it)."""
+        self.proc.start()
+        self._child.close()
+
     def kill(self) -> None:
         """SIGKILL the worker's process group (the worker and what it started), then reap it."""
+        if getattr(self.proc, "_popen", None) is None:  # never started
+            self.conn.close()
+            return
         pid = self.proc.pid
         if pid is not None and self.proc.exitcode is None:
             try:
@@ -241,9 +248,9 @@ class _Worker:
         """Ask an idle worker to end (it kills its own group), then reap it."""
         try:
             self.conn.send(None)
-        except OSError:
+            self.proc.join(5.0)
+        except (OSError, AssertionError):  # gone already, or never started
             pass
-        self.proc.join(5.0)
         self.kill()
 
 
@@ -285,8 +292,10 @@ class LocalExecutor:
         failed_starts = 0
 
         def spawn() -> None:
+            w = _Worker()
+            pool.append(w)
             with thread_env():
-                pool.append(_Worker())
+                w.start()
 
         def read(w: _Worker) -> None:
             nonlocal failed_starts
