@@ -535,7 +535,10 @@ def test_a_killed_view_leaves_no_server_listening(base_run):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert left == [], "the rerun server outlived its killed view"
-    assert viewer.port_is_free(web) and viewer.port_is_free(grpc)
+    deadline = time.monotonic() + 5  # a killed process's other threads may still be closing its sockets
+    while (viewer._listening(web) or viewer._listening(grpc)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not viewer._listening(web) and not viewer._listening(grpc)  # nothing answers on its ports
 
 
 # -- damaged files of a finished run ------------------------------------------------------------------
