@@ -148,17 +148,28 @@ def project_version() -> str:
     return version
 
 
+def hash_files(files: list[Path], root: Path) -> str:
+    """SHA-256 over ``files`` by their path relative to ``root`` and their content (a file that
+    cannot be read is left out): the one code-identity hash (the science core's, a plugin's)."""
+    h = hashlib.sha256()
+    for f in sorted(files):
+        try:
+            data = f.read_bytes()
+        except OSError:
+            continue
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + hashlib.sha256(data).digest())
+    return h.hexdigest()
+
+
 @functools.cache
 def core_fingerprint() -> str:
-    """SHA-256 over the science core's sources (``explore/**/*.py``, by relative path and content;
-    not the shipped weights): it changes with any edit there, numbers-changing or not."""
+    """The science core's identity: ``hash_files`` over every file of ``explore/`` (sources and the
+    shipped weights, which decide the learned policies' trials): it changes with any edit there,
+    numbers-changing or not."""
     import explore
 
     root = Path(explore.__file__).resolve().parent
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
+    return hash_files([f for f in root.rglob("*") if f.is_file() and "__pycache__" not in f.parts], root)
 
 
 def versions() -> dict[str, str]:
