@@ -31,13 +31,9 @@ import numpy as np
 
 from bench.errors import DiskFull, Interrupted, UsageError, is_disk_full, one_line
 from bench.executors import (
-    EXECUTORS,
-    RAY_MISSING,
     Executor,
     available_cores,
-    check_address,
     make_executor,
-    ray_available,
 )
 from bench.files import hash_files, versions
 from bench.parse import (
@@ -51,6 +47,7 @@ from bench.parse import (
     read_config_file,
     toml_value,
 )
+from bench.requests import ExecutorRequest
 from bench.store import RunFolder, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
 from bench.worker import PLUGINS_ENV, PluginError, load_plugins, note_stop
@@ -65,8 +62,6 @@ __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "po
 MAX_TRIALS = 100_000
 MAX_SPECS = 1_000_000
 MAX_MAP_SIZE = 1000.0
-#: Workers beyond this many per core are refused (trials are CPU-bound).
-MAX_WORKERS_PER_CORE = 4
 #: The signals that stop a run cleanly.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -317,26 +312,10 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         sizes.append(size)
     root = parse_seed(seed)
     timeout_s = RunPlan.trial_timeout_s if trial_timeout is None else _parse_timeout(trial_timeout)
-    if executor not in EXECUTORS:
-        raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if workers is not None:
-        cap = None if executor == "ray" else MAX_WORKERS_PER_CORE * available_cores()
-        n_workers: int | None = parse_int(workers, "--workers", 1)
-        if cap is not None and n_workers is not None and n_workers > cap:
-            raise UsageError(f"--workers {n_workers} is more than {MAX_WORKERS_PER_CORE} per core "
-                             f"({available_cores()} cores here, at most {cap})")
-    else:  # Ray: as many trials in flight as the cluster has CPUs
-        n_workers = None if executor == "ray" else available_cores()
-    if address is not None and executor != "ray":
-        raise UsageError(f"--address is for --executor ray, not {executor}")
-    if executor == "ray":
-        if not ray_available():
-            raise UsageError(RAY_MISSING)
-        if address is not None:
-            try:
-                check_address(address)
-            except ValueError as exc:
-                raise UsageError(str(exc)) from None
+    # the executor's checks have one home, shared with dataset, DAgger rollouts and reproduce
+    executor_request = ExecutorRequest(executor, parse_int(workers, "--workers", 1) if workers is not None else None,
+                                       address)
+    n_workers = executor_request.n_workers  # Ray: as many trials in flight as the cluster has CPUs
     if em_mode is not None and em_mode not in ("belief", "oracle"):
         raise UsageError(f"--em-mode must be belief or oracle, got {em_mode!r}")
     layers = []

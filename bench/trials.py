@@ -224,7 +224,7 @@ class TrialJob:
         the ones the worker ran before it)."""
         from bench.worker import peak_rss_mb
 
-        result = run_job(self)
+        result = run_trial_job(self)
         result.summary["worker_peak_rss_mb"] = round(peak_rss_mb(), 1)
         return result
 
@@ -248,7 +248,7 @@ class TrialJob:
         return result
 
 
-def run_job(job: TrialJob) -> TrialResult:
+def run_trial_job(job: TrialJob) -> TrialResult:
     """Run one spec to its end (in a worker or in this process). Never raises for a failing trial:
     the failure comes back as a result with status "failed" (and the partial recording, if any, is
     still written, ending with an ERROR log line). The recording is verified before the trial

@@ -35,6 +35,7 @@ from urllib.parse import quote
 import numpy as np
 
 from bench.errors import UsageError
+from bench.files import atomic_path
 from bench.palette import BLUE, GREEN, ORANGE
 
 #: rerun's own default ports (web page, gRPC proxy): used when free, so that a printed URL and an
@@ -599,10 +600,8 @@ def screenshot(files: Sequence[Path], out: Path, *, viewport: tuple[int, int] = 
     finally:
         server.stop()
         server.log.unlink(missing_ok=True)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    Image.fromarray(shot.rgb).save(tmp, format="PNG", optimize=True)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:  # the one atomic-write rule (bench/files.py)
+        Image.fromarray(shot.rgb).save(tmp, format="PNG", optimize=True)
     if not shot.ready:
         raise RuntimeError(f"the viewer did not show the recording within {timeout_s:g} s "
                            f"(last screenshot written to {out})")

@@ -215,7 +215,6 @@ def test_failed_trial_is_isolated(failing_run):
 
 
 def test_report_lists_failed_trial_as_missing(failing_run, tmp_path):
-    pytest.importorskip("bench.report", reason="explore-bench report has not landed")
     _, path = failing_run
     rep = invoke("report", str(path), "--out", str(tmp_path / "report"), "--no-rrd")
     assert rep.exit_code == 0, rep.stderr
