@@ -35,6 +35,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -216,6 +217,28 @@ def blueprint(lo: float, hi: float) -> rrb.Blueprint:
     )
 
 
+def recording_bytes(application_id: str, recording_id: str, send: Callable[[rr.RecordingStream], None]) -> bytes:
+    """The RRD bytes of a recording that ``send`` logs into a fresh stream held in memory
+    (``memory_recording``): no file sink, so nothing here waits on a disk (docs/design.md, "The run
+    folder"). Every ``.rrd`` of the project (trial recordings, report.rrd) is made this way."""
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    try:
+        memory = rec.memory_recording()
+        send(rec)
+        return memory.drain_as_bytes()  # before disconnect, which drops what the sink holds
+    finally:
+        rec.disconnect()
+
+
+def write_recording(path: Path, data: bytes) -> None:
+    """Write RRD ``data`` to ``path`` by the one atomic-write rule (a full disk is our own write's
+    ENOSPC, at once), verified (``verify_rrd``) before it is renamed into place."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        verify_rrd(tmp)
+
+
 class Recorder:
     """Episode observer that writes one Rerun recording to ``path`` when the trial ends.
 
@@ -342,18 +365,13 @@ class Recorder:
         if error is not None:
             self.log.append((self.steps[-1] if self.steps else 0, None, "ERROR", f"trial failed: {error}"))
         data = self.encode(error)
-        with atomic_path(self.path) as tmp:
-            with open(tmp, "wb") as f:
-                f.write(data)
-            verify_rrd(tmp)
+        write_recording(self.path, data)
         self.sha256 = hashlib.sha256(data).hexdigest()
         self.time_s += time.perf_counter() - t0
 
     def encode(self, error: str | None = None) -> bytes:
         """The whole recording as RRD bytes (blueprint, properties, every entity, the footer)."""
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        try:
-            memory = rec.memory_recording()
+        def send(rec: rr.RecordingStream) -> None:
             lo, hi = self._bounds()
             rec.send_blueprint(blueprint(lo, hi))
             rec.send_recording_name(self.recording_name)
@@ -362,9 +380,8 @@ class Recorder:
             self._send_steps(rec)
             self._send_decisions(rec)
             self._send_log(rec)
-            return memory.drain_as_bytes()  # before disconnect, which drops what the sink holds
-        finally:
-            rec.disconnect()
+
+        return recording_bytes(APPLICATION_ID, self.recording_id, send)
 
     def finish(self) -> str | None:
         """The SHA-256 of the written recording (after the episode ended), or None."""

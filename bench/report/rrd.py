@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.files import atomic_path
-from bench.recorder import verify_rrd
+from bench.recorder import recording_bytes, write_recording
 from bench.report.aggregate import axis_grid, curve, summarize
 from bench.report.load import ReportData
 from bench.report.spec import APPLICATION_ID, CURVES
@@ -23,36 +22,29 @@ def write_rrd(data: ReportData, path: Path) -> None:
 
     names = ",".join(sorted(r["name"] for r in data.runs))
     rec_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"explore-bench-report|{names}"))
-    with atomic_path(path) as tmp:
-        _write(rr, data, names, rec_id, tmp)
-        verify_rrd(tmp)
+    write_recording(path, recording_bytes(APPLICATION_ID, rec_id, lambda rec: _send(rr, data, names, rec)))
 
 
-def _write(rr, data: ReportData, names: str, rec_id: str, tmp: Path) -> None:
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rec_id)
-    try:
-        rec.save(tmp)
-        rec.send_recording_name(f"report over {names}")
-        for size in data.sizes:
-            for by, timeline in (("step", "step"), ("distance", "distance_cm")):
-                grid = axis_grid(data, size, by)
-                seq = grid.astype(np.int64) if by == "step" else np.round(grid * 100).astype(np.int64)
-                seq, first = np.unique(seq, return_index=True)
-                for metric, _ in CURVES:
-                    for pol in data.policies(size):
-                        cv = curve(data, size, pol, metric, by, grid)
-                        if cv is None:
-                            continue
-                        base = f"curves/{size:g}m/{metric}/by_{by}/{pol}"
-                        for part, vals in (("mean", cv.mean), ("low", cv.low), ("high", cv.high)):
-                            rec.send_columns(f"{base}/{part}", indexes=[rr.TimeColumn(timeline, sequence=seq)],
-                                             columns=rr.Scalars.columns(scalars=np.asarray(vals, float)[first]))
-        for row in summarize(data):
-            base = f"decision_time/{row.policy}"
-            m = row.stats["decision_time_mean_s"][0]
-            rec.set_time("map_size_m", sequence=int(round(row.map_size)))
-            for part, v in (("mean", m), ("median", row.decision_median_s), ("p90", row.decision_p90_s)):
-                if math.isfinite(v):
-                    rec.log(f"{base}/{part}", rr.Scalars(float(v)))
-    finally:
-        rec.disconnect()
+def _send(rr, data: ReportData, names: str, rec) -> None:
+    rec.send_recording_name(f"report over {names}")
+    for size in data.sizes:
+        for by, timeline in (("step", "step"), ("distance", "distance_cm")):
+            grid = axis_grid(data, size, by)
+            seq = grid.astype(np.int64) if by == "step" else np.round(grid * 100).astype(np.int64)
+            seq, first = np.unique(seq, return_index=True)
+            for metric, _ in CURVES:
+                for pol in data.policies(size):
+                    cv = curve(data, size, pol, metric, by, grid)
+                    if cv is None:
+                        continue
+                    base = f"curves/{size:g}m/{metric}/by_{by}/{pol}"
+                    for part, vals in (("mean", cv.mean), ("low", cv.low), ("high", cv.high)):
+                        rec.send_columns(f"{base}/{part}", indexes=[rr.TimeColumn(timeline, sequence=seq)],
+                                         columns=rr.Scalars.columns(scalars=np.asarray(vals, float)[first]))
+    for row in summarize(data):
+        base = f"decision_time/{row.policy}"
+        m = row.stats["decision_time_mean_s"][0]
+        rec.set_time("map_size_m", sequence=int(round(row.map_size)))
+        for part, v in (("mean", m), ("median", row.decision_median_s), ("p90", row.decision_p90_s)):
+            if math.isfinite(v):
+                rec.log(f"{base}/{part}", rr.Scalars(float(v)))

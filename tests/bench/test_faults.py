@@ -635,3 +635,21 @@ def test_a_run_folder_from_before_a_new_metric_still_resumes_and_reports(base_co
     assert all(v is not None for v in redone) and all(v is None for v in old)
     rep = invoke("report", str(base_copy), "--out", str(tmp_path / "rep"), "--no-rrd")
     assert rep.exit_code == 0, rep.stderr
+
+
+def test_report_rrd_onto_a_full_disk_fails_at_once_and_leaves_no_file(base_run, tmp_path):
+    """report.rrd went through the SDK's file sink, which can wait for ever on a full disk; it is
+    made in memory and written by the atomic writer like every recording (bench.recorder)."""
+    mnt = tmp_path / "disk"
+    _mount_tmpfs(mnt, "256k")
+    try:
+        (mnt / "filler").write_bytes(b"\0" * (256 * 1024 - 4096))  # what is left cannot hold report.rrd
+        code = ("import errno, sys\nfrom bench.report.load import load_runs\nfrom bench.report.rrd import write_rrd\n"
+                f"data = load_runs([{str(base_run.path)!r}])\n"
+                f"try:\n    write_rrd(data, __import__('pathlib').Path({str(mnt / 'report.rrd')!r}))\n"
+                "except OSError as exc:\n    sys.exit(7 if exc.errno == errno.ENOSPC else 8)\n")
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 7, done.stderr
+        assert sorted(p.name for p in mnt.iterdir()) == ["filler"]  # no partial or temporary file
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
