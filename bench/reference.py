@@ -61,6 +61,8 @@ ROWS_PER_TRIAL = 200
 #: frontier choice moves the values by 1e-3 or more (and usually the step count, compared exactly).
 #: Float32-stored step columns are compared at float32.
 SPOT_TRIALS = 2
+#: The baselines a spot-check reruns first, cheapest first: no forward simulation, no network.
+CHEAP_BASELINES = ("nearest", "random")
 RTOL = 1e-6
 ATOL = 1e-9
 #: Columns of the trials table that are not compared: wall-clock, where files went, why it failed.
@@ -497,7 +499,9 @@ class Pairing:
 
     def baseline(self) -> str:
         """The reference policy to rerun: built by its own registered name, finished in trials
-        0..SPOT_TRIALS-1 at every size, the least mean wall time over the reference's trials."""
+        0..SPOT_TRIALS-1 at every size; the first of ``CHEAP_BASELINES`` that qualifies, else the
+        least mean wall time over the reference's trials (so the choice does not depend on how loaded
+        the machine that built the reference was, whenever a cheap baseline is there)."""
         import pyarrow.parquet as pq
 
         from explore.registry import policy_names
@@ -513,7 +517,10 @@ class Pairing:
             done = {(r["map_size"], r["trial"]) for r in rows if r["status"] == "done"}
             if any((s, k) not in done for s in self.part.sizes for k in range(min(SPOT_TRIALS, self.part.trials))):
                 continue
-            wall = sum(r["wall_time_s"] or 0.0 for r in rows) / max(1, len(rows))
+            if pol in CHEAP_BASELINES:
+                wall = -1.0 - (len(CHEAP_BASELINES) - CHEAP_BASELINES.index(pol))  # before any timed one
+            else:
+                wall = sum(r["wall_time_s"] or 0.0 for r in rows) / max(1, len(rows))
             if best is None or wall < best[0]:
                 best = (wall, pol)
         if best is None:

@@ -108,7 +108,7 @@ def check_listing(stdout: str, expected: dict[str, str]) -> None:
     """The ``policies`` listing: one line per policy, a name and its source in two columns aligned on
     the longest name (whatever it is), every built-in listed; ``expected`` maps names to the start of
     their sources."""
-    from explore.registry import policy_names
+    from explore.registry import _BUILT_IN
 
     lines = stdout.splitlines()
     rows = dict(line.split(None, 1) for line in lines)
@@ -119,7 +119,7 @@ def check_listing(stdout: str, expected: dict[str, str]) -> None:
         assert rows[name] == "built-in", stdout
     for name, source in expected.items():
         assert rows[name].startswith(source), stdout
-    assert set(policy_names()) <= set(rows)
+    assert _BUILT_IN <= set(rows)  # (this process may hold policies other tests registered)
 
 
 def test_the_listing_checks_hold_with_a_long_named_plugin_installed(tmp_path):

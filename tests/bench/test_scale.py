@@ -394,3 +394,24 @@ def test_throughput_benchmark_runs_and_rejects_bad_input(tmp_path, capsys):
     assert row["label"] == "local1-0" and row["failed"] == 0 and row["trials"] == 1
     assert row["wall_s"] > 0 and row["sum_trial_wall_s"] > 0 and row["worker_peak_rss_mb"] > 100
     assert json.loads((tmp_path / "local1-0" / "manifest.json").read_text())["counts"] == {"done": 1}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SLOW, reason=SLOW_REASON)
+@pytest.mark.skipif(not ray_available(), reason=NO_RAY)
+def test_a_trial_past_its_time_limit_fails_on_ray_too(tmp_path):
+    """--trial-timeout on the Ray executor (a local Ray for the run): the late trial is cancelled
+    with force, recorded 'timed out after N s', and the others finish. On Ray the time counts from
+    the task's submission, so a new Ray worker's start (imports, numba warm-up: 6 s was too little
+    under load, every trial timed out) counts too: the limit here leaves room for it."""
+    env = {**os.environ, "EXPLORE_BENCH_PLUGINS": "tests.bench.hostile_policy"}
+    done = subprocess.run([sys.executable, "-m", "bench.cli", "run", "--trials", "3", "--policies", "nearest,sleeper",
+                           "--map-sizes", "40", "--executor", "ray", "--workers", "2", "--no-record",
+                           "--trial-timeout", "45", "--out", str(tmp_path), "--name", "r"],
+                          cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 1, done.stderr
+    m = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    status = {e["key"]: (e["status"], e.get("error")) for e in m["trials"]}
+    assert status.pop("40m/trial1/sleeper") == ("failed", "timed out after 45 s")
+    assert {s for s, _ in status.values()} == {"done"}, status
