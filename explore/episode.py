@@ -79,7 +79,7 @@ class TrialState:
         t1 = time.perf_counter()
         marg = slam.marginals()
         t2 = time.perf_counter()
-        vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks)
+        vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks, previous=self.vmap)
         t3 = time.perf_counter()
         self.marginals, self.vmap = marg, vmap
         est, true = slam.pose, self.sim.pose

@@ -1,6 +1,12 @@
 """The virtual map: occupancy probabilities and virtual-landmark covariances (docs/algorithm.md §3).
 
-Both are rebuilt from scratch from the current SLAM estimate at every step.
+Both follow from the current SLAM estimate and marginals at every step. The views of a cell are
+fused in trajectory order, so when every pose of the previous map's trajectory kept its estimate and
+marginal bit for bit (a step in which iSAM2 moved no old estimate and no re-observation touched the
+old marginals: about two steps in three of a long 100 m trial), ``build_virtual_map(...,
+previous=map)`` continues the fusion from that map's state with the new poses alone; that is the
+same sequence of floating-point operations as the rebuild from scratch, so the result is bit for bit
+the same (tests/explore/test_virtual_map.py checks it step by step). Any other step is rebuilt.
 
 Occupancy (§3.2). The lab code applies, per pose in trajectory order and per cell in the sensor
 footprint, an occupied hit when the cell's log-odds is positive and a free hit otherwise, clamping
@@ -19,13 +25,25 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 
 from explore.config import Config
 from explore.geometry import Grid
+
+
+@dataclass(frozen=True)
+class _Fusion:
+    """What a later map needs to continue the fusion from this one: the poses and marginals the map
+    was built from (arrays that are replaced, never mutated), the cells updated by at least one
+    view, and the scalar arguments of the kernel (continuing needs the same ones)."""
+
+    poses: np.ndarray
+    pose_cov: np.ndarray
+    updated: np.ndarray
+    args: tuple
 
 
 @dataclass(frozen=True)
@@ -39,6 +57,7 @@ class VirtualMap:
     cov_trace: np.ndarray
     views: np.ndarray
     explored: float
+    fusion: _Fusion | None = field(default=None, repr=False, compare=False)
 
     def cov(self) -> np.ndarray:
         """Virtual-landmark covariances (C, 2, 2)."""
@@ -76,7 +95,7 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
     """Views per cell (occupancy footprint) and the fused information per cell (E-step).
 
     poses (P, 3), pose_cov (P, 3, 3), stencil (S, 2) of (di, dj); skip_cells (C,) bool cells the
-    E-step leaves alone. Returns views (C,) int64 and info (C, 2, 2)."""
+    E-step leaves alone. Returns views (C,) int64, info (C, 2, 2) and updated (C,) bool."""
     C = n * n
     views = np.zeros(C, dtype=np.int64)
     info = np.empty((C, 2, 2))
@@ -86,7 +105,16 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
         info[c, 1, 0] = 0.0
         info[c, 1, 1] = info0
     updated = np.zeros(C, dtype=np.bool_)
-    for p in range(poses.shape[0]):
+    _fuse(poses, pose_cov, 0, n, min_xy, res, stencil, max_range, min_range, bearing_limit, var_b, var_r,
+          skip_cells, replace_prior, views, info, updated)
+    return views, info, updated
+
+
+@numba.njit(cache=True)
+def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range, bearing_limit,
+          var_b, var_r, skip_cells, replace_prior, views, info, updated):  # pragma: no cover - compiled
+    """In place: the views of poses[start:] added to views, info and updated, in trajectory order."""
+    for p in range(start, poses.shape[0]):
         px, py, th = poses[p, 0], poses[p, 1], poses[p, 2]
         ct, st = math.cos(th), math.sin(th)
         S = pose_cov[p]
@@ -159,7 +187,6 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
             info[c, 0, 1] = v01
             info[c, 1, 0] = v01
             info[c, 1, 1] = w * a11 + (1.0 - w) * l11
-    return views, info
 
 
 def occupancy_logodds(cfg: Config, grid: Grid, landmarks: np.ndarray, views: np.ndarray) -> np.ndarray:
@@ -181,23 +208,60 @@ def explored_fraction(cfg: Config, grid: Grid, prob: np.ndarray) -> float:
 
 
 def build_virtual_map(cfg: Config, grid: Grid, poses: np.ndarray, pose_cov: np.ndarray,
-                      landmarks: np.ndarray) -> VirtualMap:
+                      landmarks: np.ndarray, previous: VirtualMap | None = None) -> VirtualMap:
     """Rebuild occupancy and virtual landmarks from poses (P, 3), their marginals (P, 3, 3) and the
-    landmark estimates (M, 2)."""
+    landmark estimates (M, 2). ``previous``: the map of an earlier step of the same trajectory; where
+    its poses and marginals are a bit-for-bit prefix of these, its fusion is continued with the new
+    poses (module doc), the same result as without it."""
     s, m = cfg.sensor, cfg.map
     stencil = _stencil(grid, s.max_range)
-    no_skip = np.zeros(grid.size, dtype=np.bool_)
-    args = (np.ascontiguousarray(poses, dtype=float), np.ascontiguousarray(pose_cov, dtype=float), grid.n,
-            grid.min_xy, grid.resolution, stencil, s.max_range, s.min_range, s.bearing_limit,
-            s.sigma_bearing ** 2, s.sigma_range ** 2, 1.0 / m.sigma0 ** 2)
-    views, info = _rebuild(*args, no_skip, m.first_view_replaces_prior)
-    logodds = occupancy_logodds(cfg, grid, landmarks, views)
-    prob = 1.0 / (1.0 + np.exp(-logodds))
-    if m.estep_skip_free:
-        views, info = _rebuild(*args, prob < m.explored_low, m.first_view_replaces_prior)
+    poses = np.ascontiguousarray(poses, dtype=float)
+    pose_cov = np.ascontiguousarray(pose_cov, dtype=float)
+    consts = (grid.n, grid.min_xy, grid.resolution, stencil, s.max_range, s.min_range, s.bearing_limit,
+              s.sigma_bearing ** 2, s.sigma_range ** 2)
+    info0 = 1.0 / m.sigma0 ** 2
+    fusion = None
+    if m.estep_skip_free:  # the skipped cells depend on the final occupancy: two full passes
+        views, info, _ = _rebuild(poses, pose_cov, *consts, info0, np.zeros(grid.size, dtype=np.bool_),
+                                  m.first_view_replaces_prior)
+        prob = _probability(cfg, grid, landmarks, views)
+        views, info, _ = _rebuild(poses, pose_cov, *consts, info0, prob < m.explored_low,
+                                  m.first_view_replaces_prior)
+    else:
+        key = consts[:3] + consts[4:] + (info0, m.first_view_replaces_prior)
+        start = _continuable(previous, grid, key, poses, pose_cov)
+        no_skip = np.zeros(grid.size, dtype=np.bool_)
+        if start:
+            assert previous is not None and previous.fusion is not None
+            views, info, updated = previous.views.copy(), previous.info.copy(), previous.fusion.updated.copy()
+            _fuse(poses, pose_cov, start, *consts, no_skip, m.first_view_replaces_prior, views, info, updated)
+        else:
+            views, info, updated = _rebuild(poses, pose_cov, *consts, info0, no_skip, m.first_view_replaces_prior)
+        prob = _probability(cfg, grid, landmarks, views)
+        fusion = _Fusion(poses, pose_cov, updated, key)
     det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] ** 2
     cov_trace = (info[:, 0, 0] + info[:, 1, 1]) / det
-    return VirtualMap(grid, prob, info, cov_trace, views, explored_fraction(cfg, grid, prob))
+    return VirtualMap(grid, prob, info, cov_trace, views, explored_fraction(cfg, grid, prob), fusion)
+
+
+def _probability(cfg: Config, grid: Grid, landmarks: np.ndarray, views: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-occupancy_logodds(cfg, grid, landmarks, views)))
+
+
+def _continuable(previous: VirtualMap | None, grid: Grid, key: tuple, poses: np.ndarray,
+                 pose_cov: np.ndarray) -> int:
+    """The number of poses of ``previous`` to continue from (0: rebuild): all of them, where its
+    poses and marginals are bit for bit the first ones of these and it was built with the same
+    kernel arguments."""
+    if previous is None or previous.fusion is None or previous.fusion.args != key or previous.grid != grid:
+        return 0
+    f = previous.fusion
+    k = f.poses.shape[0]
+    if k == 0 or k > poses.shape[0]:
+        return 0
+    if not (np.array_equal(f.poses, poses[:k]) and np.array_equal(f.pose_cov, pose_cov[:k])):
+        return 0
+    return k
 
 
 @functools.lru_cache(maxsize=16)

@@ -171,3 +171,99 @@ def test_explored_fraction_counts_inner_cells(mid_trial_state):
     done = ((vm.prob < 0.49) | (vm.prob > 0.6)) & grid.inner_mask
     assert vm.explored == pytest.approx(done.sum() / 400)
     assert grid.n_inner == 400
+
+
+def _random_frontier_trial(profile, size, trial, n_steps, on_step):
+    """A random-frontier trial through ``TrialState.step`` (which continues the last map's fusion),
+    calling ``on_step(state, previous_map)`` after every step."""
+    from explore.episode import start_trial
+    from explore.planner import plan
+    from explore.seeds import TrialSeeds
+
+    seeds = TrialSeeds(3, size, trial)
+    state, _, _ = start_trial(make_config(profile, size), seeds)
+    rng = seeds.policy_rng("random")
+    steps = 0
+    while steps < n_steps and state.done_reason() is None:
+        cands = state.candidates()
+        if len(cands) == 0:
+            break
+        for u in plan(state.cfg, state.slam.pose, cands.positions[int(rng.integers(len(cands)))]):
+            previous = state.vmap
+            state.step(u, "policy", 0)
+            on_step(state, previous)
+            steps += 1
+            if state.done_reason() is not None or steps >= n_steps:
+                break
+    return steps
+
+
+@pytest.mark.parametrize("profile,size,trial", [("paper", 40, 0), ("lab", 40, 1)])
+def test_continued_fusion_equals_the_rebuild_bit_for_bit(profile, size, trial):
+    """Every step's map (continued from the last one where its trajectory and marginals are a
+    bit-for-bit prefix) equals the rebuild from scratch in every array, and both kinds of step
+    occurred."""
+    kinds = {"continued": 0, "rebuilt": 0}
+
+    def check(state, previous):
+        slam, marg, vm = state.slam, state.marginals, state.vmap
+        full = build_virtual_map(state.cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+        for name in ("prob", "info", "cov_trace", "views"):
+            np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
+        assert vm.explored == full.explored
+        np.testing.assert_array_equal(vm.fusion.updated, full.fusion.updated)
+        k = previous.fusion.poses.shape[0]
+        prefix = (np.array_equal(previous.fusion.poses, slam.poses[:k])
+                  and np.array_equal(previous.fusion.pose_cov, marg.pose_cov[:k]))
+        kinds["continued" if prefix else "rebuilt"] += 1
+
+    steps = _random_frontier_trial(profile, size, trial, 400, check)
+    assert steps >= 150
+    assert kinds["continued"] >= 0.2 * steps and kinds["rebuilt"] >= 10, kinds
+
+
+def test_a_map_whose_prefix_moved_is_rebuilt(mid_trial_state):
+    """A previous map whose trajectory or marginals differ from this one's prefix by one ulp, or
+    that was built on another grid, is not continued: the result is the rebuild's."""
+    state = mid_trial_state
+    slam, cov = state.slam, state.slam.marginals().pose_cov
+    cfg, grid = state.cfg, state.grid
+    k = slam.n_poses - 5
+    full = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks)
+    poses_moved = slam.poses[:k].copy()
+    poses_moved[k // 2, 0] = np.nextafter(poses_moved[k // 2, 0], np.inf)
+    cov_moved = cov[:k].copy()
+    cov_moved[3, 1, 1] = np.nextafter(cov_moved[3, 1, 1], np.inf)
+    stale = [build_virtual_map(cfg, grid, poses_moved, cov[:k], slam.landmarks),
+             build_virtual_map(cfg, grid, slam.poses[:k], cov_moved, slam.landmarks)]
+    other_cfg = make_config(cfg.profile, 60)
+    stale.append(build_virtual_map(other_cfg, Grid.from_config(other_cfg), slam.poses[:k], cov[:k], slam.landmarks))
+    for prev in stale:
+        vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks, previous=prev)
+        for name in ("prob", "info", "cov_trace", "views"):
+            np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
+    # the untouched prefix is continued, to the same arrays
+    prev = build_virtual_map(cfg, grid, slam.poses[:k], cov[:k], slam.landmarks)
+    vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks, previous=prev)
+    for name in ("prob", "info", "cov_trace", "views"):
+        np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
+    assert prev.views.sum() < vm.views.sum()  # the previous map's arrays were not written to
+
+
+def test_skip_free_e_step_ignores_the_previous_map(mid_trial_state):
+    """With ``estep_skip_free`` the skipped cells depend on the final occupancy, so no fusion is
+    continued: the map equals the two-pass rebuild and carries nothing to continue from."""
+    from dataclasses import replace
+
+    state = mid_trial_state
+    slam, cov = state.slam, state.slam.marginals().pose_cov
+    cfg = replace(state.cfg, map=replace(state.cfg.map, estep_skip_free=True))
+    k = slam.n_poses - 5
+    prev = build_virtual_map(state.cfg, state.grid, slam.poses[:k], cov[:k], slam.landmarks)
+    vm = build_virtual_map(cfg, state.grid, slam.poses, cov, slam.landmarks, previous=prev)
+    full = build_virtual_map(cfg, state.grid, slam.poses, cov, slam.landmarks)
+    np.testing.assert_array_equal(vm.info, full.info)
+    np.testing.assert_array_equal(vm.prob, full.prob)
+    assert vm.fusion is None
+    plain = build_virtual_map(state.cfg, state.grid, slam.poses, cov, slam.landmarks)
+    assert not np.array_equal(full.info, plain.info)  # the skip made a difference here
