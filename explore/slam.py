@@ -48,6 +48,11 @@ from explore.robot import Measurements
 #: measured over long runs without a refresh is in docs/performance.md).
 REFRESH_STEPS = 200
 
+#: A step that relinearised nothing reads from gtsam only the variables whose delta changed
+#: (``Slam._read_changed``), unless more than this fraction of them changed: then reading the whole
+#: estimate at once is cheaper than key by key.
+PARTIAL_READ_FRACTION = 0.25
+
 
 class SlamError(RuntimeError):
     """A gtsam failure inside a trial, with the state it happened in."""
@@ -468,6 +473,12 @@ class Slam:
         self.poses = np.empty((0, 3))
         self.landmarks = np.empty((0, 2))
         self._marginals: Marginals | None = None
+        # the estimate (gtsam Values, updated in place where only a few variables changed) and
+        # iSAM2's delta of the last read (Slam._read_changed)
+        self._estimate: gtsam.Values | None = None
+        self._delta: np.ndarray | None = None
+        self.estimate_reads_full = 0  # steps that read the whole estimate / only what changed
+        self.estimate_reads_partial = 0
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         pose0 = np.asarray(prior_pose, dtype=float)
         self._prior_factor = gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*pose0), self._prior_noise)
@@ -507,28 +518,91 @@ class Slam:
         rebuilt = False
         try:
             result = self.isam.update(graph, values)
-            est = self.isam.calculateEstimate()
+            flagged = result.getVariablesRelinearized() > 0
+            # this step's measurements are the last graph.size() - 1 (after the prior or the odometry)
+            seen = self.meas_landmark[len(self.meas_landmark) - (graph.size() - 1):]
+            ids = np.array(sorted(known.union(seen)), dtype=np.int64)
+            read = None if flagged or self._delta is None else self._read_changed(ids, n_poses)
+            if read is None:
+                read = self._read_all()
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
-            if "Indeterminate" not in str(exc) or self._qr or not hasattr(self, "_estimate"):
+            if "Indeterminate" not in str(exc) or self._qr or self._estimate is None:
                 raise SlamError(
                     f"gtsam iSAM2 update failed at pose {n_poses - 1} "
                     f"({n_poses} poses, {self.n_landmarks} landmarks): {exc}"
                 ) from exc
-            result, est = self._rebuild_with_qr(values, n_poses, exc)
-            rebuilt = True
-        self._estimate = est
-        self.poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
-        self.landmarks = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
+            result, self._estimate = self._rebuild_with_qr(values, n_poses, exc)
+            rebuilt = flagged = True
+            ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
+            read = self._read_all()
+        self.poses, self.landmarks, self._delta = read
         if not (np.isfinite(self.poses).all() and np.isfinite(self.landmarks).all()):
             raise SlamError(
                 f"gtsam iSAM2 estimate is not finite at pose {n_poses - 1} "
                 f"({n_poses} poses, {len(set(self.meas_landmark))} landmarks)"
             )
-        self.landmark_ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
+        self.landmark_ids = ids
         self._marginals = None
-        new_ids = frozenset(j for j in self.landmark_ids.tolist() if j not in known)
-        self._pending = _Pending(graph, new_ids, rebuilt or result.getVariablesRelinearized() > 0)
+        new = frozenset(j for j in self.landmark_ids.tolist() if j not in known)
+        self._pending = _Pending(graph, new, rebuilt or flagged)
         self._unchecked.append(values)
+
+    def _read_all(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The whole estimate from gtsam (``calculateEstimate``): poses, landmarks (id order) and
+        iSAM2's delta (key order: landmarks, then poses), the arrays of the step."""
+        est = self.isam.calculateEstimate()
+        self._estimate = est
+        self.estimate_reads_full += 1
+        return (gtsam.utilities.extractPose2(est).reshape(-1, 3), gtsam.utilities.extractPoint2(est).reshape(-1, 2),
+                self.isam.getDelta().vector())
+
+    def _read_changed(self, ids: np.ndarray, n_poses: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The estimate after an update that relinearised nothing, read from gtsam only for the
+        variables whose delta changed (and the new ones): the estimate of a variable is its
+        linearisation point retracted by its delta, and with no relinearisation the linearisation
+        point of an old variable is the one of the last step, so a variable whose delta is bit for
+        bit the last step's has the same estimate. Each changed one is read with iSAM2's
+        ``calculateEstimate(key)``, the same retraction ``calculateEstimate()`` applies to every
+        variable. None (read everything) where more than ``PARTIAL_READ_FRACTION`` of the
+        variables changed, which costs more key by key."""
+        delta = self.isam.getDelta().vector()
+        old_ids, p0 = self.landmark_ids, self.n_poses
+        nl = 2 * ids.size
+        if delta.size != nl + 3 * n_poses:
+            return None
+        old_d = self._delta
+        assert old_d is not None
+        old_nl = 2 * old_ids.size
+        pos = np.searchsorted(ids, old_ids)  # the old landmarks' rows in the new order
+        lm_moved = np.any(delta[:nl].reshape(-1, 2)[pos] != old_d[:old_nl].reshape(-1, 2), axis=1)
+        pose_moved = np.any(delta[nl:nl + 3 * p0].reshape(-1, 3) != old_d[old_nl:].reshape(-1, 3), axis=1)
+        lm_read = np.concatenate([pos[lm_moved], np.setdiff1d(np.arange(ids.size), pos, assume_unique=True)])
+        pose_read = np.concatenate([np.flatnonzero(pose_moved), np.arange(p0, n_poses)])
+        if lm_read.size + pose_read.size > PARTIAL_READ_FRACTION * (ids.size + n_poses):
+            return None
+        est = self._estimate
+        assert est is not None
+        poses = np.empty((n_poses, 3))
+        poses[:p0] = self.poses
+        for i in pose_read.tolist():
+            p = self.isam.calculateEstimatePose2(X(i))
+            poses[i] = (p.x(), p.y(), p.theta())
+            if i < p0:
+                est.update(X(i), p)
+            else:
+                est.insert(X(i), p)
+        lms = np.empty((ids.size, 2))
+        lms[pos] = self.landmarks
+        for k in lm_read.tolist():
+            j = int(ids[k])
+            q = self.isam.calculateEstimatePoint2(L(j))
+            lms[k] = q
+            if est.exists(L(j)):
+                est.update(L(j), q)
+            else:
+                est.insert(L(j), q)
+        self.estimate_reads_partial += 1
+        return poses, lms, delta
 
     def _rebuild_with_qr(self, values: gtsam.Values, n_poses: int, exc: Exception):
         """The fallback when iSAM2's Cholesky factorisation finds the system indeterminate (a rare
@@ -543,7 +617,7 @@ class Slam:
             graph.add(f)
         for i, j, b, r in zip(self.meas_pose, self.meas_landmark, self.meas_bearing, self.meas_range):
             graph.add(gtsam.BearingRangeFactor2D(X(i), L(j), gtsam.Rot2(b), r, self._meas_noise))
-        start = gtsam.Values(self._estimate)
+        start = gtsam.Values(self.estimate())
         start.insert(values)
         params = gtsam.ISAM2Params()
         params.setFactorization("QR")
@@ -596,7 +670,7 @@ class Slam:
         else:
             new._inc, new._inc_owned = self._inc.copy(), True
         new.isam = gtsam.ISAM2(self.isam)
-        new._estimate = gtsam.Values(self._estimate)
+        new._estimate = gtsam.Values(self.estimate())
         new.odometry = list(self.odometry)
         new._unchecked = list(self._unchecked)
         new._odo_factors = list(self._odo_factors)
@@ -610,6 +684,9 @@ class Slam:
         return self.isam.getFactorsUnsafe()
 
     def estimate(self) -> gtsam.Values:
+        """The current estimate (this object's own Values, updated in place at the next step where
+        only a few variables changed: copy it to keep it)."""
+        assert self._estimate is not None
         return self._estimate
 
     def linearization_point(self) -> gtsam.Values:

@@ -355,3 +355,40 @@ def test_the_history_arrays_follow_the_lists_across_steps_and_copies():
     check(a)  # the copy's longer arrays did not leak into the original
     a.step(*seq[30])
     check(a)
+
+
+def test_delta_vector_is_in_key_order():
+    """``Slam._read_changed`` reads iSAM2's delta as one vector in gtsam's key order: landmarks by
+    id (L keys sort before X keys), then the poses. Checked against the key-by-key delta."""
+    slam = drive_random(make_config("paper", 40), TrialSeeds(5, 40, 0), 120, lambda s: None)
+    delta = slam.isam.getDelta()
+    keys = [gtsam.symbol_shorthand.L(int(j)) for j in slam.landmark_ids] + [X(i) for i in range(slam.n_poses)]
+    np.testing.assert_array_equal(delta.vector(), np.concatenate([delta.at(k) for k in keys]))
+
+
+@pytest.mark.parametrize("profile,size,trial,max_poses", [("paper", 60, 1, 700), ("lab", 60, 2, 500)])
+def test_partial_estimate_reads_equal_the_whole_estimate_bit_for_bit(profile, size, trial, max_poses):
+    """After every update the poses, landmarks and the estimate's Values (read key by key where only
+    a few deltas changed) equal ``calculateEstimate()`` bit for bit; both kinds of read occurred, and
+    a copy taken midway keeps its own estimate."""
+    copies: list[Slam] = []
+
+    def check(slam: Slam) -> None:
+        est = slam.isam.calculateEstimate()
+        poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
+        lms = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
+        np.testing.assert_array_equal(slam.poses, poses)
+        np.testing.assert_array_equal(slam.landmarks, lms)
+        mine = slam.estimate()
+        assert mine.size() == est.size()
+        np.testing.assert_array_equal(gtsam.utilities.extractPose2(mine).reshape(-1, 3), poses)
+        np.testing.assert_array_equal(gtsam.utilities.extractPoint2(mine).reshape(-1, 2), lms)
+        if slam.n_poses == max_poses // 2:
+            copies.append(slam.copy())
+
+    slam = drive_random(make_config(profile, size), TrialSeeds(5, size, trial), max_poses, check)
+    assert slam.estimate_reads_partial >= 0.3 * slam.n_poses and slam.estimate_reads_full >= 20, (
+        slam.estimate_reads_partial, slam.estimate_reads_full)
+    (mid,) = copies
+    assert mid.estimate().size() < slam.estimate().size()
+    np.testing.assert_array_equal(gtsam.utilities.extractPose2(mid.estimate()).reshape(-1, 3), mid.poses)
