@@ -477,6 +477,9 @@ class Slam:
         # iSAM2's delta of the last read (Slam._read_changed)
         self._estimate: gtsam.Values | None = None
         self._delta: np.ndarray | None = None
+        self._delta_ids = np.empty(0, dtype=np.int64)  # the key lists of Slam._delta_vector
+        self._delta_lm_keys: list[int] = []
+        self._delta_pose_keys: list[int] = []
         self.estimate_reads_full = 0  # steps that read the whole estimate / only what changed
         self.estimate_reads_partial = 0
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -524,7 +527,7 @@ class Slam:
             ids = np.array(sorted(known.union(seen)), dtype=np.int64)
             read = None if flagged or self._delta is None else self._read_changed(ids, n_poses)
             if read is None:
-                read = self._read_all()
+                read = self._read_all(ids)
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
             if "Indeterminate" not in str(exc) or self._qr or self._estimate is None:
                 raise SlamError(
@@ -534,7 +537,7 @@ class Slam:
             result, self._estimate = self._rebuild_with_qr(values, n_poses, exc)
             rebuilt = flagged = True
             ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
-            read = self._read_all()
+            read = self._read_all(ids)
         self.poses, self.landmarks, self._delta = read
         if not (np.isfinite(self.poses).all() and np.isfinite(self.landmarks).all()):
             raise SlamError(
@@ -547,14 +550,25 @@ class Slam:
         self._pending = _Pending(graph, new, rebuilt or flagged)
         self._unchecked.append(values)
 
-    def _read_all(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _read_all(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The whole estimate from gtsam (``calculateEstimate``): poses, landmarks (id order) and
         iSAM2's delta (key order: landmarks, then poses), the arrays of the step."""
         est = self.isam.calculateEstimate()
         self._estimate = est
         self.estimate_reads_full += 1
-        return (gtsam.utilities.extractPose2(est).reshape(-1, 3), gtsam.utilities.extractPoint2(est).reshape(-1, 2),
-                self.isam.getDelta().vector())
+        poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
+        lms = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
+        return poses, lms, self._delta_vector(ids, poses.shape[0])
+
+    def _delta_vector(self, ids: np.ndarray, n_poses: int) -> np.ndarray:
+        """iSAM2's delta as one vector: the landmarks in id order, then the poses (gtsam's
+        ``VectorValues.vector(keys)``, about half the time of the whole ``vector()``). The key list
+        grows with the poses and is rebuilt only when a landmark is added."""
+        if not np.array_equal(self._delta_ids, ids):
+            self._delta_ids, self._delta_lm_keys = ids, [L(int(j)) for j in ids.tolist()]
+        poses = self._delta_pose_keys  # X(i) at index i
+        poses.extend(X(i) for i in range(len(poses), n_poses))
+        return self.isam.getDelta().vector(self._delta_lm_keys + poses[:n_poses])
 
     def _read_changed(self, ids: np.ndarray, n_poses: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The estimate after an update that relinearised nothing, read from gtsam only for the
@@ -565,11 +579,9 @@ class Slam:
         ``calculateEstimate(key)``, the same retraction ``calculateEstimate()`` applies to every
         variable. None (read everything) where more than ``PARTIAL_READ_FRACTION`` of the
         variables changed, which costs more key by key."""
-        delta = self.isam.getDelta().vector()
+        delta = self._delta_vector(ids, n_poses)
         old_ids, p0 = self.landmark_ids, self.n_poses
         nl = 2 * ids.size
-        if delta.size != nl + 3 * n_poses:
-            return None
         old_d = self._delta
         assert old_d is not None
         old_nl = 2 * old_ids.size
@@ -671,6 +683,7 @@ class Slam:
             new._inc, new._inc_owned = self._inc.copy(), True
         new.isam = gtsam.ISAM2(self.isam)
         new._estimate = gtsam.Values(self.estimate())
+        new._delta_pose_keys = list(self._delta_pose_keys)
         new.odometry = list(self.odometry)
         new._unchecked = list(self._unchecked)
         new._odo_factors = list(self._odo_factors)
