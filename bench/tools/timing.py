@@ -11,13 +11,17 @@ Run ``explore-bench timing`` or ``python -m bench.tools.timing`` (``--help`` for
   2 ms, median, at 100 m), the policy's own numpy/numba forward beside the torch forward on the
   same graphs.
 
-For a 100 m random split it also prints issue 13's targets at 4500-4900 poses (the median
-marginal recovery per step against the median SLAM update per step of the same run, and the
-median whole step against 15 ms). ``--json FILE`` writes the same figures as JSON: per (map size,
-policy) of ``--split`` the pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``,
-``poses_hi``, ``steps``, ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``:
-median seconds per step), and the whole-trial wall times. Bad values are one line on stderr and
-exit code 2.
+For a 100 m random split it also prints the per-step targets at 4500-4999 poses (issue 13: the
+median marginal recovery per step against the median SLAM update per step of the same run; issue
+26: the median whole step against 10 ms). ``--against DIR`` times the same splits with the code
+of another checkout DIR too (``python -m bench.tools.timing`` run there, in a subprocess with
+PYTHONPATH and the working folder set to DIR), interleaved split by split (DIR's trial, then this
+tree's), and prints this tree's whole-trial speedup and the per-bucket medians side by side.
+``--json FILE`` writes the same figures as JSON: per (map size, policy) of ``--split`` the
+pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``, ``poses_hi``, ``steps``,
+``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``: median seconds per step),
+and the whole-trial wall times (with ``--against``, each split's ``against``: the other
+checkout's split and buckets). Bad values are one line on stderr and exit code 2.
 
 Timings are measurements of this machine, never asserted in tests.
 """
@@ -44,9 +48,9 @@ from explore.episode import run_trial  # noqa: E402
 from explore.records import NullObserver, StepRecord  # noqa: E402
 from explore.registry import policy_names  # noqa: E402
 
-#: The pose range of issue 13's per-step targets (100 m random, trial 0).
-TARGET_POSES = (4500, 4900)
-TARGET_STEP_S = 0.015
+#: The pose range of the per-step targets (100 m random, trial 0) and issue 26's median step.
+TARGET_POSES = (4500, 4999)
+TARGET_STEP_S = 0.010
 BUCKET_KEYS = ("map_size", "policy", "poses_lo", "poses_hi", "steps", "slam_s", "marginals_s", "vmap_s",
                "metrics_s", "total_s")
 
@@ -98,7 +102,7 @@ class Split:
         return out
 
     def target(self) -> dict | None:
-        """Issue 13's figures at TARGET_POSES poses (None when the trial has no step there)."""
+        """The per-step targets' figures at TARGET_POSES poses (None when the trial has no step there)."""
         a = self.rows
         m = (a[:, 0] >= TARGET_POSES[0]) & (a[:, 0] <= TARGET_POSES[1])
         if not m.any():
@@ -107,7 +111,8 @@ class Split:
         return {"poses_lo": TARGET_POSES[0], "poses_hi": TARGET_POSES[1], "steps": int(m.sum()),
                 "slam_s": float(med[0]), "marginals_s": float(med[1]), "total_s": float(np.median(a[m, 1:].sum(1))),
                 "marginals_at_most_slam": bool(med[1] <= med[0]),
-                "step_at_most_15ms": bool(np.median(a[m, 1:].sum(1)) <= TARGET_STEP_S)}
+                "target_step_s": TARGET_STEP_S,
+                "step_at_most_target": bool(np.median(a[m, 1:].sum(1)) <= TARGET_STEP_S)}
 
 
 def run_split(profile: str, size: float, policy: str, trial: int, seed: int) -> Split:
@@ -130,7 +135,7 @@ def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
                      f"{t['marginals_s'] * 1e3:.2f} ms vs median slam {t['slam_s'] * 1e3:.2f} ms "
                      f"({'met' if t['marginals_at_most_slam'] else 'missed'}); median step "
                      f"{t['total_s'] * 1e3:.2f} ms vs {TARGET_STEP_S * 1e3:g} ms "
-                     f"({'met' if t['step_at_most_15ms'] else 'missed'})")
+                     f"({'met' if t['step_at_most_target'] else 'missed'})")
     return lines
 
 
@@ -272,6 +277,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--gcn-trials", default="2", help="trials per map size of --gcn and --gnn")
     ap.add_argument("--gnn", default=None, help="map sizes for the gnn decision-time split, e.g. 40,100")
     ap.add_argument("--weights", default=None, help="GCN or gnn weights [default: the shipped ones]")
+    ap.add_argument("--against", default=None, metavar="DIR",
+                    help="also time the splits with the checkout DIR's code, interleaved, and print the ratios")
     args = ap.parse_args(argv)
     if args.profile not in PROFILES:
         raise UsageError(f"unknown profile {args.profile!r}; known: {', '.join(PROFILES)}")
@@ -291,7 +298,45 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parent = Path(args.json).resolve().parent
         if not parent.is_dir():
             raise UsageError(f"--json {args.json}: folder {parent} does not exist")
+    if args.against is not None:
+        tool = Path(args.against) / "bench" / "tools" / "timing.py"
+        if not tool.is_file():
+            raise UsageError(f"--against {args.against}: not a checkout of this project (no {tool})")
     return args
+
+
+def split_elsewhere(checkout: str, profile: str, size: float, policy: str, seed: int, bucket: int) -> dict:
+    """One split timed by the code of another checkout (its timing tool, in a subprocess with
+    PYTHONPATH and the working folder set to it); its JSON document."""
+    import os
+    import subprocess
+    import tempfile
+
+    root = Path(checkout).resolve()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "timing.json"
+        cmd = [sys.executable, "-m", "bench.tools.timing", "--profile", profile, "--trials", "1", "--seed", str(seed),
+               "--bucket", str(bucket), "--split", f"{size:g}:{policy}", "--json", str(out)]
+        env = dict(os.environ, PYTHONPATH=str(root))
+        print(f"-- {root}: {' '.join(cmd[1:])}", flush=True)
+        subprocess.run(cmd, cwd=root, env=env, check=True)
+        return json.loads(out.read_text())
+
+
+def against_lines(other: dict, split: dict, buckets: list[dict]) -> list[str]:
+    """This tree's split beside the other checkout's: the whole trial and the median step per bucket."""
+    (o_split,) = other["splits"]
+    ratio = o_split["wall_s"] / split["wall_s"]
+    lines = [f"against: whole trial {o_split['wall_s']:.1f} s there ({o_split['steps']} steps, {o_split['reason']}), "
+             f"{split['wall_s']:.1f} s here ({split['steps']} steps, {split['reason']}): {ratio:.2f}x faster here",
+             f"{'poses':>11} {'there ms':>9} {'here ms':>8} {'ratio':>6}"]
+    theirs = {b["poses_lo"]: b for b in other["buckets"]}
+    for b in buckets:
+        o = theirs.get(b["poses_lo"])
+        if o is not None:
+            lines.append(f"{b['poses_lo']:>5}-{b['poses_hi']:<5} {o['total_s'] * 1e3:>9.2f} {b['total_s'] * 1e3:>8.2f} "
+                         f"{o['total_s'] / b['total_s']:>6.2f}")
+    return lines
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -312,11 +357,18 @@ def run(args: argparse.Namespace) -> dict:
                            "steps": steps}
     doc["splits"], doc["buckets"] = [], []
     for size, policy in args.split:
+        other = (split_elsewhere(args.against, args.profile, size, policy, args.seed, args.bucket)
+                 if args.against is not None else None)
         sp = run_split(args.profile, size, policy, 0, args.seed)
         print("\n".join(split_lines(args.profile, sp, args.bucket)), flush=True)
-        doc["splits"].append({"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                              "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()})
+        split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                 "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()}
+        doc["splits"].append(split)
         doc["buckets"] += sp.buckets(args.bucket)
+        if other is not None:
+            print("\n".join(against_lines(other, split, sp.buckets(args.bucket))), flush=True)
+            split["against"] = {"checkout": str(Path(args.against).resolve()), "split": other["splits"][0],
+                                "buckets": other["buckets"]}
     return doc
 
 

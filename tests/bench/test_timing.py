@@ -26,6 +26,7 @@ from tests.bench.harness_helpers import invoke
     (["--bucket", "0"], "--bucket must be at least 1"),
     (["--seed", "-1"], "--seed must be at least 0"),
     (["--no-such-option"], "unrecognized arguments: --no-such-option"),
+    (["--against", "/nonexistent-checkout"], "--against /nonexistent-checkout: not a checkout of this project"),
 ])
 def test_bad_values_are_one_line_and_exit_2(tmp_path, args, needle):
     out = tmp_path / "t.json"
@@ -71,3 +72,20 @@ def test_timing_writes_json(tmp_path):
             assert all(b[k] >= 0 for k in ("slam_s", "marginals_s", "vmap_s", "metrics_s", "total_s"))
         assert split["wall_s"] > 0 and split["target"] is None  # 20 m trials never reach 4500 poses
     assert f"20 m random trial 0: {doc['splits'][1]['steps']} steps" in proc.stdout
+
+
+def test_against_another_checkout_times_both_interleaved(tmp_path):
+    """``--against DIR`` runs DIR's timing tool in a subprocess for the same split and prints the
+    ratios; against this very checkout both trials take the same steps to the same end."""
+    out = tmp_path / "timing.json"
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-m", "bench.tools.timing", "--trials", "1", "--split", "20:random",
+                           "--bucket", "20", "--json", str(out), "--against", str(root)],
+                          cwd=root, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    (split,) = json.loads(out.read_text())["splits"]
+    there = split["against"]
+    assert there["checkout"] == str(root)
+    assert (there["split"]["steps"], there["split"]["reason"]) == (split["steps"], split["reason"])
+    assert [b["poses_lo"] for b in there["buckets"]] and there["split"]["wall_s"] > 0
+    assert "x faster here" in proc.stdout and f"{split['steps']} steps" in proc.stdout
