@@ -525,9 +525,10 @@ class Slam:
             # this step's measurements are the last graph.size() - 1 (after the prior or the odometry)
             seen = self.meas_landmark[len(self.meas_landmark) - (graph.size() - 1):]
             ids = np.array(sorted(known.union(seen)), dtype=np.int64)
-            read = None if flagged or self._delta is None else self._read_changed(ids, n_poses)
+            delta = self._delta_vector(ids, n_poses)
+            read = None if flagged or self._delta is None else self._read_changed(ids, n_poses, delta)
             if read is None:
-                read = self._read_all(ids)
+                read = self._read_all(delta)
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
             if "Indeterminate" not in str(exc) or self._qr or self._estimate is None:
                 raise SlamError(
@@ -537,7 +538,7 @@ class Slam:
             result, self._estimate = self._rebuild_with_qr(values, n_poses, exc)
             rebuilt = flagged = True
             ids = np.array(sorted(set(self.meas_landmark)), dtype=np.int64)
-            read = self._read_all(ids)
+            read = self._read_all(self._delta_vector(ids, n_poses))
         self.poses, self.landmarks, self._delta = read
         if not (np.isfinite(self.poses).all() and np.isfinite(self.landmarks).all()):
             raise SlamError(
@@ -550,15 +551,15 @@ class Slam:
         self._pending = _Pending(graph, new, rebuilt or flagged)
         self._unchecked.append(values)
 
-    def _read_all(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _read_all(self, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The whole estimate from gtsam (``calculateEstimate``): poses, landmarks (id order) and
-        iSAM2's delta (key order: landmarks, then poses), the arrays of the step."""
+        iSAM2's delta of this step (``_delta_vector``), the arrays of the step."""
         est = self.isam.calculateEstimate()
         self._estimate = est
         self.estimate_reads_full += 1
         poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
         lms = gtsam.utilities.extractPoint2(est).reshape(-1, 2)
-        return poses, lms, self._delta_vector(ids, poses.shape[0])
+        return poses, lms, delta
 
     def _delta_vector(self, ids: np.ndarray, n_poses: int) -> np.ndarray:
         """iSAM2's delta as one vector: the landmarks in id order, then the poses (gtsam's
@@ -570,7 +571,8 @@ class Slam:
         poses.extend(X(i) for i in range(len(poses), n_poses))
         return self.isam.getDelta().vector(self._delta_lm_keys + poses[:n_poses])
 
-    def _read_changed(self, ids: np.ndarray, n_poses: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def _read_changed(self, ids: np.ndarray, n_poses: int,
+                      delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The estimate after an update that relinearised nothing, read from gtsam only for the
         variables whose delta changed (and the new ones): the estimate of a variable is its
         linearisation point retracted by its delta, and with no relinearisation the linearisation
@@ -579,7 +581,6 @@ class Slam:
         ``calculateEstimate(key)``, the same retraction ``calculateEstimate()`` applies to every
         variable. None (read everything) where more than ``PARTIAL_READ_FRACTION`` of the
         variables changed, which costs more key by key."""
-        delta = self._delta_vector(ids, n_poses)
         old_ids, p0 = self.landmark_ids, self.n_poses
         nl = 2 * ids.size
         old_d = self._delta
@@ -588,7 +589,9 @@ class Slam:
         pos = np.searchsorted(ids, old_ids)  # the old landmarks' rows in the new order
         lm_moved = np.any(delta[:nl].reshape(-1, 2)[pos] != old_d[:old_nl].reshape(-1, 2), axis=1)
         pose_moved = np.any(delta[nl:nl + 3 * p0].reshape(-1, 3) != old_d[old_nl:].reshape(-1, 3), axis=1)
-        lm_read = np.concatenate([pos[lm_moved], np.setdiff1d(np.arange(ids.size), pos, assume_unique=True)])
+        added = np.ones(ids.size, dtype=bool)
+        added[pos] = False
+        lm_read = np.concatenate([pos[lm_moved], np.flatnonzero(added)])
         pose_read = np.concatenate([np.flatnonzero(pose_moved), np.arange(p0, n_poses)])
         if lm_read.size + pose_read.size > PARTIAL_READ_FRACTION * (ids.size + n_poses):
             return None

@@ -17,3 +17,19 @@ def test_estep(calibrated, state40, long100, map_size):
     assert vmap.prob.shape == (ds.grid.size,)
     np.testing.assert_array_equal(vmap.prob, ds.vmap.prob)
     np.testing.assert_array_equal(vmap.cov_trace, ds.vmap.cov_trace)
+
+
+def test_estep_continued(calibrated, long100_random):
+    """The virtual map of a step whose trajectory and marginals extend the last map's bit for bit
+    (about two steps in three at 4000+ poses): ``build_virtual_map(..., previous=)`` continues the
+    last map's fusion with the new pose alone. Input: the 4514-pose 100 m random snapshot, continued
+    from the map of its first 4513 poses (built untimed)."""
+    ds = long100_random.decision
+    poses, cov, lms = ds.slam.poses, ds.marginals.pose_cov, ds.slam.landmarks
+    previous = build_virtual_map(ds.cfg, ds.grid, poses[:-1], cov[:-1], lms)
+    vmap = calibrated(lambda: build_virtual_map(ds.cfg, ds.grid, poses, cov, lms, previous=previous), rounds=25,
+                      reps=20, map_size=100, poses=ds.slam.n_poses, landmarks=ds.slam.n_landmarks,
+                      cells=ds.grid.size)
+    np.testing.assert_array_equal(vmap.prob, ds.vmap.prob)
+    np.testing.assert_array_equal(vmap.info, ds.vmap.info)
+    np.testing.assert_array_equal(vmap.cov_trace, ds.vmap.cov_trace)
