@@ -114,6 +114,7 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
 def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range, bearing_limit,
           var_b, var_r, skip_cells, replace_prior, views, info, updated):  # pragma: no cover - compiled
     """In place: the views of poses[start:] added to views, info and updated, in trajectory order."""
+    wide = bearing_limit > 1.5707963267948966 + 1e-9  # pi/2 and a margin above its rounding
     for p in range(start, poses.shape[0]):
         px, py, th = poses[p, 0], poses[p, 1], poses[p, 2]
         ct, st = math.cos(th), math.sin(th)
@@ -138,9 +139,12 @@ def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range,
                 continue
             qx = ct * dx + st * dy
             qy = -st * dx + ct * dy
-            b = math.atan2(qy, qx)
-            if not (-bearing_limit < b < bearing_limit):
-                continue
+            # where qx > 0 the bearing atan2(qy, qx) lies in (-pi/2, pi/2], inside a limit wider
+            # than pi/2, so the test (and the atan2) is needed only behind the sensor
+            if qx <= 0.0 or not wide:
+                b = math.atan2(qy, qx)
+                if not (-bearing_limit < b < bearing_limit):
+                    continue
             c = i * n + j
             views[c] += 1
             if r <= min_range or not use_pose or skip_cells[c]:
