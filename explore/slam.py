@@ -438,6 +438,10 @@ class Slam:
     state is the same whichever steps the caller took marginals at.
     """
 
+    #: Below this many poses every update reads the whole estimate: it is cheap there, and the
+    #: comparison of the delta would cost more than it saves (``Slam._read_changed``).
+    PARTIAL_READ_MIN_POSES = 1000
+
     def __init__(self, cfg: Config, prior_pose: np.ndarray, first: Measurements, incremental: bool = True) -> None:
         self.cfg = cfg
         self.incremental = incremental
@@ -525,8 +529,10 @@ class Slam:
             # this step's measurements are the last graph.size() - 1 (after the prior or the odometry)
             seen = self.meas_landmark[len(self.meas_landmark) - (graph.size() - 1):]
             ids = np.array(sorted(known.union(seen)), dtype=np.int64)
-            delta = self._delta_vector(ids, n_poses)
-            read = None if flagged or self._delta is None else self._read_changed(ids, n_poses, delta)
+            delta = self._delta_vector(ids, n_poses) if n_poses >= self.PARTIAL_READ_MIN_POSES else None
+            read: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+            if not flagged and self._delta is not None and delta is not None:
+                read = self._read_changed(ids, n_poses, delta)
             if read is None:
                 read = self._read_all(delta)
         except RuntimeError as exc:  # gtsam raises RuntimeError subclasses
@@ -551,9 +557,10 @@ class Slam:
         self._pending = _Pending(graph, new, rebuilt or flagged)
         self._unchecked.append(values)
 
-    def _read_all(self, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _read_all(self, delta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The whole estimate from gtsam (``calculateEstimate``): poses, landmarks (id order) and
-        iSAM2's delta of this step (``_delta_vector``), the arrays of the step."""
+        iSAM2's delta of this step (``_delta_vector``, None below PARTIAL_READ_MIN_POSES), the
+        arrays of the step."""
         est = self.isam.calculateEstimate()
         self._estimate = est
         self.estimate_reads_full += 1

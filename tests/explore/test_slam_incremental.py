@@ -367,10 +367,12 @@ def test_delta_vector_is_in_key_order():
 
 
 @pytest.mark.parametrize("profile,size,trial,max_poses", [("paper", 60, 1, 700), ("lab", 60, 2, 500)])
-def test_partial_estimate_reads_equal_the_whole_estimate_bit_for_bit(profile, size, trial, max_poses):
+def test_partial_estimate_reads_equal_the_whole_estimate_bit_for_bit(monkeypatch, profile, size, trial, max_poses):
     """After every update the poses, landmarks and the estimate's Values (read key by key where only
     a few deltas changed) equal ``calculateEstimate()`` bit for bit; both kinds of read occurred, and
-    a copy taken midway keeps its own estimate."""
+    a copy taken midway keeps its own estimate. The partial read starts at 50 poses here instead of
+    ``Slam.PARTIAL_READ_MIN_POSES`` (1000), so that a 60 m trial exercises it."""
+    monkeypatch.setattr(Slam, "PARTIAL_READ_MIN_POSES", 50)
     copies: list[Slam] = []
 
     def check(slam: Slam) -> None:
@@ -387,7 +389,7 @@ def test_partial_estimate_reads_equal_the_whole_estimate_bit_for_bit(profile, si
             copies.append(slam.copy())
 
     slam = drive_random(make_config(profile, size), TrialSeeds(5, size, trial), max_poses, check)
-    assert slam.estimate_reads_partial >= 0.3 * slam.n_poses and slam.estimate_reads_full >= 20, (
+    assert slam.estimate_reads_partial >= 0.3 * slam.n_poses and slam.estimate_reads_full >= 70, (
         slam.estimate_reads_partial, slam.estimate_reads_full)
     (mid,) = copies
     assert mid.estimate().size() < slam.estimate().size()
