@@ -14,9 +14,10 @@ Run ``explore-bench timing`` or ``python -m bench.tools.timing`` (``--help`` for
 For a 100 m random split it also prints the per-step targets at 4500-4999 poses (issue 13: the
 median marginal recovery per step against the median SLAM update per step of the same run; issue
 26: the median whole step against 10 ms). ``--against DIR`` times the same splits with the code
-of another checkout DIR too (``python -m bench.tools.timing`` run there, in a subprocess with
-PYTHONPATH and the working folder set to DIR), interleaved split by split (DIR's trial, then this
-tree's), and prints this tree's whole-trial speedup and the per-bucket medians side by side.
+of another checkout DIR too (DIR's own ``run_split``, in a subprocess with PYTHONPATH and the
+working folder set to DIR), interleaved split by split (DIR's trial, then this tree's), and prints
+this tree's whole-trial speedup in wall and in CPU time (the fairer one on a loaded machine) and
+the per-bucket medians side by side.
 ``--json FILE`` writes the same figures as JSON: per (map size, policy) of ``--split`` the
 pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``, ``poses_hi``, ``steps``,
 ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``: median seconds per step),
@@ -88,6 +89,7 @@ class Split:
     reason: str
     wall_s: float
     rows: np.ndarray = field(repr=False)
+    cpu_s: float = float("nan")  # the process's CPU time over the trial (fairer than wall under load)
 
     def buckets(self, bucket: int) -> list[dict]:
         a = self.rows
@@ -117,13 +119,14 @@ class Split:
 
 def run_split(profile: str, size: float, policy: str, trial: int, seed: int) -> Split:
     obs = StepTimes()
+    cpu0 = time.process_time()
     s = run_trial(make_config(profile, size), seed, trial, policy, obs)
-    return Split(size, policy, trial, s.steps, s.reason, s.wall_time_s, np.array(obs.rows))
+    return Split(size, policy, trial, s.steps, s.reason, s.wall_time_s, np.array(obs.rows), time.process_time() - cpu0)
 
 
 def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
     lines = [f"{profile} {sp.map_size:g} m {sp.policy} trial {sp.trial}: {sp.steps} steps, {sp.reason}, "
-             f"{sp.wall_s:.1f} s",
+             f"{sp.wall_s:.1f} s ({sp.cpu_s:.1f} s CPU)",
              f"{'poses':>11} {'steps':>6} {'slam ms':>8} {'marg ms':>8} {'vmap ms':>8} {'metr ms':>8} {'total ms':>9}"]
     for b in sp.buckets(bucket):
         lines.append(f"{b['poses_lo']:>5}-{b['poses_hi']:<5} {b['steps']:>6} {b['slam_s'] * 1e3:>8.2f} "
@@ -306,29 +309,40 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def split_elsewhere(checkout: str, profile: str, size: float, policy: str, seed: int, bucket: int) -> dict:
-    """One split timed by the code of another checkout (its timing tool, in a subprocess with
-    PYTHONPATH and the working folder set to it); its JSON document."""
+    """One split timed by the code of another checkout: its ``run_split`` (after a 40 m warm-up
+    trial, as here) in a subprocess with PYTHONPATH and the working folder set to it, with the CPU
+    time of the trial measured around it. Returns {"split": ..., "buckets": [...]}."""
     import os
     import subprocess
-    import tempfile
 
     root = Path(checkout).resolve()
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "timing.json"
-        cmd = [sys.executable, "-m", "bench.tools.timing", "--profile", profile, "--trials", "1", "--seed", str(seed),
-               "--bucket", str(bucket), "--split", f"{size:g}:{policy}", "--json", str(out)]
-        env = dict(os.environ, PYTHONPATH=str(root))
-        print(f"-- {root}: {' '.join(cmd[1:])}", flush=True)
-        subprocess.run(cmd, cwd=root, env=env, check=True)
-        return json.loads(out.read_text())
+    code = ("import json, sys, time\n"
+            "from bench.tools.timing import run_split\n"
+            "from explore.config import make_config\n"
+            "from explore.episode import run_trial\n"
+            "profile, size, policy, seed, bucket = sys.argv[1], float(sys.argv[2]), sys.argv[3], int(sys.argv[4]), "
+            "int(sys.argv[5])\n"
+            "run_trial(make_config(profile, 40), seed, 0, 'nearest')\n"
+            "c = time.process_time()\n"
+            "sp = run_split(profile, size, policy, 0, seed)\n"
+            "cpu = time.process_time() - c\n"
+            "print(json.dumps({'split': {'map_size': size, 'policy': policy, 'trial': 0, 'steps': sp.steps, "
+            "'reason': sp.reason, 'wall_s': sp.wall_s, 'cpu_s': cpu}, 'buckets': sp.buckets(bucket)}))\n")
+    env = dict(os.environ, PYTHONPATH=str(root))
+    print(f"-- {root}: {profile} {size:g} m {policy} trial 0 (its run_split)", flush=True)
+    proc = subprocess.run([sys.executable, "-c", code, profile, f"{size:g}", policy, str(seed), str(bucket)],
+                          cwd=root, env=env, check=True, capture_output=True, text=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def against_lines(other: dict, split: dict, buckets: list[dict]) -> list[str]:
     """This tree's split beside the other checkout's: the whole trial and the median step per bucket."""
-    (o_split,) = other["splits"]
+    o_split = other["split"]
     ratio = o_split["wall_s"] / split["wall_s"]
+    cpu = o_split["cpu_s"] / split["cpu_s"]
     lines = [f"against: whole trial {o_split['wall_s']:.1f} s there ({o_split['steps']} steps, {o_split['reason']}), "
-             f"{split['wall_s']:.1f} s here ({split['steps']} steps, {split['reason']}): {ratio:.2f}x faster here",
+             f"{split['wall_s']:.1f} s here ({split['steps']} steps, {split['reason']}): {ratio:.2f}x faster here; "
+             f"CPU {o_split['cpu_s']:.1f} s there, {split['cpu_s']:.1f} s here: {cpu:.2f}x",
              f"{'poses':>11} {'there ms':>9} {'here ms':>8} {'ratio':>6}"]
     theirs = {b["poses_lo"]: b for b in other["buckets"]}
     for b in buckets:
@@ -362,13 +376,12 @@ def run(args: argparse.Namespace) -> dict:
         sp = run_split(args.profile, size, policy, 0, args.seed)
         print("\n".join(split_lines(args.profile, sp, args.bucket)), flush=True)
         split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                 "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()}
+                 "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s, "target": sp.target()}
         doc["splits"].append(split)
         doc["buckets"] += sp.buckets(args.bucket)
         if other is not None:
             print("\n".join(against_lines(other, split, sp.buckets(args.bucket))), flush=True)
-            split["against"] = {"checkout": str(Path(args.against).resolve()), "split": other["splits"][0],
-                                "buckets": other["buckets"]}
+            split["against"] = {"checkout": str(Path(args.against).resolve()), **other}
     return doc
 
 

@@ -88,4 +88,5 @@ def test_against_another_checkout_times_both_interleaved(tmp_path):
     assert there["checkout"] == str(root)
     assert (there["split"]["steps"], there["split"]["reason"]) == (split["steps"], split["reason"])
     assert [b["poses_lo"] for b in there["buckets"]] and there["split"]["wall_s"] > 0
+    assert there["split"]["cpu_s"] > 0 and split["cpu_s"] > 0
     assert "x faster here" in proc.stdout and f"{split['steps']} steps" in proc.stdout
