@@ -670,6 +670,9 @@ def timing(
                                    "and --gnn."),
     weights: Optional[Path] = typer.Option(TimingRequest.weights, "--weights", metavar="FILE.pt",
                                            help="GCN or gnn weights (default: the shipped ones)."),
+    against: Optional[Path] = typer.Option(TimingRequest.against, "--against", metavar="DIR",
+                                           help="Also time the splits with the checkout DIR's code, interleaved, "
+                                                "and print the ratios."),
 ) -> None:
     """Time the science core: whole trials, the split of a step, the learned policies' decision
     (bench/tools/timing.py; timings of this machine, never asserted)."""
@@ -678,7 +681,7 @@ def timing(
 
     request = TimingRequest(profile, trials, seed, tuple(parse_pairs(split, "--split")), bucket, json_out,
                             parse_sizes_list(gcn, "--gcn") if gcn else (), gcn_trials,
-                            parse_sizes_list(gnn, "--gnn") if gnn else (), weights)
+                            parse_sizes_list(gnn, "--gnn") if gnn else (), weights, against)
     time_core(request, echo=typer.echo)
 
 

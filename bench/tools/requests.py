@@ -21,7 +21,8 @@ class TimingRequest:
     """Whole 40 m nearest trials (``trials``), the per-step split of one trial per ``split`` pair
     (map side, policy) bucketed by ``bucket`` poses; with ``gcn`` or ``gnn`` (map sizes) only the
     decision-time split of that model instead, on ``gcn_trials`` trials per size with ``weights``
-    (default: the shipped ones). ``json``: also write the figures there."""
+    (default: the shipped ones). ``json``: also write the figures there. ``against``: another
+    checkout whose code times the same splits, interleaved (the ratios printed)."""
 
     profile: str = "paper"
     trials: int = 10
@@ -33,6 +34,7 @@ class TimingRequest:
     gcn_trials: int = 2
     gnn: tuple[float, ...] = ()
     weights: Path | None = None
+    against: Path | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -50,6 +52,10 @@ class TimingRequest:
         for option, sizes in (("--gcn", self.gcn), ("--gnn", self.gnn)):
             for size in sizes:
                 check(0 < size < float("inf"), option, "positive map sizes", size)
+        if self.against is not None:
+            tool = Path(self.against) / "bench" / "tools" / "timing.py"
+            if not tool.is_file():
+                raise UsageError(f"--against {self.against}: not a checkout of this project (no {tool})")
         if self.json is not None:
             parent = Path(self.json).resolve().parent
             if not parent.is_dir():

@@ -11,14 +11,18 @@ Run ``explore-bench timing`` or ``python -m bench.tools.timing`` (``--help`` for
   2 ms, median, at 100 m), the policy's own numpy/numba forward beside the torch forward on the
   same graphs.
 
-For a 100 m random split it also prints issue 13's targets at 4500-4900 poses (the median
-marginal recovery per step against the median SLAM update per step of the same run, and the
-median whole step against 15 ms). ``--json FILE`` writes the same figures as JSON: per (map size,
-policy) of ``--split`` the pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``,
-``poses_hi``, ``steps``, ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``:
-median seconds per step), the whole-trial wall times, and the request (``request``). The options are
-the fields of ``bench.tools.requests.TimingRequest`` (their defaults and bounds); bad values are one
-line on stderr and exit code 2.
+For a 100 m random split it also prints the per-step targets at 4500-4999 poses (issue 13: the
+median marginal recovery per step against the median SLAM update per step of the same run; issue
+26: the median whole step against 10 ms). ``--against DIR`` times the same splits with the code
+of another checkout DIR too (DIR's own ``run_split``, in a subprocess with PYTHONPATH and the
+working folder set to DIR), interleaved split by split (DIR's trial, then this tree's), and prints
+this tree's whole-trial speedup in wall and in CPU time (the fairer one on a loaded machine) and
+the per-bucket medians side by side.
+``--json FILE`` writes the same figures as JSON: per (map size, policy) of ``--split`` the
+pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``, ``poses_hi``, ``steps``,
+``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``: median seconds per step),
+and the whole-trial wall times (with ``--against``, each split's ``against``: the other
+checkout's split and buckets). Bad values are one line on stderr and exit code 2.
 
 Timings are measurements of this machine, never asserted in tests.
 """
@@ -47,9 +51,9 @@ from explore.config import make_config  # noqa: E402
 from explore.episode import run_trial  # noqa: E402
 from explore.records import NullObserver, StepRecord  # noqa: E402
 
-#: The pose range of issue 13's per-step targets (100 m random, trial 0).
-TARGET_POSES = (4500, 4900)
-TARGET_STEP_S = 0.015
+#: The pose range of the per-step targets (100 m random, trial 0) and issue 26's median step.
+TARGET_POSES = (4500, 4999)
+TARGET_STEP_S = 0.010
 BUCKET_KEYS = ("map_size", "policy", "poses_lo", "poses_hi", "steps", "slam_s", "marginals_s", "vmap_s",
                "metrics_s", "total_s")
 
@@ -87,6 +91,7 @@ class Split:
     reason: str
     wall_s: float
     rows: np.ndarray = field(repr=False)
+    cpu_s: float = float("nan")  # the process's CPU time over the trial (fairer than wall under load)
 
     def buckets(self, bucket: int) -> list[dict]:
         a = self.rows
@@ -101,7 +106,7 @@ class Split:
         return out
 
     def target(self) -> dict | None:
-        """Issue 13's figures at TARGET_POSES poses (None when the trial has no step there)."""
+        """The per-step targets' figures at TARGET_POSES poses (None when the trial has no step there)."""
         a = self.rows
         m = (a[:, 0] >= TARGET_POSES[0]) & (a[:, 0] <= TARGET_POSES[1])
         if not m.any():
@@ -110,18 +115,20 @@ class Split:
         return {"poses_lo": TARGET_POSES[0], "poses_hi": TARGET_POSES[1], "steps": int(m.sum()),
                 "slam_s": float(med[0]), "marginals_s": float(med[1]), "total_s": float(np.median(a[m, 1:].sum(1))),
                 "marginals_at_most_slam": bool(med[1] <= med[0]),
-                "step_at_most_15ms": bool(np.median(a[m, 1:].sum(1)) <= TARGET_STEP_S)}
+                "target_step_s": TARGET_STEP_S,
+                "step_at_most_target": bool(np.median(a[m, 1:].sum(1)) <= TARGET_STEP_S)}
 
 
 def run_split(profile: str, size: float, policy: str, trial: int, seed: int) -> Split:
     obs = StepTimes()
+    cpu0 = time.process_time()
     s = run_trial(make_config(profile, size), seed, trial, policy, obs)
-    return Split(size, policy, trial, s.steps, s.reason, s.wall_time_s, np.array(obs.rows))
+    return Split(size, policy, trial, s.steps, s.reason, s.wall_time_s, np.array(obs.rows), time.process_time() - cpu0)
 
 
 def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
     lines = [f"{profile} {sp.map_size:g} m {sp.policy} trial {sp.trial}: {sp.steps} steps, {sp.reason}, "
-             f"{sp.wall_s:.1f} s",
+             f"{sp.wall_s:.1f} s ({sp.cpu_s:.1f} s CPU)",
              f"{'poses':>11} {'steps':>6} {'slam ms':>8} {'marg ms':>8} {'vmap ms':>8} {'metr ms':>8} {'total ms':>9}"]
     for b in sp.buckets(bucket):
         lines.append(f"{b['poses_lo']:>5}-{b['poses_hi']:<5} {b['steps']:>6} {b['slam_s'] * 1e3:>8.2f} "
@@ -133,7 +140,7 @@ def split_lines(profile: str, sp: Split, bucket: int) -> list[str]:
                      f"{t['marginals_s'] * 1e3:.2f} ms vs median slam {t['slam_s'] * 1e3:.2f} ms "
                      f"({'met' if t['marginals_at_most_slam'] else 'missed'}); median step "
                      f"{t['total_s'] * 1e3:.2f} ms vs {TARGET_STEP_S * 1e3:g} ms "
-                     f"({'met' if t['step_at_most_15ms'] else 'missed'})")
+                     f"({'met' if t['step_at_most_target'] else 'missed'})")
     return lines
 
 
@@ -237,7 +244,7 @@ def request_from_argv(argv: list[str] | None) -> TimingRequest:
     ap = _Parser(prog="python -m bench.tools.timing", description=__doc__,
                  formatter_class=argparse.RawDescriptionHelpFormatter)
     for name in ("--profile", "--trials", "--seed", "--split", "--bucket", "--json", "--gcn", "--gcn-trials", "--gnn",
-                 "--weights"):
+                 "--weights", "--against"):
         ap.add_argument(name, default=None, help="see explore-bench timing --help")
     args = {k: v for k, v in vars(ap.parse_args(argv)).items() if v is not None}
     for key in ("trials", "seed", "bucket", "gcn_trials"):
@@ -248,10 +255,56 @@ def request_from_argv(argv: list[str] | None) -> TimingRequest:
     for key in ("gcn", "gnn"):
         if key in args:
             args[key] = parse_sizes_list(args[key], f"--{key}")
-    for key in ("json", "weights"):
+    for key in ("json", "weights", "against"):
         if key in args:
             args[key] = Path(args[key])
     return TimingRequest(**args)
+
+
+def split_elsewhere(checkout: str, profile: str, size: float, policy: str, seed: int, bucket: int,
+                    echo: Callable[[str], None] = print) -> dict:
+    """One split timed by the code of another checkout: its ``run_split`` (after a 40 m warm-up
+    trial, as here) in a subprocess with PYTHONPATH and the working folder set to it, with the CPU
+    time of the trial measured around it. Returns {"split": ..., "buckets": [...]}."""
+    import os
+    import subprocess
+
+    root = Path(checkout).resolve()
+    code = ("import json, sys, time\n"
+            "from bench.tools.timing import run_split\n"
+            "from explore.config import make_config\n"
+            "from explore.episode import run_trial\n"
+            "profile, size, policy, seed, bucket = sys.argv[1], float(sys.argv[2]), sys.argv[3], int(sys.argv[4]), "
+            "int(sys.argv[5])\n"
+            "run_trial(make_config(profile, 40), seed, 0, 'nearest')\n"
+            "c = time.process_time()\n"
+            "sp = run_split(profile, size, policy, 0, seed)\n"
+            "cpu = time.process_time() - c\n"
+            "print(json.dumps({'split': {'map_size': size, 'policy': policy, 'trial': 0, 'steps': sp.steps, "
+            "'reason': sp.reason, 'wall_s': sp.wall_s, 'cpu_s': cpu}, 'buckets': sp.buckets(bucket)}))\n")
+    env = dict(os.environ, PYTHONPATH=str(root))
+    echo(f"-- {root}: {profile} {size:g} m {policy} trial 0 (its run_split)")
+    proc = subprocess.run([sys.executable, "-c", code, profile, f"{size:g}", policy, str(seed), str(bucket)],
+                          cwd=root, env=env, check=True, capture_output=True, text=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def against_lines(other: dict, split: dict, buckets: list[dict]) -> list[str]:
+    """This tree's split beside the other checkout's: the whole trial and the median step per bucket."""
+    o_split = other["split"]
+    ratio = o_split["wall_s"] / split["wall_s"]
+    cpu = o_split["cpu_s"] / split["cpu_s"]
+    lines = [f"against: whole trial {o_split['wall_s']:.1f} s there ({o_split['steps']} steps, {o_split['reason']}), "
+             f"{split['wall_s']:.1f} s here ({split['steps']} steps, {split['reason']}): {ratio:.2f}x faster here; "
+             f"CPU {o_split['cpu_s']:.1f} s there, {split['cpu_s']:.1f} s here: {cpu:.2f}x",
+             f"{'poses':>11} {'there ms':>9} {'here ms':>8} {'ratio':>6}"]
+    theirs = {b["poses_lo"]: b for b in other["buckets"]}
+    for b in buckets:
+        o = theirs.get(b["poses_lo"])
+        if o is not None:
+            lines.append(f"{b['poses_lo']:>5}-{b['poses_hi']:<5} {o['total_s'] * 1e3:>9.2f} {b['total_s'] * 1e3:>8.2f} "
+                         f"{o['total_s'] / b['total_s']:>6.2f}")
+    return lines
 
 
 def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> dict:
@@ -277,11 +330,17 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
                                "steps": steps}
         doc["splits"], doc["buckets"] = [], []
         for size, policy in r.split:
+            other = (split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
+                     if r.against is not None else None)
             sp = run_split(r.profile, size, policy, 0, r.seed)
             echo("\n".join(split_lines(r.profile, sp, r.bucket)))
-            doc["splits"].append({"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                                  "reason": sp.reason, "wall_s": sp.wall_s, "target": sp.target()})
+            split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                     "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s, "target": sp.target()}
+            doc["splits"].append(split)
             doc["buckets"] += sp.buckets(r.bucket)
+            if other is not None:
+                echo("\n".join(against_lines(other, split, sp.buckets(r.bucket))))
+                split["against"] = {"checkout": str(Path(str(r.against)).resolve()), **other}
     if r.json is not None:
         Path(r.json).write_text(json.dumps(doc, indent=1) + "\n")
     return doc

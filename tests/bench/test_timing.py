@@ -27,6 +27,7 @@ from tests.bench.harness_helpers import invoke
     (["--bucket", "0"], "--bucket must be at least 1"),
     (["--seed", "-1"], "--seed must be at least 0"),
     (["--no-such-option"], "No such option: --no-such-option"),
+    (["--against", "/nonexistent-checkout"], "--against /nonexistent-checkout: not a checkout of this project"),
 ])
 def test_bad_values_are_one_line_and_exit_2(tmp_path, args, needle):
     out = tmp_path / "t.json"
@@ -82,5 +83,24 @@ def test_the_timing_command_records_its_request(tmp_path):
     assert run.exit_code == 0, run.stderr
     doc = json.loads(out.read_text())
     assert doc["request"] == {"profile": "paper", "trials": 1, "seed": 0, "split": [[20.0, "nearest"]], "bucket": 20,
-                              "json": str(out), "gcn": [], "gcn_trials": 2, "gnn": [], "weights": None}
+                              "json": str(out), "gcn": [], "gcn_trials": 2, "gnn": [], "weights": None,
+                              "against": None}
     assert doc["whole_trials"]["trials"] == 1 and "20 m nearest trial 0:" in run.stdout
+
+
+def test_against_another_checkout_times_both_interleaved(tmp_path):
+    """``--against DIR`` runs DIR's timing tool in a subprocess for the same split and prints the
+    ratios; against this very checkout both trials take the same steps to the same end."""
+    out = tmp_path / "timing.json"
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-m", "bench.tools.timing", "--trials", "1", "--split", "20:random",
+                           "--bucket", "20", "--json", str(out), "--against", str(root)],
+                          cwd=root, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    (split,) = json.loads(out.read_text())["splits"]
+    there = split["against"]
+    assert there["checkout"] == str(root)
+    assert (there["split"]["steps"], there["split"]["reason"]) == (split["steps"], split["reason"])
+    assert [b["poses_lo"] for b in there["buckets"]] and there["split"]["wall_s"] > 0
+    assert there["split"]["cpu_s"] > 0 and split["cpu_s"] > 0
+    assert "x faster here" in proc.stdout and f"{split['steps']} steps" in proc.stdout
