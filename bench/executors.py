@@ -280,7 +280,7 @@ class LocalExecutor:
     def close(self) -> None:
         pass
 
-    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:
+    def run(self, jobs: Sequence[Job], on_event: EventCallback | None = None) -> dict[Any, Any]:  # noqa: C901 (the one event loop of the local workers: start, time limit, death, replacement)
         from multiprocessing.connection import wait
 
         on_event = on_event or _noop

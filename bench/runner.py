@@ -273,7 +273,7 @@ def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[s
     return chosen, defs
 
 
-def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",
+def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",  # noqa: C901 (debt: one check per run option; to move into the request's __post_init__ (issue 23))
              seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
              workers: str | int | None = None, executor: str = "local", record: bool = True,
              em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None,

@@ -221,7 +221,7 @@ def grid_cells_per_side(map_size: float, border: float, resolution: float) -> in
     return int(math.floor((map_size + 2 * border) / resolution + 1e-9))
 
 
-def validate(cfg: Config) -> None:
+def validate(cfg: Config) -> None:  # noqa: C901 (one rule per constant, each with its reason: a list, not logic)
     """Raise ``ValueError`` naming the first impossible field."""
     if cfg.profile not in PROFILES:
         raise ValueError(f"profile must be one of {', '.join(PROFILES)}, got {cfg.profile!r}")
@@ -326,7 +326,7 @@ def section_fields(section: str) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def _coerce(tp: Any, value: Any, where: str) -> Any:
+def _coerce(tp: Any, value: Any, where: str) -> Any:  # noqa: C901 (debt: the type coercion of --set values; to split by type)
     """``value`` as type ``tp`` (a field annotation), or ValueError naming ``where``. Integers are
     taken for floats; nothing else is converted (no bool for a number, no number for a string)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)

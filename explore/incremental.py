@@ -34,7 +34,7 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _rank_update(Gx, GL, D, n_poses, n_l, s_idx, At, K, KV):  # pragma: no cover - compiled
+def _rank_update(Gx, GL, D, n_poses, n_l, s_idx, At, K, KV):  # pragma: no cover - compiled  # noqa: C901 (a compiled kernel: splitting it costs speed)
     """In place, for every pose i, with G = [Gx | GL] (columns [x_last, landmarks]):
     U_i = G[3i:3i+3, s_idx] @ At (3 x r), G[3i:3i+3] -= U_i @ KV, D[i] -= U_i @ K @ U_i^T."""
     ns, r = At.shape

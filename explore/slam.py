@@ -251,7 +251,7 @@ def _add_block_products(D: np.ndarray, T: np.ndarray, W: np.ndarray) -> None:  #
 
 
 @numba.njit(cache=True)
-def _assemble(n_poses, Jp, odo, mp, ml, Jx, Jl, ab, C, Bm):  # pragma: no cover - compiled
+def _assemble(n_poses, Jp, odo, mp, ml, Jx, Jl, ab, C, Bm):  # pragma: no cover - compiled  # noqa: C901 (a compiled kernel: splitting it costs speed)
     """The information matrix from whitened Jacobian blocks: the prior Jp (3, 3) on x0, odometry
     odo (P-1, 3, 6) = [J0 | J1] on (x_k, x_k+1), measurements Jx (N, 2, 3), Jl (N, 2, 2) on
     (x_mp, l_ml). Writes the pose block A into ab (LAPACK upper band storage, bandwidth 5), the

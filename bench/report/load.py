@@ -133,7 +133,7 @@ def _world_identity(manifest: Manifest, size_key: str) -> Any:
             "config": {k: v for k, v in cfg.items() if k not in POLICY_SECTIONS}}
 
 
-def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:
+def load_runs(run_dirs: Sequence[Path | str]) -> ReportData:  # noqa: C901 (debt: the merge rules of several run folders, one refusal each; to split)
     """Read and merge the tables of the run folders; ReportError (one line) for anything unusable."""
     if not run_dirs:
         raise ReportError("no run folder given")
