@@ -54,7 +54,8 @@ def test_the_final_table_has_spread_units_the_report_order_and_fits_80_columns(t
                  "--out", str(tmp_path), "--name", "r", "--executor", "serial")
     assert run.exit_code == 0, run.stderr
     lines = run.stdout.splitlines()
-    assert all(len(line) <= 80 for line in lines), [line for line in lines if len(line) > 80]
+    table = [line for line in lines if not line.startswith("run folder: ")]  # a path is as long as it is
+    assert all(len(line) <= 80 for line in table), [line for line in table if len(line) > 80]
     assert "mean±95 % t half-width" in run.stdout and "lm unc: m²" in run.stdout
     rows = [line.split() for line in lines if line.strip().startswith("40 ")]
     assert [r[1] for r in rows] == ["nearest", "em"]  # the report's order, whatever was asked
