@@ -99,16 +99,23 @@ def run_benchmark(*, trials: int = 2, policies: str | Sequence[str] | None = Non
     policy`` its ``--policy-alias``; ``config[section][field]`` its ``--set``). Raises ``UsageError``
     (one line, nothing written) on bad input. A folder of the same name is resumed or grown as by
     the CLI. Signals (SIGINT, SIGTERM, SIGHUP) stop the workers and raise ``bench.errors.Interrupted``."""
+    from bench.parse import parse_value
+    from bench.requests import ExecutorRequest
+    from bench.run_request import RunOptions, parse_policies
     from bench.runner import execute, plan_run, release, start_executor
 
+    def as_cli(groups: Mapping[str, Mapping[str, Any]] | None) -> dict[str, dict[str, Any]]:
+        """The values as the command line reads them back (a tuple becomes a list, as in the manifest)."""
+        return {g: {k: parse_value(toml_value(v)) for k, v in kv.items()} for g, kv in (groups or {}).items()}
+
     sizes = [map_sizes] if isinstance(map_sizes, (int, float)) else list(map_sizes)
-    chosen = policies if policies is None or isinstance(policies, str) else ",".join(policies)
-    args = [f"{p}.{k}={toml_value(v)}" for p, kv in (policy_args or {}).items() for k, v in kv.items()]
-    sets = [f"{s}.{k}={toml_value(v)}" for s, kv in (config or {}).items() for k, v in kv.items()]
-    plan = plan_run(trials=trials, policies=chosen, map_sizes=",".join(f"{float(s):g}" for s in sizes),
-                    profile=profile, seed=seed, out=out, name=name, workers=workers, executor=executor,
-                    record=record, weights=weights, policy_args=args,
-                    policy_aliases=[f"{a}={p}" for a, p in (aliases or {}).items()], sets=sets)
+    chosen = parse_policies(policies) if policies is None or isinstance(policies, str) else tuple(policies)
+    plan = plan_run(RunOptions(trials=trials, policies=chosen, map_sizes=tuple(float(s) for s in sizes),
+                               profile=profile, seed=seed, out=Path(out), name=name,
+                               executor=ExecutorRequest(executor, workers), record=record,
+                               weights=Path(weights) if weights is not None else None,
+                               policy_args=as_cli(policy_args), policy_aliases=dict(aliases or {}),
+                               sets=as_cli(config)))
     pool = start_executor(plan)
     try:
         outcome = execute(plan, executor=pool)

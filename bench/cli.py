@@ -13,7 +13,6 @@ need them, so ``--help``, ``policies`` and ``view`` start fast.
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -28,11 +27,14 @@ from typer.core import TyperGroup
 
 from bench.errors import BenchError
 from bench.learn.requests import DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest, train_request
+from bench.parse import MAX_SEED
+from bench.progress import PROGRESS_INTERVAL_S
 from bench.reference import ReferenceRequest
 from bench.report.spec import MARGIN as REPORT_MARGIN
 from bench.report.spec import Style as ReportStyle
 from bench.reproduce import ReproduceRequest
-from bench.requests import ExecutorRequest, field_default
+from bench.requests import ExecutorRequest, build, field_default
+from bench.run_request import MAX_TRIALS, RunOptions, parse_map_sizes, parse_policies
 from bench.tools.requests import TimingRequest, split_text
 from explore.training_config import GnnTrainConfig, TrainConfig
 
@@ -143,28 +145,32 @@ def main(ctx: typer.Context,
 @app.command()
 def run(
     ctx: typer.Context,
-    trials: int = typer.Option(2, "--trials", min=1, max=100_000, help="Trials (seeded worlds) per map size."),
+    trials: int = typer.Option(RunOptions.trials, "--trials", min=1, max=MAX_TRIALS,
+                               help="Trials (seeded worlds) per map size."),
     policies: Optional[str] = typer.Option(None, "--policies", metavar="P1,P2",
                                            help="Comma-separated policies (default: the paper's, nearest, random, "
                                                 "em, gcn, gnn; all: every registered one, plugins included)."),
-    map_sizes: str = typer.Option("40", "--map-sizes", metavar="L1,L2", help="Comma-separated map sides, metres."),
-    profile: Profile = typer.Option(Profile.paper, "--profile", help="Constants profile (explore/config.py)."),
-    seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1, help="Root seed of the whole run."),
-    out: Path = typer.Option(Path("recordings"), "--out", help="Folder that holds run folders."),
-    name: Optional[str] = typer.Option(None, "--name", help="Run folder name (default: run-<timestamp>). "
-                                       "An existing folder of the same request is resumed."),
+    map_sizes: str = typer.Option(",".join(f"{s:g}" for s in RunOptions.map_sizes), "--map-sizes", metavar="L1,L2",
+                                  help="Comma-separated map sides, metres."),
+    profile: Profile = typer.Option(Profile(RunOptions.profile), "--profile",
+                                    help="Constants profile (explore/config.py)."),
+    seed: int = typer.Option(RunOptions.seed, "--seed", min=0, max=MAX_SEED - 1, help="Root seed of the whole run."),
+    out: Path = typer.Option(RunOptions.out, "--out", help="Folder that holds run folders."),
+    name: Optional[str] = typer.Option(RunOptions.name, "--name", help="Run folder name (default: "
+                                       "run-<timestamp>). An existing folder of the same request is resumed."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1,
                                           help="Worker processes (default: number of cores; with ray, every CPU "
                                           "of the cluster)."),
-    executor: ExecutorName = typer.Option(ExecutorName.local, "--executor",
+    executor: ExecutorName = typer.Option(ExecutorName(field_default(RunOptions, "executor").executor), "--executor",
                                           help="local (process pool), serial (this process) or ray (the ray "
                                                "extra)."),
     address: Optional[str] = typer.Option(None, "--address", metavar="auto|HOST:PORT",
                                           help="Ray cluster for --executor ray (default: start a local Ray)."),
-    record: bool = typer.Option(True, "--record/--no-record", help="Write a Rerun .rrd per trial and policy."),
-    em_mode: Optional[EMMode] = typer.Option(None, "--em-mode",
+    record: bool = typer.Option(RunOptions.record, "--record/--no-record",
+                                help="Write a Rerun .rrd per trial and policy."),
+    em_mode: Optional[EMMode] = typer.Option(RunOptions.em_mode, "--em-mode",
                                              help="EM forward simulation (default: the profile's)."),
-    weights: Optional[Path] = typer.Option(None, "--weights", metavar="PATH",
+    weights: Optional[Path] = typer.Option(RunOptions.weights, "--weights", metavar="PATH",
                                            help="Weights of the learned policy (default: the ones shipped for the "
                                                 "profile)."),
     policy_arg: Optional[list[str]] = typer.Option(None, "--policy-arg", metavar="NAME.KEY=VALUE",
@@ -176,10 +182,10 @@ def run(
     set_: Optional[list[str]] = typer.Option(None, "--set", metavar="SECTION.FIELD=VALUE",
                                              help="Change one config field over the profile (repeatable), e.g. "
                                                   "sensor.max_range=8 (explore/config.py; angles in radians)."),
-    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
+    config_file: Optional[Path] = typer.Option(RunOptions.config_file, "--config", metavar="FILE.toml",
                                                help="Config sections over the profile (\\[sensor] max_range = 8); "
                                                     "--set wins."),
-    progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
+    progress_interval: float = typer.Option(PROGRESS_INTERVAL_S, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
     json_out: bool = typer.Option(False, "--json", help="Print the final summary as JSON on stdout."),
     reference_results: Optional[str] = typer.Option(None, "--reference-results", metavar="NAME|DIR",
@@ -189,14 +195,14 @@ def run(
     trial_timeout: Optional[float] = typer.Option(None, "--trial-timeout", metavar="SECONDS",
                                                   help="Stop a trial after this many seconds, record it failed "
                                                        "and go on (0: no limit; default: 30 minutes, "
-                                                       "bench.runner.RunPlan)."),
-    allow_code_change: bool = typer.Option(False, "--allow-code-change",
+                                                       "bench.run_request.RunOptions)."),
+    allow_code_change: bool = typer.Option(RunOptions.allow_code_change, "--allow-code-change",
                                            help="Resume or grow a run although a policy's code changed (the "
                                                 "change is recorded in the manifest)."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
-    from bench.progress import RunProgress
-    from bench.runner import execute, plan_run, release, start_executor
+    from bench.parse import parse_aliases, parse_assignments
+    from bench.runner import run_and_print
 
     pairing = None
     if reference_results is not None:  # the reference fixes what the command line leaves out
@@ -209,102 +215,17 @@ def run(
                             map_sizes=map_sizes if given["map_sizes"] else None, seed=seed if given["seed"] else None)
         trials, map_sizes, seed = pairing.part.trials, pairing.map_sizes, pairing.part.seed
         profile = Profile(pairing.part.profile)
-    plan = plan_run(trials=trials, policies=policies, map_sizes=map_sizes, profile=profile.value, seed=seed,
-                    out=out, name=name, workers=workers, executor=executor.value, record=record,
-                    em_mode=em_mode.value if em_mode is not None else None, weights=weights, address=address,
-                    policy_args=policy_arg, policy_aliases=policy_alias, sets=set_, config_file=config_file,
-                    trial_timeout=trial_timeout, allow_code_change=allow_code_change)
-    if pairing is not None:  # refusals and the spot-check before anything of the run is written
-        try:
-            pairing.check_plan(plan)
-            for note in pairing.notes:
-                typer.echo(f"note: {note}", err=True)
-            typer.echo(pairing.spot_check(plan, echo=lambda line: typer.echo(line, err=True)), err=True)
-        except BaseException:
-            release(plan)
-            raise
-    # a local Ray, or the connection to the cluster at --address, before anything is written
-    pool = start_executor(plan, on_start=lambda what: typer.echo(what, err=True))
-    err = Console(stderr=True)
-    for note in plan.notes:
-        err.print(note, soft_wrap=True, markup=False, highlight=False)
-    with RunProgress(err, interval_s=progress_interval, where=str(plan.path)) as progress:
-        try:
-            outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
-        finally:
-            release(plan)
-    for key in outcome.redone:
-        err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
-                  highlight=False)
-    for r in outcome.failed:
-        typer.echo(f"failed: {r.spec.label}: {r.error}", err=True)
-    if json_out:
-        import json
-
-        from bench.runner import policy_summary
-
-        rows = [{k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in r.items()}
-                for r in policy_summary(plan.path)]
-        typer.echo(json.dumps({"run_folder": str(plan.path), "status": outcome.status,
-                               "failed": [{"trial": r.spec.label, "error": r.error} for r in outcome.failed],
-                               "summary": rows}, indent=2, allow_nan=False))
-    else:
-        _print_summary(plan.path)
-        typer.echo(f"run folder: {plan.path}")
-    if pairing is not None:
-        from bench.reference import paired_lines
-
-        result, paired_csv, pairs = pairing.report(plan.path)
-        typer.echo(f"paired against {pairing.name} ({pairing.part.profile}; mean difference [paired t 95 %], p):",
-                   err=json_out)
-        for line in paired_lines(pairs):
-            typer.echo(f"  {line}", err=json_out)
-        typer.echo(f"report folder: {result.out} (every pair: {paired_csv})", err=json_out)
+    options = build(
+        RunOptions, trials=trials, policies=parse_policies(policies), map_sizes=parse_map_sizes(map_sizes),
+        profile=profile.value, seed=seed, out=out, name=name, executor=_executor(executor, workers, address),
+        record=record, em_mode=em_mode.value if em_mode is not None else None, weights=weights,
+        policy_args=parse_assignments(policy_arg, "--policy-arg", "NAME"), policy_aliases=parse_aliases(policy_alias),
+        sets=parse_assignments(set_, "--set", "SECTION"), config_file=config_file, trial_timeout=trial_timeout,
+        allow_code_change=allow_code_change)
+    outcome = run_and_print(options, pairing=pairing, progress_interval=progress_interval, json_out=json_out,
+                            echo=lambda line, err=False: typer.echo(line, err=err))
     if outcome.failed:
         raise typer.Exit(1)
-
-
-def _compact(v: float, sig: int = 3) -> str:
-    """``sig`` significant digits without an exponent (220, 15.2, 0.0939)."""
-    if v is None or not math.isfinite(v):
-        return "-"
-    if v == 0:
-        return "0"
-    mag = math.floor(math.log10(abs(v)))
-    return f"{v:.0f}" if mag >= sig - 1 else f"{v:.{sig - 1 - mag}f}"
-
-
-def _pm(row: dict, key: str) -> str:
-    """mean±half-width of its 95 % interval (the mean alone under two trials)."""
-    hw = row.get(f"{key}_ci")
-    if hw is None or not math.isfinite(hw):
-        return _compact(row[key])
-    return f"{_compact(row[key])}±{_compact(hw, 2)}"
-
-
-def _print_summary(run_dir: Path) -> None:
-    """The table per map size and policy (the report's order), means with their 95 % t
-    half-widths, compact enough for an 80-column terminal."""
-    from rich import box
-    from rich.table import Table
-
-    from bench.runner import policy_summary
-
-    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
-    for col in ("map", "policy", "done", "steps", "dist", "expl", "lm err", "lm unc", "pose unc", "dec ms"):
-        table.add_column(col, justify="left" if col == "policy" else "right", no_wrap=col == "policy")
-    last = None
-    for r in policy_summary(run_dir):
-        if last is not None and r["map_size"] != last:
-            table.add_section()
-        last = r["map_size"]
-        table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", _compact(r["steps"]),
-                      _pm(r, "distance"), _compact(r["explored"], 2), _compact(r["landmark_error"], 2),
-                      _pm(r, "landmark_uncertainty"), _pm(r, "max_pose_uncertainty"), _compact(r["decision_ms"], 2))
-    console = Console()
-    console.print("Final values over the finished trials: mean±95 % t half-width. map, dist, lm err: m; lm unc: "
-                  "m²; pose unc: m² + rad²; dec: decision time, ms", soft_wrap=False, markup=False, highlight=False)
-    console.print(table)
 
 
 @app.command()
@@ -315,26 +236,16 @@ def compare(run_a: Path = typer.Argument(..., help="A run folder."),
             ) -> None:
     """Check that two runs have identical tables (every column except wall-clock times). Exit 0
     identical, 1 they differ, 2 a run cannot be read."""
-    from bench.store import has_tables
-    from bench.tables import WALL_CLOCK_COLUMNS
-    from bench.tools.determinism import compare_runs, version_differences
+    from bench.tools.determinism import compare_lines
 
-    for p in (run_a, run_b):
-        if not has_tables(p):
-            _fail(f"{p} holds no finished run tables")
-    try:
-        diffs = compare_runs(run_a, run_b, rtol=rtol, atol=atol)
-    except (OSError, ValueError) as exc:  # pyarrow's errors derive from these
-        _fail(f"cannot read the tables: {exc}")
-    versions = version_differences(run_a, run_b)
-    if versions:
-        typer.echo(f"note: the runs were made with other versions: {'; '.join(versions)}", err=True)
+    notes, diffs, same = compare_lines(run_a, run_b, rtol=rtol, atol=atol)
+    for line in notes:
+        typer.echo(line, err=True)
+    for line in diffs:
+        typer.echo(line)
     if diffs:
-        for d in diffs:
-            typer.echo(d)
         raise typer.Exit(1)
-    within = f" within rtol {rtol:g}, atol {atol:g}" if rtol or atol else ""
-    typer.echo(f"identical tables{within} (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} not compared)")
+    typer.echo(same)
 
 
 def _executor_options(what: str) -> dict[str, Any]:
@@ -528,7 +439,8 @@ def reference_build(
     from bench.reference import build_reference
 
     ref = build_reference(ReferenceRequest(tuple(run_dirs), name, out), argv=["explore-bench", *sys.argv[1:]])
-    _show_reference(ref)
+    for line in ref.lines():
+        typer.echo(line)
 
 
 @reference_app.command("show")
@@ -537,20 +449,8 @@ def reference_show(spec: str = typer.Argument(..., metavar="NAME|DIR", help="A s
     """What a reference holds; its checksums are checked."""
     from bench.reference import load_reference
 
-    _show_reference(load_reference(spec))
-
-
-def _show_reference(ref: Any) -> None:
-    m = ref.meta
-    typer.echo(f"reference {ref.name}: {ref.path} (checksums verified; sha256 {m['sha256'][:16]})")
-    typer.echo(f"  made with explore-bench {m['version']}, commit {m['commit']}; science core version "
-               f"{m['core']['version']} ({m['core']['fingerprint'][:12]})")
-    for profile in ref.profiles:
-        info = m["profiles"][profile]
-        sizes = ",".join(f"{float(s):g}" for s in info["map_sizes"])
-        pols = sorted({p for ps in info["policies"].values() for p in ps})
-        typer.echo(f"  {profile}: seed {info['root_seed']}, {info['trials']} trials x {sizes} m x "
-                   f"{','.join(pols)}; {info['bytes'] / 1e6:.2f} MB")
+    for line in load_reference(spec).lines():
+        typer.echo(line)
 
 
 @app.command()
@@ -565,37 +465,22 @@ def reproduce(
     address: Optional[str] = _EXEC["address"],
     committed: Optional[Path] = typer.Option(ReproduceRequest.committed, "--committed", metavar="DIR",
                                              help="Committed report to compare with (default: the plan's)."),
-    progress_interval: float = typer.Option(30.0, "--progress-interval", metavar="SECONDS", min=1.0,
+    progress_interval: float = typer.Option(PROGRESS_INTERVAL_S, "--progress-interval", metavar="SECONDS", min=1.0,
                                             help="Without a terminal: print a progress line this often."),
     json_out: bool = typer.Option(False, "--json", help="Print the comparison as JSON on stdout."),
 ) -> None:
     """Every run of a published experiment (docs/reproducing.md), its report, and a comparison with
     the committed numbers: exit 0 when everything agrees, 1 with the differences listed."""
     from bench.progress import RunProgress
-    from bench.reproduce import describe, reproduce
+    from bench.reproduce import reproduce
 
     request = ReproduceRequest(which, trials, out, _executor(executor, workers, address), committed)
     err = Console(stderr=True)
     note = lambda line: err.print(line, soft_wrap=True, markup=False, highlight=False)
     with RunProgress(err, interval_s=progress_interval) as progress:
         result = reproduce(request, progress=progress, note=note)
-    cmp = result.comparison
-    if json_out:
-        import json
-
-        typer.echo(json.dumps({**cmp.to_dict(), "runs": [str(p) for p in result.runs], "failed": result.failed},
-                              indent=2, allow_nan=False))
-    else:
-        k = cmp.counts()
-        for line in [*(f"failed: {f}" for f in result.failed), *(f"differs: {describe(c)}" for c in cmp.differences),
-                     *(f"not compared: {describe(m)}" for m in cmp.too_few_trials),
-                     *(f"not compared: {describe(v)}" for v in cmp.too_few)]:
-            typer.echo(line)
-        typer.echo(f"{'agrees' if cmp.agrees else 'DIFFERS'}: {k['means_agree']} of {k['means']} means and "
-                   f"{k['verdicts_agree']} of {k['verdicts']} verdicts agree with {cmp.committed}"
-                   + (f"; not compared: {k['too_few_trials']} means (too few trials), {k['too_few_pairs']} verdicts "
-                      "(too few pairs)" if k["too_few_trials"] or k["too_few_pairs"] else "")
-                   + f"; report {result.report} (comparison.md, comparison.json)")
+    for line in [result.to_json()] if json_out else result.lines():
+        typer.echo(line)
     if not result.ok:
         raise typer.Exit(1)
 
@@ -624,14 +509,7 @@ def view(
     from bench import viewer
 
     sel = viewer.select(run_dir, map_size, trial, policy)
-    ports = {"--web-port": web_port, "--grpc-port": grpc_port}
-    for name, port in ports.items():
-        if port is not None and not viewer.port_is_free(port):
-            _fail(f"{name} {port} is not a free port on {viewer.HOST}")
-    if ports["--web-port"] is not None and ports["--web-port"] == ports["--grpc-port"]:
-        _fail("--web-port and --grpc-port must differ")
-    if screenshot is not None and (screenshot.is_dir() or screenshot.suffix.lower() != ".png"):
-        _fail(f"--screenshot must name a .png file, got {screenshot}")
+    viewer.check_options(web_port, grpc_port, screenshot)
     for note in sel.notes:
         typer.echo(note, err=True)
     typer.echo(f"opening {sel.describe()}", err=True)
@@ -643,8 +521,8 @@ def view(
             raise typer.Exit(1) from None
         typer.echo(f"screenshot: {screenshot} ({shot.seconds:.0f} s until the viewer showed the recording)")
         return
-    code = viewer.open_recordings(list(sel.files), web=web, web_port=ports["--web-port"],
-                                  grpc_port=ports["--grpc-port"], echo=typer.echo,
+    code = viewer.open_recordings(list(sel.files), web=web, web_port=web_port,
+                                  grpc_port=grpc_port, echo=typer.echo,
                                   note=lambda line: typer.echo(line, err=True))
     if code:
         raise typer.Exit(code)
@@ -699,40 +577,10 @@ def export(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run fo
 @app.command("status")
 def run_status(run_dir: Path = typer.Argument(..., metavar="RUN_DIR", help="A run folder.")) -> None:
     """The state of a run folder (done, running, failed, left), read without touching it."""
-    from bench.store import in_use, read_manifest
+    from bench.store import status_lines
 
-    m = read_manifest(run_dir)
-    if m is None:
-        _fail(f"{run_dir} is not an explore-bench run folder (no manifest.json)")
-        return
-    busy = in_use(run_dir)
-    counts = m.counts()
-    typer.echo(f"run folder: {run_dir} ({m.name}), status {m.status}"
-               + (", in use by a running explore-bench process" if busy else "") + f", updated {m.updated}")
-    typer.echo("trials: " + ", ".join(f"{counts.get(s, 0)} {s}" for s in ("done", "running", "failed", "pending")))
-    by: dict[tuple[float, str], dict[str, int]] = {}
-    for e in m.trials:
-        c = by.setdefault((e.map_size, e.policy), {})
-        c[e.status] = c.get(e.status, 0) + 1
-    for (size, pol), c in sorted(by.items()):
-        typer.echo(f"  {size:g} m {pol}: " + ", ".join(f"{c[s]} {s}" for s in ("done", "running", "failed", "pending")
-                                                    if c.get(s)))
-    limit = m.sessions[-1].get("trial_timeout_s") if m.sessions else None
-    timed_out = sum(1 for e in m.trials if e.status == "failed" and (e.error or "").startswith("timed out after"))
-    if limit is not None:
-        typer.echo(f"time limit per trial: {f'{limit:g} s' if limit else 'none'}"
-                   + (f" ({timed_out} trials timed out; resume runs them again)" if timed_out else ""))
-    for change in m.code_changes:
-        before: dict[str, Any] = change.get("from") or {}
-        after: dict[str, Any] = change.get("to") or {}
-        typer.echo(f"code change: policy {change.get('policy')} ({before.get('sha256')} -> {after.get('sha256')}) "
-                   f"with {change.get('trials_done')} trials done, accepted with --allow-code-change "
-                   f"{change.get('at', '')}")
-    for e in m.trials:
-        if e.status == "failed":
-            typer.echo(f"failed: {e.key}: {e.error}")
-    if m.status != "done" and not busy:
-        typer.echo(f"resume with: {m.command}")
+    for line in status_lines(run_dir):
+        typer.echo(line)
 
 
 @app.command("policies")

@@ -14,6 +14,9 @@ from typing import Any
 
 from rich.console import Console
 
+#: Without a terminal, ``run`` and ``reproduce`` print a progress line this often (seconds).
+PROGRESS_INTERVAL_S = 30.0
+
 
 def _hms(seconds: float) -> str:
     s = int(max(0.0, seconds))
@@ -24,7 +27,7 @@ class RunProgress:
     """``on_plan(total, already)`` and ``on_event(kind, spec, result)`` for ``bench.runner.execute``;
     use as a context manager."""
 
-    def __init__(self, console: Console, interval_s: float = 30.0, live: bool | None = None,
+    def __init__(self, console: Console, interval_s: float = PROGRESS_INTERVAL_S, live: bool | None = None,
                  where: str = "") -> None:
         self.where = where
         self.console = console

@@ -127,6 +127,20 @@ class Reference:
     def core(self) -> dict[str, Any]:
         return self.meta["core"]
 
+    def lines(self) -> list[str]:
+        """What ``reference build`` and ``reference show`` print about the reference."""
+        m = self.meta
+        out = [f"reference {self.name}: {self.path} (checksums verified; sha256 {m['sha256'][:16]})",
+               f"  made with explore-bench {m['version']}, commit {m['commit']}; science core version "
+               f"{m['core']['version']} ({m['core']['fingerprint'][:12]})"]
+        for profile in self.profiles:
+            info = m["profiles"][profile]
+            sizes = ",".join(f"{float(s):g}" for s in info["map_sizes"])
+            pols = sorted({p for ps in info["policies"].values() for p in ps})
+            out.append(f"  {profile}: seed {info['root_seed']}, {info['trials']} trials x {sizes} m x "
+                       f"{','.join(pols)}; {info['bytes'] / 1e6:.2f} MB")
+        return out
+
 
 @dataclass
 class Part:
@@ -597,6 +611,13 @@ class Pairing:
                             repr(p.p_wilcoxon_holm), " ".join(str(k) for k in p.left_out)])
         atomic_write_json(result.out / "reference.json", self.part.reference.meta)
         return result, path, pairs
+
+    def report_lines(self, run_dir: Path) -> list[str]:
+        """``report`` over the run folder, and the lines ``run --reference-results`` prints about it."""
+        result, paired_csv, pairs = self.report(run_dir)
+        return [f"paired against {self.name} ({self.part.profile}; mean difference [paired t 95 %], p):",
+                *(f"  {line}" for line in paired_lines(pairs)),
+                f"report folder: {result.out} (every pair: {paired_csv})"]
 
 
 def _differ(a: Any, b: Any, f32: bool = False) -> bool:

@@ -37,31 +37,21 @@ from bench.executors import (
 )
 from bench.files import hash_files, versions
 from bench.parse import (
-    check_name,
     merge_assignments,
-    parse_aliases,
-    parse_assignments,
-    parse_int,
-    parse_list,
-    parse_seed,
     read_config_file,
     toml_value,
 )
-from bench.requests import ExecutorRequest
+from bench.run_request import ALL_POLICIES, MAX_SPECS, RunOptions
 from bench.store import RunFolder, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
 from bench.worker import PLUGINS_ENV, PluginError, load_plugins, note_stop
-from explore.config import PROFILES, Config, make_config, override
+from explore.config import Config, make_config, override
 from explore.policies import sees_simulator
 from explore.registry import check_name as check_policy_name
 from explore.registry import describe_source, make_policy, policy_names, policy_source
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
-#: Bounds of a request (the specs are built in memory before anything runs).
-MAX_TRIALS = 100_000
-MAX_SPECS = 1_000_000
-MAX_MAP_SIZE = 1000.0
 #: The signals that stop a run cleanly.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -80,13 +70,7 @@ class RunPlan:
     reserved: bool = False  # the run folder was created empty by plan_run (an automatic name)
     changes: dict[str, dict[str, Any]] = field(default_factory=dict)  # config overrides over the profile
     policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator, code
-    trial_timeout_s: float = 1800.0
-    """The time limit of one trial, wall seconds (``run --trial-timeout``; 0: none). 30 minutes: the
-    longest paper-profile trial measured on the project's 2-core machine is random at 100 m, 149 s
-    (docs/reproducing.md), and the largest ``--workers`` allowed (4 per core) makes a trial up to
-    about 4 times slower: 1800 s leaves 3 times that margin, yet stops a stuck trial well within a
-    long run. (Measured again at load 5-9 on the 2 cores: random's 100 m trial 0, which runs to
-    the 5000-step cap, took 328 s with its recording.)"""
+    trial_timeout_s: float = RunOptions.trial_timeout  # the time limit of one trial (0: none), its home
     code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
 
     @property
@@ -172,8 +156,6 @@ def policy_problem(name: str, request: RunRequest, configs: dict[float, Config])
 
 #: The policies of a run without ``--policies`` (the paper's, where they can be built here).
 PAPER_POLICIES = ("nearest", "random", "em", "gcn", "gnn")
-#: ``--policies all``: every registered policy, plugins included.
-ALL_POLICIES = "all"
 
 
 @functools.lru_cache(maxsize=1)
@@ -237,7 +219,7 @@ def code_change_problems(existing: Any, policies: tuple[str, ...], info: dict[st
     return changes
 
 
-def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[str, dict[str, Any]]
+def resolve_policies(policies: tuple[str, ...] | None, aliases: dict[str, str], args: dict[str, dict[str, Any]]
                      ) -> tuple[list[str], dict[str, dict[str, Any]]]:
     """The run's policy names (``--policies``; by default the paper's policies, ``PAPER_POLICIES``,
     plus the aliases; ``all``: every registered one plus the aliases) and the definitions of those
@@ -256,10 +238,10 @@ def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[s
             raise UsageError(f"--policy-alias {alias}={target}: unknown policy {target!r}; known: {', '.join(known)}")
     if policies is None:
         asked = [p for p in PAPER_POLICIES if p in known] + list(aliases)
-    elif policies.strip() == ALL_POLICIES:
+    elif policies == (ALL_POLICIES,):
         asked = known + list(aliases)
     else:
-        asked = parse_list(policies, "--policies")
+        asked = list(policies)
     chosen = list(dict.fromkeys(asked))
     for p in chosen:
         if p not in known and p not in aliases:
@@ -273,51 +255,28 @@ def resolve_policies(policies: str | None, aliases: dict[str, str], args: dict[s
     return chosen, defs
 
 
-def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: str = "40", profile: str = "paper",  # noqa: C901 (debt: one check per run option; to move into the request's __post_init__ (issue 23))
-             seed: str | int = 0, out: Path | str = "recordings", name: str | None = None,
-             workers: str | int | None = None, executor: str = "local", record: bool = True,
-             em_mode: str | None = None, weights: str | Path | None = None, address: str | None = None,
-             policy_args: list[str] | None = None, policy_aliases: list[str] | None = None,
-             sets: list[str] | None = None, config_file: str | Path | None = None,
-             trial_timeout: str | float | None = None, allow_code_change: bool = False) -> RunPlan:
-    """Validate a request (in the order the CLI documents) and resolve its run folder. Raises
-    UsageError before writing anything, except creating ``out`` when it is missing. The plugins
-    (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then known).
-    ``sets`` (``SECTION.FIELD=VALUE``) override ``config_file`` (TOML sections), which overrides
-    the profile; ``policy_args`` (``NAME.KEY=VALUE``) go to the factory of policy NAME;
-    ``policy_aliases`` (``ALIAS=POLICY``) add a name built by another policy's factory. A run
-    folder of the same name that this request grows (more trials, map sizes or policies, all else
-    equal) is grown, with a note. ``trial_timeout``: seconds (default ``RunPlan.trial_timeout_s``;
-    0: none). A policy whose code fingerprint (``code_fingerprint``) differs from the one the run
-    folder recorded is refused unless ``allow_code_change`` (then the change is recorded)."""
+def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume and growth checks; the options' own checks are RunOptions')
+    """Resolve a run's options (``RunOptions``, checked there) against the registry and the run
+    folder. Raises UsageError before writing anything, except creating ``out`` when it is missing.
+    The plugins (entry points, ``$EXPLORE_BENCH_PLUGINS``) are loaded first (their policies are then
+    known). A run folder of the same name that this request grows (more trials, map sizes or
+    policies, all else equal) is grown, with a note. A policy whose code fingerprint
+    (``code_fingerprint``) differs from the one the run folder recorded is refused unless
+    ``allow_code_change`` (then the change is recorded)."""
+    o = options
     try:
         load_plugins()
     except PluginError as exc:  # a plugin that cannot be loaded is bad input
         raise UsageError(f"cannot load a plugin: {exc}") from None
-    if profile not in PROFILES:
-        raise UsageError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
-    n_trials = parse_int(trials, "--trials", 1, MAX_TRIALS)
-    chosen, definitions = resolve_policies(policies, parse_aliases(policy_aliases),
-                                           parse_assignments(policy_args, "--policy-arg", "NAME"))
-    sizes: list[float] = []
-    for item in parse_list(map_sizes, "--map-sizes"):
-        try:
-            size = float(item)
-        except ValueError:
-            raise UsageError(f"--map-sizes must be numbers, got {item!r}") from None
-        if not (math.isfinite(size) and size > 0):
-            raise UsageError(f"--map-sizes must be positive, got {item}")
-        if size > MAX_MAP_SIZE:
-            raise UsageError(f"--map-sizes must be at most {MAX_MAP_SIZE:g} m, got {item}")
-        sizes.append(size)
-    root = parse_seed(seed)
-    timeout_s = RunPlan.trial_timeout_s if trial_timeout is None else _parse_timeout(trial_timeout)
-    # the executor's checks have one home, shared with dataset, DAgger rollouts and reproduce
-    executor_request = ExecutorRequest(executor, parse_int(workers, "--workers", 1) if workers is not None else None,
-                                       address)
-    n_workers = executor_request.n_workers  # Ray: as many trials in flight as the cluster has CPUs
-    if em_mode is not None and em_mode not in ("belief", "oracle"):
-        raise UsageError(f"--em-mode must be belief or oracle, got {em_mode!r}")
+    profile, name, out, record, weights = o.profile, o.name, Path(o.out), o.record, o.weights
+    chosen, definitions = resolve_policies(o.policies, o.policy_aliases, o.policy_args)
+    sizes = list(o.map_sizes)
+    root = o.seed
+    timeout_s = o.trial_timeout
+    executor = o.executor.name
+    n_workers = o.executor.n_workers  # Ray: as many trials in flight as the cluster has CPUs
+    address = o.executor.address
+    config_file, em_mode = o.config_file, o.em_mode
     layers = []
     if config_file is not None:
         layers.append(read_config_file(config_file))
@@ -325,19 +284,17 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
             override(make_config(profile, sizes[0]), layers[0])
         except ValueError as exc:
             raise UsageError(f"--config {config_file}: {exc}") from None
-    layers.append(parse_assignments(sets, "--set", "SECTION"))
+    layers.append(o.sets)
     if em_mode is not None:
         layers.append({"em": {"mode": em_mode}})
     if weights is not None:
         layers.append({"graph": {"weights": str(Path(weights).resolve())}})
     changes = merge_assignments(*layers)
     if name is not None:
-        check_name(name)
         if (Path(out) / name).is_symlink():  # it would grow the folder it points to under a second name
             raise UsageError(f"--name {name}: {Path(out) / name} is a symbolic link (to "
                              f"{os.readlink(Path(out) / name)}); give the run folder's own --out and --name")
-    out = Path(out)
-    request = RunRequest(profile, tuple(sorted(set(sizes))), n_trials, tuple(sorted(chosen)), root, definitions)
+    request = RunRequest(profile, tuple(sorted(set(sizes))), o.trials, tuple(sorted(chosen)), root, definitions)
     notes: list[str] = []
     existing = read_manifest(out / name) if name is not None else None
     grown_from: RunRequest | None = None
@@ -358,7 +315,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         else:
             # the default "every policy": skip what cannot run here, and say so; but not a policy the
             # run holds already, nor one with arguments, and --weights must fit one learned policy
-            skip = (policies is None or policies.strip() == ALL_POLICIES) and p not in definitions and p not in (
+            skip = o.every_policy and p not in definitions and p not in (
                 grown_from.policies if grown_from else ())
             if skip and weights is not None and p in LEARNED:
                 skip = weights_fit
@@ -371,7 +328,7 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
     code_changes = []
     if existing is not None:
         code_changes = [c for c in code_change_problems(existing, request.policies, info) if c["trials_done"]]
-        if code_changes and not allow_code_change:
+        if code_changes and not o.allow_code_change:
             c = code_changes[0]
             raise UsageError(f"policy {c['policy']!r} of run {name}: its code changed since its {c['trials_done']} "
                              f"finished trials were made (fingerprint {c['from']['sha256']} there, "
@@ -411,16 +368,6 @@ def plan_run(*, trials: str | int = 2, policies: str | None = None, map_sizes: s
         plan.name = reserve_default_name(out)
         plan.reserved = True
     return plan
-
-
-def _parse_timeout(value: str | float) -> float:
-    try:
-        t = float(value)
-    except (TypeError, ValueError):
-        raise UsageError(f"--trial-timeout must be a number of seconds, got {value!r}") from None
-    if not (math.isfinite(t) and t >= 0):
-        raise UsageError(f"--trial-timeout must be 0 (no limit) or a positive number of seconds, got {value}")
-    return t
 
 
 #: The learned policies that take ``--weights``.
@@ -651,6 +598,63 @@ def _finalize_quietly(folder: RunFolder, status: str) -> None:
         pass
 
 
+def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval: float | None = None,
+                  json_out: bool = False, echo: Callable[..., None]) -> RunOutcome:
+    """``explore-bench run``: plan, (with ``pairing``, a ``bench.reference.Pairing``: its refusals
+    and spot-check), start the executor, run with the progress on stderr, then print the failed
+    trials and the summary table (or its JSON) and the paired comparison. ``echo(line, err=False)``
+    prints a line; the notes and the progress go to a rich console on stderr."""
+    from rich.console import Console
+
+    from bench.progress import PROGRESS_INTERVAL_S, RunProgress
+
+    plan = plan_run(options)
+    if pairing is not None:  # refusals and the spot-check before anything of the run is written
+        try:
+            pairing.check_plan(plan)
+            for note in pairing.notes:
+                echo(f"note: {note}", err=True)
+            echo(pairing.spot_check(plan, echo=lambda line: echo(line, err=True)), err=True)
+        except BaseException:
+            release(plan)
+            raise
+    # a local Ray, or the connection to the cluster at --address, before anything is written
+    pool = start_executor(plan, on_start=lambda what: echo(what, err=True))
+    err = Console(stderr=True)
+    for note in plan.notes:
+        err.print(note, soft_wrap=True, markup=False, highlight=False)
+    interval = PROGRESS_INTERVAL_S if progress_interval is None else progress_interval
+    with RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
+        try:
+            outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
+        finally:
+            release(plan)
+    for key in outcome.redone:
+        err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
+                  highlight=False)
+    for r in outcome.failed:
+        echo(f"failed: {r.spec.label}: {r.error}", err=True)
+    if json_out:
+        echo(run_json(plan, outcome))
+    else:
+        print_summary(plan.path, Console())
+        echo(f"run folder: {plan.path}")
+    if pairing is not None:
+        for line in pairing.report_lines(plan.path):
+            echo(line, err=json_out)
+    return outcome
+
+
+def run_json(plan: RunPlan, outcome: RunOutcome) -> str:
+    """``run --json``'s summary: the run folder, its status, the failed trials and the per-policy
+    table (``policy_summary``; a value that is not finite as null)."""
+    rows = [{k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in r.items()}
+            for r in policy_summary(plan.path)]
+    return json.dumps({"run_folder": str(plan.path), "status": outcome.status,
+                       "failed": [{"trial": r.spec.label, "error": r.error} for r in outcome.failed],
+                       "summary": rows}, indent=2, allow_nan=False)
+
+
 def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
     """One row per (map size, policy), sizes ascending and policies in the report's order: trials
     done / total, means over done trials of steps, distance, the final metrics, and the mean
@@ -681,3 +685,43 @@ def policy_summary(run_dir: Path | str) -> list[dict[str, Any]]:
             row["decision_ms"] = 1e3 * sum(times) / len(times) if times else float("nan")
             rows.append(row)
     return rows
+
+
+def compact(v: float, sig: int = 3) -> str:
+    """``sig`` significant digits without an exponent (220, 15.2, 0.0939)."""
+    if v is None or not math.isfinite(v):
+        return "-"
+    if v == 0:
+        return "0"
+    mag = math.floor(math.log10(abs(v)))
+    return f"{v:.0f}" if mag >= sig - 1 else f"{v:.{sig - 1 - mag}f}"
+
+
+def pm(row: dict, key: str) -> str:
+    """mean±half-width of its 95 % interval (the mean alone under two trials)."""
+    hw = row.get(f"{key}_ci")
+    if hw is None or not math.isfinite(hw):
+        return compact(row[key])
+    return f"{compact(row[key])}±{compact(hw, 2)}"
+
+
+def print_summary(run_dir: Path | str, console: Any) -> None:
+    """The table per map size and policy (the report's order), means with their 95 % t
+    half-widths, compact enough for an 80-column terminal, on ``console`` (a rich Console)."""
+    from rich import box
+    from rich.table import Table
+
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
+    for col in ("map", "policy", "done", "steps", "dist", "expl", "lm err", "lm unc", "pose unc", "dec ms"):
+        table.add_column(col, justify="left" if col == "policy" else "right", no_wrap=col == "policy")
+    last = None
+    for r in policy_summary(run_dir):
+        if last is not None and r["map_size"] != last:
+            table.add_section()
+        last = r["map_size"]
+        table.add_row(f"{r['map_size']:g}", r["policy"], f"{r['done']}/{r['total']}", compact(r["steps"]),
+                      pm(r, "distance"), compact(r["explored"], 2), compact(r["landmark_error"], 2),
+                      pm(r, "landmark_uncertainty"), pm(r, "max_pose_uncertainty"), compact(r["decision_ms"], 2))
+    console.print("Final values over the finished trials: mean±95 % t half-width. map, dist, lm err: m; lm unc: "
+                  "m²; pose unc: m² + rad²; dec: decision time, ms", soft_wrap=False, markup=False, highlight=False)
+    console.print(table)

@@ -36,7 +36,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bench.errors import RunConflict
+from bench.errors import RunConflict, UsageError
 from bench.files import atomic_write_bytes, atomic_write_json, atomic_write_table, remove_temporaries, sha256_file
 from bench.tables import DECISIONS_SCHEMA, ORDER, STEPS_SCHEMA, TABLES, TRIALS_SCHEMA, conform
 from bench.trials import RunRequest, TrialResult, TrialSpec
@@ -476,3 +476,41 @@ def read_tables(run_dir: Path | str) -> dict[str, pa.Table]:
 
 def has_tables(run_dir: Path | str) -> bool:
     return all((Path(run_dir) / f"{t}.parquet").is_file() for t in TABLES)
+
+
+def status_lines(run_dir: Path) -> list[str]:
+    """What ``status`` prints about a run folder (done, running, failed, left), read without touching
+    it; UsageError if it is no run folder."""
+    m = read_manifest(run_dir)
+    if m is None:
+        raise UsageError(f"{run_dir} is not an explore-bench run folder (no manifest.json)")
+    lines: list[str] = []
+    busy = in_use(run_dir)
+    counts = m.counts()
+    lines.append(f"run folder: {run_dir} ({m.name}), status {m.status}"
+                 + (", in use by a running explore-bench process" if busy else "") + f", updated {m.updated}")
+    lines.append("trials: " + ", ".join(f"{counts.get(s, 0)} {s}" for s in ("done", "running", "failed", "pending")))
+    by: dict[tuple[float, str], dict[str, int]] = {}
+    for e in m.trials:
+        c = by.setdefault((e.map_size, e.policy), {})
+        c[e.status] = c.get(e.status, 0) + 1
+    for (size, pol), c in sorted(by.items()):
+        lines.append(f"  {size:g} m {pol}: " + ", ".join(f"{c[s]} {s}" for s in ("done", "running", "failed",
+                                                                                   "pending") if c.get(s)))
+    limit = m.sessions[-1].get("trial_timeout_s") if m.sessions else None
+    timed_out = sum(1 for e in m.trials if e.status == "failed" and (e.error or "").startswith("timed out after"))
+    if limit is not None:
+        lines.append(f"time limit per trial: {f'{limit:g} s' if limit else 'none'}"
+                     + (f" ({timed_out} trials timed out; resume runs them again)" if timed_out else ""))
+    for change in m.code_changes:
+        before: dict[str, Any] = change.get("from") or {}
+        after: dict[str, Any] = change.get("to") or {}
+        lines.append(f"code change: policy {change.get('policy')} ({before.get('sha256')} -> {after.get('sha256')}) "
+                     f"with {change.get('trials_done')} trials done, accepted with --allow-code-change "
+                     f"{change.get('at', '')}")
+    for e in m.trials:
+        if e.status == "failed":
+            lines.append(f"failed: {e.key}: {e.error}")
+    if m.status != "done" and not busy:
+        lines.append(f"resume with: {m.command}")
+    return lines

@@ -194,6 +194,17 @@ def rerun_binary() -> str:
     return found
 
 
+def check_options(web_port: int | None, grpc_port: int | None, screenshot: Path | None) -> None:
+    """``view``'s ports are free and differ, its screenshot is a .png file (UsageError otherwise)."""
+    for name, port in (("--web-port", web_port), ("--grpc-port", grpc_port)):
+        if port is not None and not port_is_free(port):
+            raise UsageError(f"{name} {port} is not a free port on {HOST}")
+    if web_port is not None and web_port == grpc_port:
+        raise UsageError("--web-port and --grpc-port must differ")
+    if screenshot is not None and (screenshot.is_dir() or screenshot.suffix.lower() != ".png"):
+        raise UsageError(f"--screenshot must name a .png file, got {screenshot}")
+
+
 def port_is_free(port: int, host: str = HOST) -> bool:
     """Whether ``port`` can be bound on ``host`` now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

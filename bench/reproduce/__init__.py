@@ -346,6 +346,24 @@ class ReproduceOutcome:
     def ok(self) -> bool:
         return self.comparison.agrees and not self.failed
 
+    def lines(self) -> list[str]:
+        """What ``reproduce`` prints: the failed trials, the differences, what was not compared, and
+        the verdict line."""
+        cmp, k = self.comparison, self.comparison.counts()
+        few = (f"; not compared: {k['too_few_trials']} means (too few trials), {k['too_few_pairs']} verdicts "
+               "(too few pairs)" if k["too_few_trials"] or k["too_few_pairs"] else "")
+        return [*(f"failed: {f}" for f in self.failed), *(f"differs: {describe(c)}" for c in cmp.differences),
+                *(f"not compared: {describe(m)}" for m in cmp.too_few_trials),
+                *(f"not compared: {describe(v)}" for v in cmp.too_few),
+                f"{'agrees' if cmp.agrees else 'DIFFERS'}: {k['means_agree']} of {k['means']} means and "
+                f"{k['verdicts_agree']} of {k['verdicts']} verdicts agree with {cmp.committed}{few}; report "
+                f"{self.report} (comparison.md, comparison.json)"]
+
+    def to_json(self) -> str:
+        """``reproduce --json``: the comparison, the run folders and the failed trials."""
+        return json.dumps({**self.comparison.to_dict(), "runs": [str(p) for p in self.runs], "failed": self.failed},
+                          indent=2, allow_nan=False)
+
 
 #: At most this many trials per run of ``--trials`` (as ``run --trials``).
 MAX_TRIALS = 100_000
@@ -392,6 +410,7 @@ def reproduce(request: ReproduceRequest, progress: Any = None, note: Callable[[s
     the runs' notes. UsageError before anything is written for bad input; Interrupted (with the
     command that resumes) on a stop signal. ``comparison.json`` records the request."""
     from bench.report import build_report
+    from bench.run_request import RunOptions
     from bench.runner import execute, plan_run, release, start_executor
 
     plan = plan if plan is not None else load_plan(request.which)
@@ -404,10 +423,10 @@ def reproduce(request: ReproduceRequest, progress: Any = None, note: Callable[[s
         raise UsageError(f"the committed numbers are missing: no {' or '.join(missing)} in {where}")
     out = Path(request.out)
     say = note or (lambda _line: None)
-    plans = [plan_run(trials=min(r.trials, trials or r.trials), policies=",".join(r.policies),
-                      map_sizes=",".join(f"{s:g}" for s in r.map_sizes), profile=plan.profile, seed=plan.seed,
-                      out=out, name=r.name, workers=ex.workers, executor=ex.name, record=plan.record,
-                      address=ex.address)
+    plans = [plan_run(RunOptions(trials=min(r.trials, trials or r.trials), policies=tuple(r.policies),
+                                 map_sizes=tuple(float(s) for s in r.map_sizes), profile=plan.profile, seed=plan.seed,
+                                 out=out, name=r.name, executor=ExecutorRequest(ex.name, ex.workers, ex.address),
+                                 record=plan.record))
              for r in plan.runs]
     resume = command_line(request)
     if progress is not None:

@@ -16,6 +16,8 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from bench.errors import UsageError
+from bench.requests import ExecutorRequest
+from bench.run_request import RunOptions
 from bench.runner import execute, plan_run
 from bench.store import read_manifest, read_table, read_tables
 from bench.tables import TABLES, WALL_CLOCK_COLUMNS
@@ -65,6 +67,26 @@ def _same(u: Any, v: Any, rtol: float = 0.0, atol: float = 0.0) -> bool:
     return u == v
 
 
+def compare_lines(run_a: Path, run_b: Path, *, rtol: float = 0.0, atol: float = 0.0
+                  ) -> tuple[list[str], list[str], str]:
+    """What ``compare`` prints: (notes for stderr, one line per difference, the line saying the
+    tables are identical). UsageError when a run holds no finished tables or they cannot be read."""
+    from bench.store import has_tables
+
+    for p in (run_a, run_b):
+        if not has_tables(p):
+            raise UsageError(f"{p} holds no finished run tables")
+    try:
+        diffs = compare_runs(run_a, run_b, rtol=rtol, atol=atol)
+    except (OSError, ValueError) as exc:  # pyarrow's errors derive from these
+        raise UsageError(f"cannot read the tables: {exc}") from None
+    versions = version_differences(run_a, run_b)
+    notes = [f"note: the runs were made with other versions: {'; '.join(versions)}"] if versions else []
+    within = f" within rtol {rtol:g}, atol {atol:g}" if rtol or atol else ""
+    return notes, diffs, (f"identical tables{within} (wall-clock columns {', '.join(sorted(WALL_CLOCK_COLUMNS))} "
+                          "not compared)")
+
+
 def version_differences(a: Path | str, b: Path | str) -> list[str]:
     """The packages (and project version) whose versions differ between the manifests of two runs."""
     ma, mb = read_manifest(Path(a)), read_manifest(Path(b))
@@ -103,7 +125,7 @@ def check_determinism(out: Path | str, executors: tuple[tuple[str, int], ...] = 
                       address: str | None = None, on_run: Callable[[str], None] | None = None,
                       **request: Any) -> DeterminismCheck:
     """The determinism check across executors: run the same request (``request``: the keyword
-    arguments of ``plan_run`` that say what to run, e.g. trials, policies, map_sizes, seed, record)
+    fields of ``RunOptions`` that say what to run, e.g. trials, policies, map_sizes, seed, record)
     once per (executor, workers) into ``out/<executor>-<workers>``, then compare every run with the
     first: ``compare_runs`` (every column exactly, but the wall-clock ones) and the bytes of each
     table written without its wall-clock columns (``table_bytes``). ``address`` is the Ray cluster
@@ -123,8 +145,8 @@ def check_determinism(out: Path | str, executors: tuple[tuple[str, int], ...] = 
     for (ex, w), label in zip(executors, labels):
         if on_run is not None:
             on_run(label)
-        plan = plan_run(out=out, name=label, executor=ex, workers=w, address=address if ex == "ray" else None,
-                        **request)
+        plan = plan_run(RunOptions(out=out, name=label,
+                                   executor=ExecutorRequest(ex, w, address if ex == "ray" else None), **request))
         outcome = execute(plan, argv=["check_determinism", label])
         if outcome.failed:
             raise UsageError(f"{label}: {len(outcome.failed)} trials failed, first {outcome.failed[0].spec.label}: "

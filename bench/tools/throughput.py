@@ -35,10 +35,12 @@ def _load() -> list[str]:
 
 def one_run(out: Path, label: str, executor: str, workers: int, trials: int, policy: str,
             map_size: str) -> dict[str, Any]:
+    from bench.requests import ExecutorRequest
+    from bench.run_request import RunOptions, parse_map_sizes
     from bench.runner import execute, plan_run, start_executor
 
-    plan = plan_run(trials=trials, policies=policy, map_sizes=map_size, out=out, name=label, executor=executor,
-                    workers=workers)
+    plan = plan_run(RunOptions(trials=trials, policies=(policy,), map_sizes=parse_map_sizes(map_size), out=out,
+                               name=label, executor=ExecutorRequest(executor, workers)))
     load_before = _load()
     t0 = time.perf_counter()
     ex = start_executor(plan)

@@ -191,9 +191,11 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
 
 @pytest.mark.parametrize("profile", ["paper", "lab"])
 def test_default_policies_include_both_learned_policies_under_either_profile(profile, tmp_path):
+    from bench.requests import ExecutorRequest
+    from bench.run_request import RunOptions
     from bench.runner import plan_run
 
-    plan = plan_run(trials=1, profile=profile, out=tmp_path, name="x", executor="serial")
+    plan = plan_run(RunOptions(trials=1, profile=profile, out=tmp_path, name="x", executor=ExecutorRequest("serial")))
     assert {"nearest", "random", "em", "gcn", "gnn"} <= set(plan.request.policies)
     assert not [n for n in plan.notes if "skipping" in n]
 

@@ -284,12 +284,14 @@ def test_a_trial_past_its_time_limit_fails_and_the_run_goes_on(tmp_path, policy,
 
 
 def test_the_time_limit_default_is_the_plans_and_zero_means_none(tmp_path):
+    from bench.run_request import RunOptions
     from bench.runner import RunPlan, plan_run
 
-    plan = plan_run(trials=1, policies="nearest", out=tmp_path, name="a")
-    assert plan.trial_timeout_s == RunPlan.trial_timeout_s == 1800
+    plan = plan_run(RunOptions(trials=1, policies=("nearest",), out=tmp_path, name="a"))
+    assert plan.trial_timeout_s == RunPlan.trial_timeout_s == RunOptions.trial_timeout == 1800
     assert "--trial-timeout" not in plan.command()
-    assert plan_run(trials=1, policies="nearest", out=tmp_path, name="a", trial_timeout=0).trial_timeout_s == 0
+    assert plan_run(RunOptions(trials=1, policies=("nearest",), out=tmp_path, name="a",
+                               trial_timeout=0)).trial_timeout_s == 0
     for bad in ("-1", "nan", "soon"):
         run = invoke("run", "--policies", "nearest", "--out", str(tmp_path), "--name", "b", "--trial-timeout", bad)
         assert run.exit_code == 2 and "--trial-timeout" in run.stderr, run.stderr
@@ -450,10 +452,12 @@ def test_a_run_folder_from_before_fingerprints_still_resumes(base_copy):
 
 
 def test_the_default_policy_list_is_the_papers_and_plugins_join_when_named_or_with_all(tmp_path):
-    code = ("from bench.runner import plan_run\n"
+    code = ("from bench.run_request import RunOptions, parse_policies\n"
+            "from bench.runner import plan_run\n"
             "import sys\n"
             "for policies in (None, 'all', 'printer,nearest'):\n"
-            "    print(','.join(plan_run(trials=1, policies=policies, out=sys.argv[1]).request.policies))\n")
+            "    options = RunOptions(trials=1, policies=parse_policies(policies), out=sys.argv[1])\n"
+            "    print(','.join(plan_run(options).request.policies))\n")
     env = {**os.environ, "PYTHONPATH": str(REPO), **HOSTILE}
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=120)

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from bench.requests import ExecutorRequest
+from bench.run_request import RunOptions
 from bench.runner import execute, plan_run
 from bench.store import read_table
 
@@ -20,8 +22,8 @@ SLICE = Path(__file__).resolve().parents[1] / "data" / "figures_slice_40m_trials
 
 def test_a_slice_of_the_committed_figures_runs_again_to_the_same_values(tmp_path):
     committed = pq.read_table(SLICE)
-    plan = plan_run(trials=3, policies="nearest,em,gcn,gnn", map_sizes="40", profile="paper", seed=0, out=tmp_path,
-                    name="slice", workers=1, executor="serial", record=False)
+    plan = plan_run(RunOptions(trials=3, policies=("nearest", "em", "gcn", "gnn"), map_sizes=(40.0,), profile="paper",
+                               seed=0, out=tmp_path, name="slice", executor=ExecutorRequest("serial", 1), record=False))
     assert execute(plan).status == "done"
     fresh = read_table(plan.path, "trials", committed.column_names)
     key = lambda r: (r["map_size"], r["trial"], r["policy"])

@@ -221,10 +221,11 @@ def test_default_policies_skip_what_cannot_be_built(tmp_path, monkeypatch):
 def test_weights_with_the_default_policies_go_to_the_learned_policy_they_fit(tmp_path):
     """--weights without --policies: a gnn file runs gnn and skips gcn with a note; a file that fits
     no learned policy is bad input, not a run without them."""
+    from bench.run_request import RunOptions
     from bench.runner import plan_run
 
     shipped = Path(__file__).resolve().parents[2] / "explore" / "models" / "gnn_paper.pt"
-    plan = plan_run(trials=1, weights=shipped, out=tmp_path / "o", record=False)
+    plan = plan_run(RunOptions(trials=1, weights=shipped, out=tmp_path / "o", record=False))
     assert "gnn" in plan.request.policies and "gcn" not in plan.request.policies
     assert any(n.startswith("skipping policy 'gcn': WeightsError") for n in plan.notes), plan.notes
     junk = tmp_path / "junk.pt"

@@ -20,6 +20,8 @@ from typer.testing import CliRunner
 
 from bench import report as R
 from bench.cli import app
+from bench.requests import ExecutorRequest
+from bench.run_request import RunOptions
 from bench.runner import execute, plan_run
 from tests.bench.harness_helpers import verify_rrd
 
@@ -101,9 +103,10 @@ def tiny_runs(tmp_path_factory) -> tuple[Path, Path]:
     (a second run folder: the report merges them; 60 m lacks every policy but nearest)."""
     out = tmp_path_factory.mktemp("runs")
     paths = []
-    for name, kw in (("tiny40", dict(trials=2, policies="nearest,random,em", map_sizes="40")),
-                     ("tiny60", dict(trials=1, policies="nearest", map_sizes="60"))):
-        plan = plan_run(out=out, name=name, workers=1, executor="serial", record=False, seed=0, **kw)
+    for name, kw in (("tiny40", dict(trials=2, policies=("nearest", "random", "em"), map_sizes=(40.0,))),
+                     ("tiny60", dict(trials=1, policies=("nearest",), map_sizes=(60.0,)))):
+        plan = plan_run(RunOptions(out=out, name=name, executor=ExecutorRequest("serial", 1), record=False, seed=0,
+                                   **kw))
         outcome = execute(plan)
         assert outcome.status == "done"
         paths.append(plan.path)

@@ -1,4 +1,5 @@
-"""One home per option (issue 23): every option of ``dataset``, ``train`` and ``timing`` is listed from
+"""One home per option (issue 23): every option of ``run``, ``dataset``, ``train``, ``timing``,
+``reproduce`` and ``reference build`` is listed from
 the command itself (typer's click command) and its default compared with the field of the request
 that owns it; an option with no default of its own (None) must be one that the request fills in."""
 
@@ -15,9 +16,11 @@ from bench.cli import app
 from bench.errors import UsageError
 from bench.learn.requests import SHARED_TRAIN_OPTIONS, DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest
 from bench.parse import parse_pairs
+from bench.progress import PROGRESS_INTERVAL_S
 from bench.reference import ReferenceRequest
 from bench.reproduce import ReproduceRequest
 from bench.requests import ExecutorRequest, field_default
+from bench.run_request import RunOptions, parse_map_sizes
 from bench.tools.requests import TimingRequest
 from explore.training_config import GnnTrainConfig, TrainConfig
 
@@ -25,9 +28,23 @@ EXECUTOR = {"workers": (ExecutorRequest, "workers"), "executor": (ExecutorReques
             "address": (ExecutorRequest, "address")}
 #: How a command shows its work (not part of what it computes): no request field.
 PRESENTATION = (None, None)
+#: ``--progress-interval`` of run and reproduce: how often a line is printed, one home.
+PROGRESS = (lambda: PROGRESS_INTERVAL_S, None)
 #: command -> {parameter name: (request class, field), or (a function giving the default, None)};
 #: every parameter of the command is listed.
 HOMES = {
+    "run": {"trials": (RunOptions, "trials"), "policies": (RunOptions, "policies"),
+            "map_sizes": (RunOptions, "map_sizes"), "profile": (RunOptions, "profile"), "seed": (RunOptions, "seed"),
+            "out": (RunOptions, "out"), "name": (RunOptions, "name"), "workers": (ExecutorRequest, "workers"),
+            "address": (ExecutorRequest, "address"),
+            "executor": (lambda: field_default(RunOptions, "executor").executor, None),
+            "record": (RunOptions, "record"), "em_mode": (RunOptions, "em_mode"), "weights": (RunOptions, "weights"),
+            "policy_arg": (RunOptions, "policy_args"), "policy_alias": (RunOptions, "policy_aliases"),
+            "set_": (RunOptions, "sets"), "config_file": (RunOptions, "config_file"),
+            "trial_timeout": (RunOptions, "trial_timeout"), "allow_code_change": (RunOptions, "allow_code_change"),
+            "progress_interval": PROGRESS, "json_out": PRESENTATION,
+            # the reference results fix trials, map sizes, profile and seed (bench.reference.pair_with)
+            "reference_results": PRESENTATION},
     "dataset": {"out": (DatasetRequest, "out"), "maps": (DatasetRequest, "maps"),
                 "map_size": (DatasetSpec, "map_size"), "profile": (DatasetSpec, "profile"),
                 "seed": (DatasetSpec, "seed"), **EXECUTOR},
@@ -49,12 +66,13 @@ HOMES = {
                   "out": (ReproduceRequest, "out"), "committed": (ReproduceRequest, "committed"),
                   "workers": (ExecutorRequest, "workers"), "address": (ExecutorRequest, "address"),
                   "executor": (lambda: field_default(ReproduceRequest, "executor").executor, None),
-                  "progress_interval": PRESENTATION, "json_out": PRESENTATION},
+                  "progress_interval": PROGRESS, "json_out": PRESENTATION},
     "reference build": {"run_dirs": (ReferenceRequest, "run_dirs"), "name": (ReferenceRequest, "name"),
                         "out": (ReferenceRequest, "out")},
 }
 #: Parameters whose default None stands for the request's default, not for a value of None.
-NONE_MEANS_DEFAULT = {("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "gnn"), ("train", "old_out"),
+NONE_MEANS_DEFAULT = {("run", "policy_arg"), ("run", "policy_alias"), ("run", "set_"), ("run", "trial_timeout"),
+                      ("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "gnn"), ("train", "old_out"),
                       ("train", "weights")}
 
 
@@ -92,6 +110,8 @@ def test_every_option_default_is_its_requests(command):
             assert default is None, (command, name)
         elif command == "timing" and name == "split":
             assert tuple(parse_pairs(default, "--split")) == want
+        elif command == "run" and name == "map_sizes":
+            assert parse_map_sizes(default) == want
         else:
             assert default == want and type(default) is type(want), (command, name, default, want)
 
@@ -114,6 +134,15 @@ def test_the_shared_options_set_the_fields_both_configs_have():
     (lambda: TimingRequest(split=((40.0, "nope"),)), "--split: unknown policy 'nope'"),
     (lambda: ReproduceRequest("paper", trials=0), "--trials must be in [1, 100000], got 0"),
     (lambda: ReferenceRequest((Path("r"),), "Paper"), "--name 'Paper': 1-64 lowercase letters"),
+    (lambda: RunOptions(trials=0), "--trials must be in [1, 100000], got 0"),
+    (lambda: RunOptions(map_sizes=(40.0, 0.0)), "--map-sizes must be positive, got 0"),
+    (lambda: RunOptions(map_sizes=(5000.0,)), "--map-sizes must be at most 1000 m, got 5000"),
+    (lambda: RunOptions(profile="nope"), "unknown profile 'nope'; known: paper, lab"),
+    (lambda: RunOptions(seed=-1), "--seed must be in [0, 9223372036854775807], got -1"),
+    (lambda: RunOptions(trial_timeout=-1.0), "--trial-timeout must be 0 (no limit) or a positive number"),
+    (lambda: RunOptions(em_mode="both"), "--em-mode must be belief or oracle, got 'both'"),
+    (lambda: RunOptions(name=".hidden"), "--name must be 1-100 letters"),
+    (lambda: RunOptions(executor=ExecutorRequest("local", 0)), "--workers must be at least 1, got 0"),
 ])
 def test_requests_refuse_impossible_values_in_one_line(make, needle):
     """The bounds live in the requests: a library caller meets the same refusal as the command line

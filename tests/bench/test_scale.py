@@ -35,7 +35,7 @@ from tests.bench.harness_helpers import BASE_ARGS, invoke, verify_rrd
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 EXE = Path(sys.executable).parent / "explore-bench"
-SMALL = dict(trials=2, policies="nearest", map_sizes="40")
+SMALL = dict(trials=2, policies=("nearest",), map_sizes=(40.0,))
 SLOW = os.environ.get("EXPLORE_BENCH_SLOW") == "1"
 SLOW_REASON = "starts Ray (30-60 s each): set EXPLORE_BENCH_SLOW=1 (CI runs them in .ci/gate-ray)"
 NO_RAY = "Ray is not installed (pip install -e '.[ray]')"
