@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from enum import StrEnum
 from pathlib import Path
 from typing import Any, NoReturn, Optional
@@ -28,7 +27,7 @@ from typer.core import TyperGroup
 from bench.errors import BenchError
 from bench.learn.requests import DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest, train_request
 from bench.parse import MAX_SEED
-from bench.progress import PROGRESS_INTERVAL_S
+from bench.progress import PROGRESS_INTERVAL_S, bar
 from bench.reference import ReferenceRequest
 from bench.report.spec import MARGIN as REPORT_MARGIN
 from bench.report.spec import Style as ReportStyle
@@ -100,19 +99,6 @@ app = typer.Typer(name=PROG, cls=BenchGroup, add_completion=True, no_args_is_hel
 
 def _fail(message: str, code: int = 2) -> NoReturn:
     raise BenchError(message, code)
-
-
-@contextmanager
-def _bar_vanishes_on_error(progress: Any) -> Iterator[None]:
-    """Inside a ``rich.progress.Progress`` block: when the block raises, the bar is not left (nor,
-    without a terminal, printed once) above the one error line."""
-    try:
-        yield
-    except BaseException:
-        progress.live.transient = True
-        progress.live.stop()
-        progress.disable = True  # Progress.stop would print an empty line without a terminal
-        raise
 
 
 def _version(value: bool) -> None:
@@ -264,17 +250,6 @@ def _executor(executor: ExecutorName | None, workers: int | None, address: str |
     return ExecutorRequest(executor.value if executor is not None else None, workers, address)
 
 
-@contextmanager
-def _bar(label: str, text: str, total: int | None = None, /, **fields: Any) -> Iterator[Callable[..., None]]:
-    """A progress bar on stderr (label, bar, done/total, ``text`` with ``fields``, time); yields its update."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    columns = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn(text), TimeElapsedColumn())
-    with Progress(*columns, console=Console(stderr=True)) as progress, _bar_vanishes_on_error(progress):
-        task = progress.add_task(label, total=total, **fields)
-        yield lambda **kw: progress.update(task, **kw)
-
-
 @app.command()
 def dataset(
     out: Path = typer.Argument(DatasetRequest.out, help="Dataset folder (created; resumed)."),
@@ -293,7 +268,7 @@ def dataset(
 
     request = DatasetRequest(out, maps, DatasetSpec(profile.value, map_size, seed),
                              _executor(executor, workers, address))
-    with _bar("maps", "decisions {task.fields[decisions]}", maps, decisions=0) as update:
+    with bar("maps", "decisions {task.fields[decisions]}", maps, decisions=0) as update:
         result = make_dataset(request, lambda done, total, decisions: update(completed=done, decisions=decisions))
     typer.echo(f"dataset folder: {out} ({result.generated} maps generated now, {result.decisions} decisions)")
     for index, error in result.failed:
@@ -373,7 +348,7 @@ def train(
         gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight),
         dagger=dict(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, sizes=sizes,
                     executor=_executor(executor, workers, address)), heldout=heldout, chosen_on=chosen_on)
-    with _bar("{task.fields[stage]}", "{task.fields[info]}", None, stage=model, info="") as update:
+    with bar("{task.fields[stage]}", "{task.fields[info]}", None, stage=model, info="") as update:
         result = run_training(request, lambda stage, done, total, info: update(completed=done, total=total,
                                                                                stage=stage, info=info))
     for line in result.lines():
@@ -399,20 +374,11 @@ def report(
                                help="Fig. 6 (final uncertainty by map size) on a log y axis."),
 ) -> None:
     """Figures (paper Figs. 4-6), a summary with confidence intervals and paired tests against a reference."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+    from bench.progress import stage_bar
     from bench.report import build_report
 
     err = Console(stderr=True)
-    columns = (TextColumn("[bold]report"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stage]}"),
-               TimeElapsedColumn())
-    with Progress(*columns, console=err, transient=True) as progress, _bar_vanishes_on_error(progress):
-        task = progress.add_task("report", total=None, stage="reading tables")
-
-        def stage(name: str) -> None:
-            progress.update(task, stage=name)
-            progress.advance(task)
-
+    with stage_bar("report", "reading tables", err) as stage:
         result = build_report(run_dirs, out, rrd=rrd, progress=stage, figure_width=figure_width,
                               font_size=font_size, reference=reference, margin=margin, log_y=log_y)
     for note in result.notes:

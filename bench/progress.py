@@ -10,6 +10,8 @@ at once: rough on mixed map sizes, but it moves while a long trial runs.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from rich.console import Console
@@ -139,3 +141,45 @@ class RunProgress:
                            + (f" ({running})" if running else "") + f", {self.failed} failed"
                            + ("" if final else f", ETA {_hms(e) if (e := self.eta_s()) is not None else '?'}"),
                            soft_wrap=True, markup=False, highlight=False)
+
+
+@contextmanager
+def vanishes_on_error(progress: Any) -> Iterator[None]:
+    """Inside a ``rich.progress.Progress`` block: when the block raises, the bar is not left (nor,
+    without a terminal, printed once) above the one error line."""
+    try:
+        yield
+    except BaseException:
+        progress.live.transient = True
+        progress.live.stop()
+        progress.disable = True  # Progress.stop would print an empty line without a terminal
+        raise
+
+
+@contextmanager
+def bar(label: str, text: str, total: int | None = None, /, **fields: Any) -> Iterator[Callable[..., None]]:
+    """A progress bar on stderr (label, bar, done/total, ``text`` with ``fields``, time); yields its update."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn(text), TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as progress, vanishes_on_error(progress):
+        task = progress.add_task(label, total=total, **fields)
+        yield lambda **kw: progress.update(task, **kw)
+
+
+@contextmanager
+def stage_bar(label: str, first: str, console: Console) -> Iterator[Callable[[str], None]]:
+    """A transient bar of stages on ``console`` (label, bar, count, the stage, time) that starts at
+    stage ``first``; yields ``stage(name)``, which names the next stage and counts one."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stage]}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as progress, vanishes_on_error(progress):
+        task = progress.add_task(label, total=None, stage=first)
+
+        def stage(name: str) -> None:
+            progress.update(task, stage=name)
+            progress.advance(task)
+
+        yield stage
