@@ -237,7 +237,8 @@ def test_web_viewer_in_chromium_shows_the_map_and_the_series(base_run, tmp_path)
     members = viewer.group_members(server.proc.pid)
     try:
         cmds = [_cmdline(p) for p in members]
-        assert len(members) == 2 and server.proc.pid in members, cmds  # wrapper + rerun_cli child
+        # the rerun_cli binary itself, started directly (its death signal reaches it: no wrapper between)
+        assert members == [server.proc.pid], cmds
         assert any("rerun_cli/rerun --serve-web" in c for c in cmds), cmds
         shot = viewer.capture(server.url, viewport=(1600, 1000), timeout_s=90)
     finally:
