@@ -228,6 +228,7 @@ def _invoke(args: list[str], block: tuple[str, ...] = ()) -> subprocess.Complete
     return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow  # whole commands in fresh interpreters (10-15 s): CI's second part
 def test_read_only_commands_load_only_what_they_need(small_run, tmp_path):
     run = str(small_run / "r")
     cases = {"report": ["report", run, "--out", str(tmp_path / "rep")], "compare": ["compare", run, run],
@@ -240,6 +241,7 @@ def test_read_only_commands_load_only_what_they_need(small_run, tmp_path):
         assert loaded <= COMMAND_LOADS[name], (name, sorted(loaded - COMMAND_LOADS[name]))
 
 
+@pytest.mark.slow  # whole commands in fresh interpreters (10-15 s): CI's second part
 def test_report_runs_without_gtsam_numba_and_torch(small_run, tmp_path):
     done = _invoke(["report", str(small_run / "r"), "--out", str(tmp_path / "rep")], block=("gtsam", "numba", "torch"))
     assert done.returncode == 0, done.stderr

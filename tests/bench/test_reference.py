@@ -111,6 +111,7 @@ def test_a_report_from_the_reference_has_the_numbers_of_the_full_run(made, tmp_p
     _same_summary(full.rows, compact.rows)
 
 
+@pytest.mark.slow  # whole commands in fresh interpreters (10-15 s): CI's second part
 def test_thinned_steps_keep_every_summary_number(made, tmp_path, monkeypatch):
     """With a few rows per trial (as a 100 m trial of thousands of steps keeps 200), the summary is
     still the full run's: the to-target step is kept and the finals come from the trials table."""
