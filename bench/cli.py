@@ -506,26 +506,27 @@ def timing(
                                help="Poses per bucket of the per-step split."),
     json_out: Optional[Path] = typer.Option(TimingRequest.json, "--json", metavar="FILE",
                                             help="Also write the figures as JSON to FILE."),
-    gcn: Optional[str] = typer.Option(None, "--gcn", metavar="L1,L2",
-                                      help="Instead: the GCN decision-time split at these map sizes, e.g. 40,100."),
-    gnn: Optional[str] = typer.Option(None, "--gnn", metavar="L1,L2",
-                                      help="Instead: the gnn decision-time split at these map sizes, e.g. 40,100."),
-    gcn_trials: int = typer.Option(TimingRequest.gcn_trials, "--gcn-trials", help="Trials per map size of --gcn "
-                                   "and --gnn."),
+    decisions: Optional[list[str]] = typer.Option(None, "--decisions", metavar="MODEL=L1,L2",
+                                                  help="Instead: a learned policy's decision-time split at these "
+                                                       "map sizes, e.g. gnn=40,100 (repeatable; --gcn L1,L2 and "
+                                                       "--gnn L1,L2 for short)."),
+    gcn: Optional[str] = typer.Option(None, "--gcn", metavar="L1,L2", hidden=True),
+    gnn: Optional[str] = typer.Option(None, "--gnn", metavar="L1,L2", hidden=True),
+    gcn_trials: int = typer.Option(TimingRequest.gcn_trials, "--gcn-trials", help="Trials per map size of "
+                                   "--decisions."),
     weights: Optional[Path] = typer.Option(TimingRequest.weights, "--weights", metavar="FILE.pt",
-                                           help="GCN or gnn weights (default: the shipped ones)."),
+                                           help="The learned policy's weights (default: the shipped ones)."),
     against: Optional[Path] = typer.Option(TimingRequest.against, "--against", metavar="DIR",
                                            help="Also time the splits with the checkout DIR's code, interleaved, "
                                                 "and print the ratios."),
 ) -> None:
     """Time the science core: whole trials, the split of a step, the learned policies' decision
     (bench/tools/timing.py; timings of this machine, never asserted)."""
-    from bench.parse import parse_pairs, parse_sizes_list
+    from bench.parse import parse_decisions, parse_pairs
     from bench.tools.timing import time_core  # first: it pins the threads before numpy is imported
 
     request = TimingRequest(profile, trials, seed, tuple(parse_pairs(split, "--split")), bucket, json_out,
-                            parse_sizes_list(gcn, "--gcn") if gcn else (), gcn_trials,
-                            parse_sizes_list(gnn, "--gnn") if gnn else (), weights, against)
+                            parse_decisions(decisions, {"gcn": gcn, "gnn": gnn}), gcn_trials, weights, against)
     time_core(request, echo=typer.echo)
 
 

@@ -174,3 +174,17 @@ def parse_sizes_list(text: str, option: str) -> tuple[float, ...]:
         return tuple(float(x) for x in str(text).split(","))
     except ValueError:
         raise UsageError(f"{option} must be comma-separated map sizes, got {text!r}") from None
+
+
+def parse_decisions(items: list[str] | None, shorthands: dict[str, str | None] | None = None,
+                    option: str = "--decisions") -> tuple[tuple[str, tuple[float, ...]], ...]:
+    """``timing --decisions MODEL=L1,L2`` (repeatable), after the shorthands ``--MODEL L1,L2`` given
+    (``shorthands``: model -> text or None) -> ((model, (L1, L2)), ...); UsageError (one line) on
+    text of another form (the models are checked by the request)."""
+    out = [(m, parse_sizes_list(text, f"--{m}")) for m, text in (shorthands or {}).items() if text is not None]
+    for item in items or ():
+        model, sep, sizes = str(item).partition("=")
+        if not sep or not model.strip():
+            raise UsageError(f"{option} items must be MODEL=L1,L2 (e.g. gnn=40,100), got {item!r}")
+        out.append((model.strip(), parse_sizes_list(sizes, f"{option} {model.strip()}")))
+    return tuple(out)

@@ -48,7 +48,7 @@ from bench.worker import PLUGINS_ENV, PluginError, load_plugins, note_stop
 from explore.config import Config, make_config, override
 from explore.policies import sees_simulator
 from explore.registry import check_name as check_policy_name
-from explore.registry import describe_source, make_policy, policy_names, policy_source
+from explore.registry import describe_source, learned_names, make_policy, policy_names, policy_source
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
 
@@ -305,7 +305,8 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
     configs = make_configs(profile, request.map_sizes, changes)
     usable, info = [], {}
     problems = {p: policy_problem(p, request, configs) for p in request.policies}
-    weights_fit = any(problems[p][0] is None for p in LEARNED if p in problems)
+    learned = learned_names()  # the policies that take --weights (explore.registry)
+    weights_fit = any(problems[p][0] is None for p in learned if p in problems)
     for p, (problem, sees) in problems.items():
         if problem is None:
             usable.append(p)
@@ -317,7 +318,7 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
             # run holds already, nor one with arguments, and --weights must fit one learned policy
             skip = o.every_policy and p not in definitions and p not in (
                 grown_from.policies if grown_from else ())
-            if skip and weights is not None and p in LEARNED:
+            if skip and weights is not None and p in learned:
                 skip = weights_fit
             if not skip:
                 raise UsageError(f"policy {p!r} cannot run: {problem}")
@@ -368,10 +369,6 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
         plan.name = reserve_default_name(out)
         plan.reserved = True
     return plan
-
-
-#: The learned policies that take ``--weights``.
-LEARNED = ("gcn", "gnn")
 
 
 def make_configs(profile: str, sizes: tuple[float, ...], changes: dict[str, dict[str, Any]]) -> dict[float, Config]:

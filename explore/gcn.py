@@ -9,7 +9,6 @@ cross-entropy, w1 = 21, w0 = 1 (``BCEWithLogits`` with pos_weight). Weight files
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,9 +18,11 @@ import torch
 from torch import nn
 
 from explore.config import Config
-from explore.em import EMPolicy, em_rewards, labels
-from explore.graph import ExplorationGraph, build_graph
-from explore.policies import Decision, DecisionState
+from explore.graph import ExplorationGraph
+from explore.learned import GraphPolicy, LearnedModel
+from explore.learned import Sample as Sample  # re-exported: where it lived before
+from explore.learned import TeacherPolicy as TeacherPolicy  # re-exported: the EM teacher of dataset generation
+from explore.learned import shipped_weights as shipped
 from explore.training_config import TrainConfig as TrainConfig  # re-exported: its light home
 from explore.weights import WeightsError as WeightsError  # re-exported: where it lived before
 from explore.weights import check_meta, load_state, pack, unpack
@@ -164,20 +165,6 @@ class FrontierScorer:
         return 1.0 / (1.0 + np.exp(-out))
 
 
-@dataclass(frozen=True)
-class Sample:
-    """One teacher decision: the graph, the raw EM reward per candidate and the Eq. (7) labels."""
-
-    graph: ExplorationGraph
-    rewards: np.ndarray
-    labels: np.ndarray
-
-    def node_labels(self) -> np.ndarray:
-        y = np.zeros(self.graph.n_nodes, dtype=np.float32)
-        y[self.graph.frontier_nodes] = self.labels
-        return y
-
-
 def train(samples: Sequence[Sample], tc: TrainConfig, self_loop: float,
           progress: Callable[[int, int, float], None] | None = None) -> tuple[GCN, list[float]]:
     """Train on the samples with the round schedule; returns the model (in eval mode) and the loss
@@ -248,50 +235,30 @@ def load_weights(path: Path, cfg: Config | None = None) -> tuple[GCN, dict]:
 
 def shipped_weights(profile: str) -> Path:
     """The weights that ship inside the package for a profile."""
-    return Path(__file__).parent / "models" / f"gcn_{profile}.pt"
+    return shipped(KIT, profile)
 
 
-class TeacherPolicy(EMPolicy):
-    """The EM teacher of §8.2: at every decision build the graph, score every candidate, label them
-    (Eq. 7), keep the sample, and go to a uniformly random label-1 frontier."""
-
-    name = "em_teacher"
-
-    def __init__(self, cfg: Config, rng: np.random.Generator) -> None:
-        super().__init__(cfg, rng)
-        self.samples: list[Sample] = []
-
-    def decide(self, state: DecisionState) -> Decision:
-        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
-        rw = em_rewards(state)
-        lab = labels(state.cfg, rw.raw)
-        self.samples.append(Sample(g, rw.raw, lab))
-        choice = int(self.rng.choice(np.flatnonzero(lab)))
-        return Decision(choice, rw.normalised, state.candidates.positions[choice].copy(),
-                        {"reward": rw.raw, "label": lab.astype(float)})
+def full_graph_probability(model: GCN, cfg: Config, g: ExplorationGraph) -> np.ndarray:
+    """``GCN.predict`` on the whole graph, at the frontier nodes: what ``FrontierScorer`` shortcuts."""
+    with torch.no_grad():
+        b = make_batch([g], cfg.graph.self_loop_weight)
+        return model.predict(b.x, b.adj).numpy()[g.frontier_nodes]
 
 
-class GCNPolicy:
+def _scorer(model: GCN, cfg: Config) -> FrontierScorer:
+    return FrontierScorer(model, cfg.graph.self_loop_weight)
+
+
+KIT = LearnedModel("gcn", "GCN", load_weights, _scorer, output="probability", reference=full_graph_probability,
+                   reference_label="full-graph forward")
+"""The paper's GCN in the learned-policy kit (registered as ``gcn`` in explore.registry)."""
+
+
+class GCNPolicy(GraphPolicy):
     """Arg-max of the predicted probability over frontier nodes."""
 
+    kit = KIT
     name = "gcn"
-
-    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
-        self.cfg = cfg
-        path = weights or cfg.graph.weights
-        self.model, self.meta = load_weights(Path(path) if path else shipped_weights(cfg.profile), cfg)
-        self.scorer = FrontierScorer(self.model, cfg.graph.self_loop_weight)
-
-    def decide(self, state: DecisionState) -> Decision:
-        """The decision time splits into the graph build and the forward pass (frontier outputs)."""
-        t0 = time.perf_counter()
-        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
-        t1 = time.perf_counter()
-        p = self.scorer(g)
-        t2 = time.perf_counter()
-        choice = int(np.argmax(p))
-        return Decision(choice, p, state.candidates.positions[choice].copy(), {"probability": p},
-                        timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
 
 
 def weights_meta(cfg: Config, tc: TrainConfig, extra: dict) -> dict:

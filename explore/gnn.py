@@ -34,7 +34,6 @@ graph constants, checked on load.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -46,10 +45,10 @@ import torch
 from torch import nn
 
 from explore.config import Config
-from explore.em import em_rewards, labels, needs_simulator, normalise
-from explore.gcn import Sample
-from explore.graph import ExplorationGraph, build_graph
-from explore.policies import Decision, DecisionState
+from explore.em import normalise
+from explore.graph import ExplorationGraph
+from explore.learned import EMTeacher, GraphPolicy, LearnedModel, Sample
+from explore.learned import shipped_weights as shipped
 from explore.training_config import ACCEPTED_FEATURE_SETS, FEATURE_SET, LEGACY_FEATURE_SET, GnnTrainConfig
 from explore.weights import WeightsError, check_meta, load_state, pack, unpack
 
@@ -599,62 +598,31 @@ def weights_meta(cfg: Config, tc: GnnTrainConfig, extra: dict) -> dict:
 
 
 def shipped_weights(profile: str) -> Path:
-    return Path(__file__).parent / "models" / f"gnn_{profile}.pt"
+    return shipped(KIT, profile)
 
 
-class GNNPolicy:
+def torch_scores(model: GNN, cfg: Config, g: ExplorationGraph) -> np.ndarray:
+    """``scores`` in the kit's ``reference`` signature: the torch forward ``NumpyScorer`` shortcuts."""
+    return scores(model, g)
+
+
+def _scorer(model: GNN, cfg: Config) -> NumpyScorer:
+    return NumpyScorer(model)
+
+
+KIT = LearnedModel("gnn", "GNN", load_weights, _scorer, output="logit", reference=torch_scores,
+                   reference_label="torch forward")
+"""The gnn in the learned-policy kit (registered as ``gnn`` in explore.registry)."""
+
+
+class GNNPolicy(GraphPolicy):
     """Arg-max of the network's logit over the frontier candidates. Weights: the ``weights``
     argument, else ``cfg.graph.weights`` (the run's ``--weights``), else the shipped file."""
 
+    kit = KIT
     name = "gnn"
 
-    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
-        self.cfg = cfg
-        path = weights or cfg.graph.weights
-        self.model, self.meta = load_weights(Path(path) if path else shipped_weights(cfg.profile), cfg)
-        self.scorer = NumpyScorer(self.model)
 
-    def score_graph(self, g: ExplorationGraph) -> np.ndarray:
-        return self.scorer(g)
-
-    def decide(self, state: DecisionState) -> Decision:
-        t0 = time.perf_counter()
-        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
-        t1 = time.perf_counter()
-        s = self.score_graph(g)
-        t2 = time.perf_counter()
-        choice = int(np.argmax(s))
-        return Decision(choice, s, state.candidates.positions[choice].copy(), {"logit": s},
-                        timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
-
-
-class DaggerPolicy:
-    """A DAgger rollout: at every decision the EM teacher labels every candidate (the sample is
-    kept); with probability ``beta`` the teacher acts (a uniformly random label-1 frontier, as in
-    §8.2), otherwise the learner (any object with ``score_graph``). ``learner=None`` is the pure
-    teacher. Randomness from the policy's own Generator, one draw per decision for the mixing."""
-
-    name = "dagger"
-
-    def __init__(self, cfg: Config, rng: np.random.Generator, learner=None, beta: float = 0.0) -> None:
-        self.cfg, self.rng, self.learner, self.beta = cfg, rng, learner, float(beta)
-        self.uses_simulator = needs_simulator(cfg)  # the oracle teacher reads the true simulator
-        self.samples: list[Sample] = []
-        self.learner_acted: list[bool] = []
-
-    def decide(self, state: DecisionState) -> Decision:
-        g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
-        rw = em_rewards(state)
-        lab = labels(state.cfg, rw.raw)
-        self.samples.append(Sample(g, rw.raw, lab))
-        teacher = self.learner is None or self.rng.random() < self.beta
-        label1 = np.flatnonzero(lab)
-        teacher_choice = int(self.rng.choice(label1))
-        if teacher:
-            choice, s = teacher_choice, rw.normalised
-        else:
-            s = np.asarray(self.learner.score_graph(g), dtype=float)
-            choice = int(np.argmax(s))
-        self.learner_acted.append(not teacher)
-        return Decision(choice, s, state.candidates.positions[choice].copy(),
-                        {"reward": rw.raw, "label": lab.astype(float)})
+DaggerPolicy = EMTeacher
+"""A DAgger rollout: the EM teacher of explore.learned with a learner (``learner=None``: the pure
+teacher)."""

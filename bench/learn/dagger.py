@@ -59,17 +59,13 @@ def digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
-class _GcnLearner:
-    """The shipped paper GCN behind the ``score_graph`` interface of ``DaggerPolicy``."""
+def learned_scorer(kind: str, cfg, weights: Path):
+    """The learned policy ``kind`` (explore.registry) with the given weights, as a DAgger learner
+    (its ``score_graph``); it draws nothing from its Generator."""
+    from explore.learned import GraphPolicy
+    from explore.registry import learned_model
 
-    def __init__(self, cfg, weights: Path) -> None:
-        from explore.gcn import FrontierScorer, load_weights
-
-        model, _ = load_weights(weights, cfg)
-        self.scorer = FrontierScorer(model, cfg.graph.self_loop_weight)
-
-    def score_graph(self, g):
-        return self.scorer(g)
+    return GraphPolicy.of(learned_model(kind))(cfg, np.random.default_rng(0), weights)
 
 
 @dataclass(frozen=True)
@@ -83,13 +79,12 @@ class RolloutJob(MapJob):
     beta: float = 0.0
 
     def policy(self, cfg, seeds):
-        from explore.gnn import DaggerPolicy, GNNPolicy
+        from explore.learned import EMTeacher, GraphPolicy
+        from explore.registry import learned_model
 
-        if self.kind == "gnn":  # the learner's rng is its own stream, like every policy's (it draws nothing today)
-            learner: GNNPolicy | _GcnLearner = GNNPolicy(cfg, seeds.policy_rng("gnn"), self.weights)
-        else:
-            learner = _GcnLearner(cfg, Path(self.weights))
-        return DaggerPolicy(cfg, seeds.policy_rng("dagger"), learner, self.beta)
+        # any learned policy of the registry; its rng is its own stream, like every policy's (it draws nothing)
+        pol = GraphPolicy.of(learned_model(self.kind))(cfg, seeds.policy_rng(self.kind), self.weights)
+        return EMTeacher(cfg, seeds.policy_rng("dagger"), pol, self.beta)
 
 
 def rollouts(folder: Path, indices: Sequence[int], meta: dict, kind: str, weights: Path, beta: float,
@@ -153,8 +148,8 @@ def _gnn_chooser(model):
 
 
 def _gcn_chooser(cfg, weights: Path):
-    learner = _GcnLearner(cfg, weights)
-    return lambda g: int(np.argmax(learner.score_graph(g)))
+    scorer = learned_scorer("gcn", cfg, weights)
+    return lambda g: int(np.argmax(scorer.score_graph(g)))
 
 
 def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | None, stage: str,

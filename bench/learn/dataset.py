@@ -26,8 +26,8 @@ from bench.learn.requests import DatasetRequest
 from bench.learn.requests import DatasetSpec as DatasetSpec
 from bench.requests import ExecutorRequest, as_json
 from explore.config import make_config
-from explore.gcn import Sample
 from explore.graph import ExplorationGraph
+from explore.learned import Sample
 
 
 def write_samples(path: Path, samples: list[Sample]) -> None:
@@ -114,7 +114,7 @@ class MapJob:
 
     def policy(self, cfg: Any, seeds: Any) -> Any:
         """The policy that drives the map and collects its samples (``.samples``): the EM teacher."""
-        from explore.gcn import TeacherPolicy
+        from explore.learned import TeacherPolicy
 
         return TeacherPolicy(cfg, seeds.policy_rng("em_teacher"))
 

@@ -21,8 +21,8 @@ from explore.training_config import GnnTrainConfig, TrainConfig
 FORMAT = "explore-bench-dataset/1"
 #: At most this many training maps in one dataset.
 MAX_MAPS = 1_000_000
-#: The learned models ``train`` makes (the trainer of each: bench.learn.train).
-MODELS = ("gcn", "gnn")
+#: The fields of ``TrainRequest`` that hold a trainer's settings (``bench.learn.train.Trainer.schedule``).
+SCHEDULES = ("gcn", "gnn")
 HELDOUT_FRACTION = 0.1
 """Fraction of a dataset's maps held out for evaluation (the last ceil(f * maps))."""
 
@@ -106,9 +106,10 @@ class DaggerConfig:
 
 @dataclass(frozen=True)
 class TrainRequest:
-    """``explore-bench train``: fit ``model`` on the dataset folder ``data``; write ``weights`` (default
-    recordings/<model>/<model>.pt) and its card. ``gcn`` is the schedule of the paper's GCN; ``gnn`` and
-    ``dagger`` those of the gnn (its teacher fit, then DAgger rounds); ``heldout_fraction`` of the gcn
+    """``explore-bench train``: fit ``model`` (a learned policy with a trainer in explore.registry) on
+    the dataset folder ``data``; write ``weights`` (default recordings/<model>/<model>.pt) and its card.
+    ``gcn`` is the schedule of the paper's GCN (and of any trainer whose ``schedule`` is "gcn"); ``gnn``
+    and ``dagger`` those of the gnn (its teacher fit, then DAgger rounds); ``heldout_fraction`` of the gcn
     (the gnn's is ``dagger.heldout_fraction``). ``chosen_on``: what the gnn's settings were chosen on."""
 
     data: Path
@@ -121,8 +122,7 @@ class TrainRequest:
     chosen_on: str = ""
 
     def __post_init__(self) -> None:
-        if self.model not in MODELS:
-            raise UsageError(f"--model must be {' or '.join(MODELS)}, got {self.model!r}")
+        _check_model(self.model)
         _check_heldout(self.heldout_fraction)
         if self.out.exists() and self.out.is_dir():
             raise UsageError(f"--weights {self.out} is a folder; give a file name")
@@ -137,7 +137,23 @@ class TrainRequest:
     @property
     def work(self) -> Path | None:
         """The gnn's resumable work folder beside the weights (None for the gcn)."""
-        return self.out.parent / f"{self.out.stem}.dagger" if self.model == "gnn" else None
+        from explore.registry import trainer
+
+        return self.out.parent / f"{self.out.stem}.dagger" if trainer(self.model).resumes else None
+
+
+def models() -> list[str]:
+    """The learned models ``train`` makes: those with a trainer in explore.registry (a plugin's too,
+    once ``bench.worker.load_plugins`` ran)."""
+    from explore.registry import trainer_names
+
+    return trainer_names()
+
+
+def _check_model(model: str) -> None:
+    known = models()
+    if model not in known:
+        raise UsageError(f"--model must be {' or '.join(known)}, got {model!r}")
 
 
 #: Options of ``train`` that both models take, each setting a field of the model's config:
@@ -152,17 +168,18 @@ def train_request(data: Path, model: str, weights: Path | None, shared: dict, gc
     of ``SHARED_TRAIN_OPTIONS`` (set on the model's config), ``gcn``, ``gnn``, ``dagger`` fields of
     those configs; ``heldout`` is the gcn's ``heldout_fraction`` or the gnn's DAgger one."""
     from bench.requests import build
+    from explore.registry import trainer
 
-    if model not in MODELS:
-        raise UsageError(f"--model must be {' or '.join(MODELS)}, got {model!r}")
-    side = MODELS.index(model)
+    _check_model(model)
+    schedule = trainer(model).schedule
+    side = SCHEDULES.index(schedule)
     picked = {fields[side]: shared.get(name) for name, fields in SHARED_TRAIN_OPTIONS.items()}
-    if model == "gcn":
+    if schedule == "gcn":
         return build(TrainRequest, data=data, model=model, weights=weights, gcn=build(TrainConfig, **gcn, **picked),
                      heldout_fraction=heldout, chosen_on=chosen_on)
     return build(TrainRequest, data=data, model=model, weights=weights, gnn=build(GnnTrainConfig, **gnn, **picked),
                  dagger=build(DaggerConfig, **dagger, heldout_fraction=heldout), chosen_on=chosen_on)
 
 
-__all__ = ["FORMAT", "MAX_MAPS", "MODELS", "HELDOUT_FRACTION", "DatasetSpec", "DatasetRequest", "DaggerConfig",
-           "TrainRequest", "SHARED_TRAIN_OPTIONS", "train_request"]
+__all__ = ["FORMAT", "MAX_MAPS", "SCHEDULES", "models", "HELDOUT_FRACTION", "DatasetSpec", "DatasetRequest",
+           "DaggerConfig", "TrainRequest", "SHARED_TRAIN_OPTIONS", "train_request"]

@@ -28,35 +28,56 @@ STOPS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass(frozen=True)
+class Trainer:
+    """What ``train --model NAME`` runs for a learned model (named by its entry in explore.registry,
+    ``register_learned``): ``fit(request, progress) -> card`` writes the weights and their card;
+    ``schedule`` the field of ``TrainRequest`` that holds its settings ("gcn": a ``TrainConfig``,
+    "gnn": a ``GnnTrainConfig`` with ``dagger``); ``resumes``: it keeps its finished steps in the work
+    folder ``<weights stem>.dagger`` and a second run resumes them; ``lines(card, weights, work)``: what
+    the command prints."""
+
+    fit: Callable[[TrainRequest, Progress | None], dict]
+    schedule: str = "gcn"
+    resumes: bool = False
+    lines: Callable[[dict, Path, Path | None], list[str]] = lambda card, out, work: [f"weights: {out}"]
+
+
+@dataclass(frozen=True)
 class TrainResult:
     request: TrainRequest
     weights: Path
     card: dict
     work: Path | None = None
-    """The gnn's work folder (resumable rounds); None for the gcn."""
+    """The work folder of a trainer that resumes (the gnn's); None for the others."""
 
     def lines(self) -> list[str]:
         """What the command prints: the held-out measures and where the files are."""
-        out, card = self.weights, self.card
-        if self.request.model == "gcn":
-            h = card["heldout_top1_label_rate"]
-            head = ([f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
-                     f"random {h['random']:.3f}, nearest {h['nearest']:.3f}"] if h else [])
-            return [*head, f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve "
-                           f"{out.with_suffix('.loss.png')})"]
-        lines = []
-        g = card["heldout"].get("gnn")
-        for key in ("teacher_states", "own_states") if g else ():
-            m = g[key]
-            lines.append(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
-                         f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
-                         f"{m['critical_recall']:.3f}")
-        for size, m in (card["heldout"].get("by_map_size") or {}).items():
-            o = m["gnn_own_states"]
-            lines.append(f"held-out own states, {size} m: {o['decisions']} decisions, top-1 label rate "
-                         f"{o['top1_label_rate']:.3f}, mean regret {o['mean_regret']:.3f}, critical recall "
-                         f"{o['critical_recall']:.3f}")
-        return [*lines, f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {self.work})"]
+        from explore.registry import trainer
+
+        return list(trainer(self.request.model).lines(self.card, self.weights, self.work))
+
+
+def _gcn_lines(card: dict, out: Path, work: Path | None) -> list[str]:
+    h = card["heldout_top1_label_rate"]
+    head = ([f"held-out decisions {h['decisions']}: top-1 has label 1 for GCN {h['gcn']:.3f}, "
+             f"random {h['random']:.3f}, nearest {h['nearest']:.3f}"] if h else [])
+    return [*head, f"weights: {out} (card {out.with_suffix('.card.md')}, loss curve {out.with_suffix('.loss.png')})"]
+
+
+def _gnn_lines(card: dict, out: Path, work: Path | None) -> list[str]:
+    lines = []
+    g = card["heldout"].get("gnn")
+    for key in ("teacher_states", "own_states") if g else ():
+        m = g[key]
+        lines.append(f"held-out {key.replace('_', ' ')}: {m['decisions']} decisions, top-1 label rate "
+                     f"{m['top1_label_rate']:.3f}, mean regret {m['mean_regret']:.3f}, critical recall "
+                     f"{m['critical_recall']:.3f}")
+    for size, m in (card["heldout"].get("by_map_size") or {}).items():
+        o = m["gnn_own_states"]
+        lines.append(f"held-out own states, {size} m: {o['decisions']} decisions, top-1 label rate "
+                     f"{o['top1_label_rate']:.3f}, mean regret {o['mean_regret']:.3f}, critical recall "
+                     f"{o['critical_recall']:.3f}")
+    return [*lines, f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {work})"]
 
 
 @contextmanager
@@ -96,25 +117,29 @@ def _os_error(exc: OSError, out: Path, kept: str) -> NoReturn:
 
 
 def train(request: TrainRequest, progress: Progress | None = None) -> TrainResult:
-    """Train the request's model; write its weights and card (which records the request)."""
+    """Train the request's model (its trainer: explore.registry); write its weights and card (which
+    records the request)."""
     # the trainers and what they load (torch, numba, the SLAM stack) first, before the stop handler:
     # a signal landing inside an import could be swallowed by a library's `except Exception`
     import bench.learn.dagger
     import bench.learn.training  # noqa: F401
     import explore.gnn  # noqa: F401
+    from explore.registry import learned_model, trainer
     from explore.weights import WeightsError
 
+    chosen: Trainer = trainer(request.model)
+    learned_model(request.model)  # its module too (a third model's torch code)
     out, work = request.out, request.work
-    if request.model == "gcn":
-        stopped = (f"interrupted; nothing written to {out} (gcn training does not resume: run the command again "
-                   "to start over)")
-        kept = "nothing was written over the weights or their card"
-    else:
+    if chosen.resumes:
         stopped = f"interrupted; run the same command again to resume from {work}"
         kept = f"finished rounds are kept in {work}"
+    else:
+        stopped = (f"interrupted; nothing written to {out} ({request.model} training does not resume: run the "
+                   "command again to start over)")
+        kept = "nothing was written over the weights or their card"
     with stop_on_signals(stopped):
         try:
-            card = _train_gcn(request, progress) if request.model == "gcn" else _train_gnn(request, progress)
+            card = chosen.fit(request, progress)
         except (ValueError, WeightsError) as exc:
             raise UsageError(str(exc)) from None
         except OSError as exc:
@@ -142,3 +167,8 @@ def _train_gnn(request: TrainRequest, progress: Progress | None) -> dict:
 
     return train_gnn(request.data, request.out, request.gnn, request.dagger, progress, chosen_on=request.chosen_on,
                      request=as_json(request))
+
+
+#: The trainers of the built-in learned models (their registry entries name them).
+GCN_TRAINER = Trainer(_train_gcn, "gcn", False, _gcn_lines)
+GNN_TRAINER = Trainer(_train_gnn, "gnn", True, _gnn_lines)

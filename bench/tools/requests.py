@@ -15,14 +15,18 @@ from bench.errors import UsageError
 from bench.requests import check
 from explore.config import PROFILES
 
+#: ``timing --gcn L1,L2`` and ``--gnn L1,L2``: the options of before, short for ``--decisions gcn=L1,L2``.
+SHORTHANDS = ("gcn", "gnn")
+
 
 @dataclass(frozen=True)
 class TimingRequest:
     """Whole 40 m nearest trials (``trials``), the per-step split of one trial per ``split`` pair
-    (map side, policy) bucketed by ``bucket`` poses; with ``gcn`` or ``gnn`` (map sizes) only the
-    decision-time split of that model instead, on ``gcn_trials`` trials per size with ``weights``
-    (default: the shipped ones). ``json``: also write the figures there. ``against``: another
-    checkout whose code times the same splits, interleaved (the ratios printed)."""
+    (map side, policy) bucketed by ``bucket`` poses; with ``decisions`` ((learned policy, map sizes)
+    pairs, any learned policy of explore.registry) only the decision-time split of those models
+    instead, on ``gcn_trials`` trials per size with ``weights`` (default: the shipped ones).
+    ``json``: also write the figures there. ``against``: another checkout whose code times the same
+    splits, interleaved (the ratios printed)."""
 
     profile: str = "paper"
     trials: int = 10
@@ -30,9 +34,8 @@ class TimingRequest:
     split: tuple[tuple[float, str], ...] = ((40.0, "nearest"), (100.0, "random"))
     bucket: int = 500
     json: Path | None = None
-    gcn: tuple[float, ...] = ()
+    decisions: tuple[tuple[str, tuple[float, ...]], ...] = ()
     gcn_trials: int = 2
-    gnn: tuple[float, ...] = ()
     weights: Path | None = None
     against: Path | None = None
 
@@ -42,16 +45,18 @@ class TimingRequest:
         for option, value, least in (("--trials", self.trials, 1), ("--seed", self.seed, 0),
                                      ("--bucket", self.bucket, 1), ("--gcn-trials", self.gcn_trials, 1)):
             check(value >= least, option, f"at least {least}", value)
-        from explore.registry import policy_names
+        from explore.registry import learned_names, policy_names
 
-        known = policy_names()
+        known, learned = policy_names(), learned_names()
         for size, policy in self.split:
             check(0 < size < float("inf"), "--split map size", "a positive number", size)
             if policy not in known:
                 raise UsageError(f"--split: unknown policy {policy!r}; known: {', '.join(known)}")
-        for option, sizes in (("--gcn", self.gcn), ("--gnn", self.gnn)):
+        for model, sizes in self.decisions:
+            if model not in learned:
+                raise UsageError(f"--decisions: {model!r} is not a learned policy; learned: {', '.join(learned)}")
             for size in sizes:
-                check(0 < size < float("inf"), option, "positive map sizes", size)
+                check(0 < size < float("inf"), f"--decisions {model}", "positive map sizes", size)
         if self.against is not None:
             tool = Path(self.against) / "bench" / "tools" / "timing.py"
             if not tool.is_file():

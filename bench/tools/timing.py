@@ -5,11 +5,11 @@ Run ``explore-bench timing`` or ``python -m bench.tools.timing`` (``--help`` for
 * the median wall time and step count of whole 40 m nearest-frontier trials;
 * the median time per step split into SLAM update, marginal recovery, virtual-map rebuild and
   metrics, bucketed by the number of poses, for one long trial per map size;
-* with ``--gcn``: the GCN decision time split into graph build and forward pass (frontier outputs,
-  2-hop), beside the full-graph torch forward on the same graphs, at the given map sizes;
-* with ``--gnn``: the same for the ``gnn`` policy (issue 12's target: graph build + forward at most
-  2 ms, median, at 100 m), the policy's own numpy/numba forward beside the torch forward on the
-  same graphs.
+* with ``--decisions MODEL=L1,L2`` (``--gcn L1,L2`` and ``--gnn L1,L2`` for short), for any learned
+  policy of explore.registry: its decision time split into graph build and forward pass (the
+  policy's own scorer on the frontier outputs), beside the model's reference computation on the
+  same graphs (the GCN's full-graph torch forward, the gnn's torch forward), at the given map sizes
+  (issue 12's target for the gnn: graph build + forward at most 2 ms, median, at 100 m).
 
 For a 100 m random split it also prints the per-step targets at 4500-4999 poses (issue 13: the
 median marginal recovery per step against the median SLAM update per step of the same run; issue
@@ -45,8 +45,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.errors import UsageError  # noqa: E402
-from bench.parse import parse_int, parse_pairs, parse_sizes_list  # noqa: E402
-from bench.tools.requests import TimingRequest  # noqa: E402
+from bench.parse import parse_decisions, parse_int, parse_pairs  # noqa: E402
+from bench.tools.requests import SHORTHANDS, TimingRequest  # noqa: E402
 from explore.config import make_config  # noqa: E402
 from explore.episode import run_trial  # noqa: E402
 from explore.records import NullObserver, StepRecord  # noqa: E402
@@ -160,18 +160,24 @@ def _decision_rows(profile: str, size: float, trials: int, seed: int, name: str,
     return np.array(rows)
 
 
-def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
-    import torch  # loaded first, so that pin_threads sets its thread count
+def decision_split(model: str, profile: str, sizes: list[float], trials: int, seed: int,
+                   weights: str | None) -> list[str]:
+    """Median of learned policy ``model``'s decision split (its own ``graph_s`` and ``forward_s``,
+    and the whole ``decide`` with its 90th percentile) over every decision of ``trials`` seeded
+    trials per size, with the kit's ``reference`` computation of the same graphs beside it."""
+    import torch  # noqa: F401  (loaded first, so that pin_threads sets its thread count)
 
-    from explore.gcn import GCNPolicy, make_batch
     from explore.graph import build_graph
+    from explore.learned import GraphPolicy
+    from explore.registry import learned_model
 
     pin_threads()
+    kit = learned_model(model)
 
-    class Timed(GCNPolicy):
+    class Timed(GraphPolicy.of(kit)):  # type: ignore[misc]
         def __init__(self, cfg, rng):
             super().__init__(cfg, rng, weights=weights)
-            self.rows: list[tuple[int, float, float, float, float]] = []
+            self.rows: list[tuple[float, ...]] = []
 
         def decide(self, state):
             t0 = time.perf_counter()
@@ -179,56 +185,19 @@ def gcn_split(profile: str, sizes: list[float], trials: int, seed: int, weights:
             total = time.perf_counter() - t0
             g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
             t1 = time.perf_counter()
-            with torch.no_grad():
-                b = make_batch([g], self.cfg.graph.self_loop_weight)
-                self.model.predict(b.x, b.adj)
-            full = time.perf_counter() - t1
-            self.rows.append((g.n_nodes, d.timings["graph_s"], d.timings["forward_s"], total, full))
+            if kit.reference is not None:
+                kit.reference(self.model, self.cfg, g)
+            reference = time.perf_counter() - t1 if kit.reference is not None else float("nan")
+            self.rows.append((g.n_nodes, d.timings["graph_s"], d.timings["forward_s"], total, reference))
             return d
 
-    lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms (2-hop) | decide ms | "
-             "full-graph forward ms |", "|---|---|---|---|---|---|---|"]
+    lines = [f"{model} decisions:", "| map | decisions | nodes (median, max) | graph ms | forward ms | decide ms "
+             f"(p90) | {kit.reference_label} ms |", "|---|---|---|---|---|---|---|"]
     for size in sizes:
-        a = _decision_rows(profile, size, trials, seed, "gcn", Timed)
+        a = _decision_rows(profile, size, trials, seed, model, Timed)
         med = np.median(a, axis=0)
         lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
-                     f"{med[2] * 1e3:.3f} | {med[3] * 1e3:.2f} | {med[4] * 1e3:.2f} |")
-    return lines
-
-
-def gnn_split(profile: str, sizes: list[float], trials: int, seed: int, weights: str | None) -> list[str]:
-    """Median and 90th percentile of the ``gnn`` policy's decision split (its own ``graph_s`` and
-    ``forward_s``) over every decision of ``trials`` seeded trials per size, with the torch forward
-    (``explore.gnn.scores``) of the same graphs beside it."""
-    import torch  # noqa: F401  (loaded first, so that pin_threads sets its thread count)
-
-    from explore.gnn import GNNPolicy, scores
-    from explore.graph import build_graph
-
-    pin_threads()
-
-    class Timed(GNNPolicy):
-        def __init__(self, cfg, rng):
-            super().__init__(cfg, rng, weights=weights)
-            self.rows: list[tuple[float, ...]] = []
-
-        def decide(self, state):
-            d = super().decide(state)
-            g = build_graph(state.cfg, state.grid, state.slam, state.marginals, state.vmap, state.candidates)
-            t0 = time.perf_counter()
-            scores(self.model, g)
-            torch_s = time.perf_counter() - t0
-            self.rows.append((g.n_nodes, d.timings["graph_s"], d.timings["forward_s"],
-                              d.timings["graph_s"] + d.timings["forward_s"], torch_s))
-            return d
-
-    lines = ["| map | decisions | nodes (median, max) | graph ms | forward ms | graph + forward ms (p90) | "
-             "torch forward ms |", "|---|---|---|---|---|---|---|"]
-    for size in sizes:
-        a = _decision_rows(profile, size, trials, seed, "gnn", Timed)
-        med = np.median(a, axis=0)
-        lines.append(f"| {size:g} m | {len(a)} | {med[0]:g}, {a[:, 0].max():g} | {med[1] * 1e3:.2f} | "
-                     f"{med[2] * 1e3:.2f} | {med[3] * 1e3:.2f} ({np.percentile(a[:, 3], 90) * 1e3:.2f}) | "
+                     f"{med[2] * 1e3:.3f} | {med[3] * 1e3:.2f} ({np.percentile(a[:, 3], 90) * 1e3:.2f}) | "
                      f"{med[4] * 1e3:.2f} |")
     return lines
 
@@ -243,18 +212,21 @@ def request_from_argv(argv: list[str] | None) -> TimingRequest:
     what is not given is the request's default)."""
     ap = _Parser(prog="python -m bench.tools.timing", description=__doc__,
                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    for name in ("--profile", "--trials", "--seed", "--split", "--bucket", "--json", "--gcn", "--gcn-trials", "--gnn",
-                 "--weights", "--against"):
+    for name in ("--profile", "--trials", "--seed", "--split", "--bucket", "--json", "--gcn-trials", "--weights",
+                 "--against"):
         ap.add_argument(name, default=None, help="see explore-bench timing --help")
-    args = {k: v for k, v in vars(ap.parse_args(argv)).items() if v is not None}
+    ap.add_argument("--decisions", action="append", metavar="MODEL=L1,L2", help="see explore-bench timing --help")
+    for short in SHORTHANDS:
+        ap.add_argument(f"--{short}", metavar="L1,L2", help=f"--decisions {short}=L1,L2")
+    given = vars(ap.parse_args(argv))
+    args = {k: v for k, v in given.items() if v is not None and k not in SHORTHANDS}
+    if "decisions" in args or any(given[s] is not None for s in SHORTHANDS):
+        args["decisions"] = parse_decisions(args.get("decisions"), {s: given[s] for s in SHORTHANDS})
     for key in ("trials", "seed", "bucket", "gcn_trials"):
         if key in args:
             args[key] = parse_int(args[key], f"--{key.replace('_', '-')}", -2**63)
     if "split" in args:
         args["split"] = tuple(parse_pairs(args["split"], "--split"))
-    for key in ("gcn", "gnn"):
-        if key in args:
-            args[key] = parse_sizes_list(args[key], f"--{key}")
     for key in ("json", "weights", "against"):
         if key in args:
             args[key] = Path(args[key])
@@ -315,11 +287,9 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
     r = request
     weights = str(r.weights) if r.weights is not None else None
     doc: dict = {"profile": r.profile, "seed": r.seed, "bucket": r.bucket, "request": as_json(r)}
-    if r.gcn or r.gnn:
-        if r.gcn:
-            echo("\n".join(gcn_split(r.profile, list(r.gcn), r.gcn_trials, r.seed, weights)))
-        if r.gnn:
-            echo("\n".join(gnn_split(r.profile, list(r.gnn), r.gcn_trials, r.seed, weights)))
+    if r.decisions:
+        for model, sizes in r.decisions:
+            echo("\n".join(decision_split(model, r.profile, list(sizes), r.gcn_trials, r.seed, weights)))
     else:
         run_trial(make_config(r.profile, 40), r.seed, 0, "nearest")  # warm the numba cache
         walls, steps = whole_trials(r.profile, 40, "nearest", r.trials, r.seed)

@@ -59,7 +59,8 @@ HOMES = {
               **{name: (None, name) for name in SHARED_TRAIN_OPTIONS}},
     "timing": {"profile": (TimingRequest, "profile"), "trials": (TimingRequest, "trials"),
                "seed": (TimingRequest, "seed"), "split": (TimingRequest, "split"), "bucket": (TimingRequest, "bucket"),
-               "json_out": (TimingRequest, "json"), "gcn": (TimingRequest, "gcn"), "gnn": (TimingRequest, "gnn"),
+               "json_out": (TimingRequest, "json"), "decisions": (TimingRequest, "decisions"),
+               "gcn": (TimingRequest, "decisions"), "gnn": (TimingRequest, "decisions"),
                "gcn_trials": (TimingRequest, "gcn_trials"), "weights": (TimingRequest, "weights"),
                "against": (TimingRequest, "against")},
     "reproduce": {"which": (ReproduceRequest, "which"), "trials": (ReproduceRequest, "trials"),
@@ -72,7 +73,8 @@ HOMES = {
 }
 #: Parameters whose default None stands for the request's default, not for a value of None.
 NONE_MEANS_DEFAULT = {("run", "policy_arg"), ("run", "policy_alias"), ("run", "set_"), ("run", "trial_timeout"),
-                      ("train", "dagger_sizes"), ("timing", "gcn"), ("timing", "gnn"), ("train", "old_out"),
+                      ("train", "dagger_sizes"), ("timing", "decisions"), ("timing", "gcn"),
+                      ("timing", "gnn"), ("train", "old_out"),
                       ("train", "weights")}
 
 
@@ -171,6 +173,10 @@ def test_python_m_timing_builds_the_same_request():
 
     assert request_from_argv([]) == TimingRequest()
     assert request_from_argv(["--split", "20:random", "--gnn", "40,100", "--trials", "3"]) == TimingRequest(
-        trials=3, split=((20.0, "random"),), gnn=(40.0, 100.0))
+        trials=3, split=((20.0, "random"),), decisions=(("gnn", (40.0, 100.0)),))
+    assert request_from_argv(["--decisions", "gnn=40", "--gcn", "60", "--decisions", "gcn=20"]) == TimingRequest(
+        decisions=(("gcn", (60.0,)), ("gnn", (40.0,)), ("gcn", (20.0,))))
+    with pytest.raises(UsageError, match="'nearest' is not a learned policy; learned: gcn, gnn"):
+        request_from_argv(["--decisions", "nearest=40"])
     with pytest.raises(UsageError, match="--bucket must be at least 1, got 0"):
         request_from_argv(["--bucket", "0"])

@@ -83,7 +83,7 @@ def test_the_timing_command_records_its_request(tmp_path):
     assert run.exit_code == 0, run.stderr
     doc = json.loads(out.read_text())
     assert doc["request"] == {"profile": "paper", "trials": 1, "seed": 0, "split": [[20.0, "nearest"]], "bucket": 20,
-                              "json": str(out), "gcn": [], "gcn_trials": 2, "gnn": [], "weights": None,
+                              "json": str(out), "decisions": [], "gcn_trials": 2, "weights": None,
                               "against": None}
     assert doc["whole_trials"]["trials"] == 1 and "20 m nearest trial 0:" in run.stdout
 
