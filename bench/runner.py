@@ -16,12 +16,9 @@ import json
 import math
 import os
 import shlex
-import signal
 import sys
 import tempfile
-import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -44,17 +41,13 @@ from bench.parse import (
 from bench.run_request import ALL_POLICIES, MAX_SPECS, RunOptions
 from bench.store import RunFolder, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
-from bench.worker import PLUGINS_ENV, PluginError, load_plugins, note_stop
+from bench.worker import PLUGINS_ENV, PluginError, load_plugins, stop_signals
 from explore.config import Config, make_config, override
 from explore.policies import sees_simulator
 from explore.registry import check_name as check_policy_name
 from explore.registry import describe_source, learned_names, make_policy, policy_names, policy_source
 
 __all__ = ["UsageError", "RunPlan", "plan_run", "start_executor", "execute", "policy_summary"]
-
-#: The signals that stop a run cleanly.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
 
 @dataclass
 class RunPlan:
@@ -478,30 +471,6 @@ def release(plan: RunPlan) -> None:
             pass
 
 
-@contextmanager
-def stop_signals(command: str) -> Iterator[None]:
-    """While the block runs (in the main thread), SIGINT, SIGTERM and SIGHUP raise ``Interrupted``
-    (once: the clean-up that follows ignores further signals, so a second Ctrl-C cannot break it)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        for s in STOP_SIGNALS:
-            signal.signal(s, signal.SIG_IGN)
-        stop = Interrupted(signum, f"interrupted by {signal.Signals(signum).name}; resume with: {command}")
-        note_stop(stop)  # a trial running here (serial) re-raises it, even if C code turned it into another error
-        raise stop
-
-    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        note_stop(None)
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int, int], None] | None = None,
             argv: list[str] | None = None, executor: Executor | None = None) -> RunOutcome:
     """Run the plan into its folder: finished trials of an earlier session are kept, the others
@@ -510,7 +479,8 @@ def execute(plan: RunPlan, on_event: Event | None = None, on_plan: Callable[[int
     so a later session resumes it). ``on_plan(total, already_done)`` is called once before the first
     trial starts. ``executor``: one from ``start_executor(plan)`` (default: started here); it is
     started before anything is written and closed at the end."""
-    with stop_signals(plan.command()):
+    command = plan.command()
+    with stop_signals(lambda sig: f"interrupted by {sig}; resume with: {command}"):
         if executor is None:
             executor = start_executor(plan)
         try:

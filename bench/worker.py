@@ -21,8 +21,9 @@ import importlib
 import multiprocessing as mp
 import os
 import signal
+import threading
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, Protocol
 
@@ -288,6 +289,44 @@ def note_stop(exc: BaseException | None) -> None:
 
 def pending_stop() -> BaseException | None:
     return _STOP
+
+
+#: The signals that stop a command (exit 128 + the signal: 130, 143, 129).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextmanager
+def stop_signals(message: Callable[[str], str]) -> Iterator[None]:
+    """While the block runs (in the main thread), SIGINT, SIGTERM and SIGHUP raise
+    ``bench.errors.Interrupted`` with the one line ``message(signal name)`` and exit 128 + the
+    signal; once: the clean-up that follows ignores further signals, so a second Ctrl-C cannot break
+    it. SIGINT too when the shell started the command with it ignored (Python then never raises
+    KeyboardInterrupt), and a KeyboardInterrupt raised otherwise becomes the same stop. A job running
+    in this process (serial executor, one worker) re-raises the stop whatever C code (numba, GTSAM)
+    made of it (``note_stop``). Off the main thread it changes nothing. The one handler of ``run``,
+    ``train`` and every other command that stops cleanly."""
+    from bench.errors import Interrupted
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        stop = Interrupted(signum, message(signal.Signals(signum).name))
+        note_stop(stop)
+        raise stop
+
+    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise Interrupted(signal.SIGINT, message("SIGINT")) from None
+    finally:
+        note_stop(None)
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 #: Why this worker could not warm up (a plugin that fails only in workers, say): (line, traceback).

@@ -2,29 +2,27 @@
 
 The request (``bench.learn.requests.TrainRequest``) is checked when it is made; here it is carried
 out: the trainer of its model (the paper's GCN: ``bench.learn.training``; the gnn with DAgger:
-``bench.learn.dagger``), SIGINT, SIGTERM and SIGHUP turned into one line and exit 128 + the signal
-(``Interrupted``), a full disk into ``DiskFull`` (exit 1), any other write error into one line. The
-model card records the request (``request``).
+``bench.learn.dagger``; a plugin's: its registry entry names its ``Trainer``), SIGINT, SIGTERM and
+SIGHUP turned into one line and exit 128 + the signal (``bench.worker.stop_signals``, as in
+``run``), a full disk into ``DiskFull`` (exit 1), any other write error into one line. The model
+card records the request (``request``).
 """
 
 from __future__ import annotations
 
-import signal
-import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
-from bench.errors import BenchError, DiskFull, Interrupted, UsageError, is_disk_full
+from bench.errors import BenchError, DiskFull, UsageError, is_disk_full
 from bench.learn.requests import TrainRequest
 from bench.requests import as_json
+from bench.worker import stop_signals
 
 #: ``progress(stage, done, total, info)``: the stage ("training", "fit 0", "rollout 1 (40 m)", ...),
 #: its steps done and in all, and a short text (the loss).
 Progress = Callable[[str, int, int, str], None]
-STOPS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass(frozen=True)
@@ -80,35 +78,6 @@ def _gnn_lines(card: dict, out: Path, work: Path | None) -> list[str]:
     return [*lines, f"weights: {out} (card {out.with_suffix('.card.md')}; work folder {work})"]
 
 
-@contextmanager
-def stop_on_signals(message: str) -> Iterator[None]:
-    """While the block runs, SIGINT, SIGTERM and SIGHUP stop it with ``Interrupted`` (one line
-    ``message`` and exit 128 + the signal, as ``run`` does; SIGINT too, which Python never turns into
-    KeyboardInterrupt when the shell started it ignored). Off the main thread it changes nothing."""
-    from bench.worker import note_stop
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        for s in STOPS:
-            signal.signal(s, signal.SIG_IGN)
-        stop = Interrupted(signum, f"{message} (interrupted by {signal.Signals(signum).name})")
-        note_stop(stop)  # a map running here (one worker) re-raises it whatever C code made of it
-        raise stop
-
-    old = {s: signal.signal(s, handler) for s in STOPS}
-    try:
-        yield
-    except KeyboardInterrupt:
-        raise Interrupted(signal.SIGINT, f"{message} (interrupted by SIGINT)") from None
-    finally:
-        note_stop(None)
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def _os_error(exc: OSError, out: Path, kept: str) -> NoReturn:
     if is_disk_full(exc):
         raise DiskFull(f"no space left on the device of {out.parent}; {kept}; free space and run the same "
@@ -137,7 +106,7 @@ def train(request: TrainRequest, progress: Progress | None = None) -> TrainResul
         stopped = (f"interrupted; nothing written to {out} ({request.model} training does not resume: run the "
                    "command again to start over)")
         kept = "nothing was written over the weights or their card"
-    with stop_on_signals(stopped):
+    with stop_signals(lambda sig: f"{stopped} (interrupted by {sig})"):
         try:
             card = chosen.fit(request, progress)
         except (ValueError, WeightsError) as exc:
