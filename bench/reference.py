@@ -678,8 +678,8 @@ def compare_with_reference(part: Part, run_dir: Path, policy: str, n: int) -> st
     return None
 
 
-def pair_with(spec: str, *, profile: str | None, trials: int | None, map_sizes: str | None,
-              seed: int | None) -> Pairing:
+def pair_with(spec: str, *, profile: str | None = None, trials: int | None = None, map_sizes: str | None = None,
+              seed: int | None = None) -> Pairing:
     """The reference ``spec``'s part for ``profile`` (default paper) and the conditions a run paired
     with it takes; an option given on the command line (not None) that differs is refused."""
     part = load_reference(spec).part(profile)

@@ -430,6 +430,31 @@ def _wait_interruptible(proc: subprocess.Popen) -> int | None:
             signal.signal(s, h)
 
 
+def view(run_dir: Path, map_size: float | None = None, trial: int | None = None, policy: list[str] | None = None,
+         *, web: bool = False, web_port: int | None = None, grpc_port: int | None = None,
+         screenshot_to: Path | None = None, echo: Callable[[str], None] = print,
+         note: Callable[[str], None] = print) -> int:
+    """``explore-bench view``: select the trial's recordings, then open them (``open_recordings``)
+    or, with ``screenshot_to``, screenshot the served viewer into that PNG. Returns the exit code
+    (1: the screenshot failed, said in one ``note`` line). ``echo`` gets what the user needs,
+    ``note`` the informational lines."""
+    sel = select(run_dir, map_size, trial, policy)
+    check_options(web_port, grpc_port, screenshot_to)
+    for line in sel.notes:
+        note(line)
+    note(f"opening {sel.describe()}")
+    if screenshot_to is None:
+        return open_recordings(list(sel.files), web=web, web_port=web_port, grpc_port=grpc_port, echo=echo,
+                               note=note)
+    try:
+        shot = screenshot(list(sel.files), screenshot_to)
+    except RuntimeError as exc:
+        note(f"explore-bench: {exc}")
+        return 1
+    echo(f"screenshot: {screenshot_to} ({shot.seconds:.0f} s until the viewer showed the recording)")
+    return 0
+
+
 def open_recordings(files: Sequence[Path], *, web: bool = False, web_port: int | None = None,
                     grpc_port: int | None = None, echo: Callable[[str], None] = print,
                     note: Callable[[str], None] = print) -> int:

@@ -36,6 +36,18 @@ THREAD_ENV = {
     "NUMEXPR_NUM_THREADS": "1",
     "NUMBA_NUM_THREADS": "1",
 }
+def quiet_native_logs() -> None:
+    """Rerun's native (Rust) log lines, such as the file sink's ERROR on a full disk, would come
+    before the one error line the CLI prints, with colour codes even into a log file: off unless the
+    user sets ``RUST_LOG``, and no colour when stderr is no terminal. Set before rerun is imported
+    (the commands import it lazily) and inherited by the workers."""
+    import sys
+
+    os.environ.setdefault("RUST_LOG", "off")
+    if not sys.stderr.isatty():
+        os.environ.setdefault("NO_COLOR", "1")
+
+
 #: Comma-separated modules that every worker (and the CLI) imports first, e.g. to register policies.
 PLUGINS_ENV = "EXPLORE_BENCH_PLUGINS"
 

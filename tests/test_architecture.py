@@ -99,7 +99,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_the_walker_sees_the_known_edges():
     graph = _graph(top_level_only=True)
     assert "explore.policies" in graph["explore.registry"]
-    assert "bench.errors" in graph["bench.cli"]
+    assert "bench.shell" in graph["bench.cli"] and "bench.errors" in graph["bench.shell"]
     assert "bench.store" in graph["bench.runner"]
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [["a", "b"]]
 
@@ -146,7 +146,7 @@ STATIONS = {
     "view": (("bench.viewer",), frozenset({"bench.viewer"})),
     "export": (("bench.export",), frozenset({"bench.export"})),
     "api": (("bench.api",), frozenset({"bench.api"})),  # the Python front door, beside the CLI
-    "cli": (("bench.cli",), frozenset()),
+    "cli": (("bench.cli", "bench.shell"), frozenset()),  # the commands and their machinery (errors, shared options)
 }
 
 
