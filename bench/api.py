@@ -16,10 +16,13 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bench.errors import UsageError
 from bench.parse import toml_value
+
+if TYPE_CHECKING:
+    from bench.store import RunStatus
 
 __all__ = ["PolicySummary", "RunResult", "RunTables", "UsageError", "load_run", "run_benchmark"]
 
@@ -56,7 +59,7 @@ class RunResult:
     failed trials as (label, error) pairs and the per-policy summary."""
 
     path: Path
-    status: str
+    status: RunStatus
     failed: list[tuple[str, str]]
     summary: list[PolicySummary] = field(default_factory=list)
 

@@ -391,6 +391,7 @@ def _write_part(folder: Path, run_name: str, data: Any, request: dict[str, Any],
     from bench.report.spec import CURVES
     from bench.store import Manifest, TrialEntry, read_table
     from bench.tables import TRIALS_SCHEMA
+    from bench.trials import TrialStatus
 
     folder.mkdir(parents=True)
     keys = sorted(list(data.trials) + [k for k in data.failed if k[1] < request["trials"]])
@@ -402,7 +403,8 @@ def _write_part(folder: Path, run_name: str, data: Any, request: dict[str, Any],
         row["rrd"] = None
         rows.append({c: row.get(c) for c in TRIALS_SCHEMA.names})
         label = f"{k[0]:g}m/trial{k[1]}/{k[2]}"
-        entries.append(TrialEntry(label, k[0], k[1], k[2], "", status=str(row["status"]), error=row.get("error")))
+        status: TrialStatus = "done" if row["status"] == "done" else "failed"  # a trials table: done or failed
+        entries.append(TrialEntry(label, k[0], k[1], k[2], "", status=status, error=row.get("error")))
     pq.write_table(pa.Table.from_pylist(rows, schema=TRIALS_SCHEMA), folder / "trials.parquet",
                    compression="zstd")
     # the poses of each (size, policy)'s lowest trial: the report's example maps

@@ -39,7 +39,7 @@ from bench.parse import (
     toml_value,
 )
 from bench.run_request import ALL_POLICIES, MAX_SPECS, RunOptions
-from bench.store import RunFolder, read_manifest, read_table
+from bench.store import RunFolder, RunStatus, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
 from bench.worker import PLUGINS_ENV, PluginError, load_plugins, stop_signals
 from explore.config import Config, make_config, override
@@ -433,7 +433,7 @@ class RunOutcome:
     specs: list[TrialSpec]
     skipped: list[TrialSpec]
     results: dict[TrialSpec, TrialResult] = field(default_factory=dict)
-    status: str = "done"
+    status: RunStatus = "done"
     redone: list[str] = field(default_factory=list)  # done trials whose files were damaged or missing
 
     @property
@@ -556,7 +556,7 @@ def _disk_error(plan: RunPlan, exc: OSError) -> Exception:
                     f"and resume with: {plan.command()}")
 
 
-def _finalize_quietly(folder: RunFolder, status: str) -> None:
+def _finalize_quietly(folder: RunFolder, status: RunStatus) -> None:
     """Write the tables of what finished; on a full disk the manifest as last written stays (it is
     consistent: a trial is done only with its files)."""
     try:

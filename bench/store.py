@@ -31,7 +31,7 @@ import os
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeAlias, get_args
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -43,8 +43,12 @@ from bench.trials import RunRequest, TrialResult, TrialSpec
 
 FORMAT = "explore-bench-run/1"
 PART_TABLES = ("steps", "decisions")
-STATUSES = ("pending", "running", "done", "failed")
-RUN_STATUSES = ("running", "done", "failed", "interrupted", "disk full")
+#: A trial of the manifest: not started, in flight, or how it ended (``bench.trials.TrialStatus``).
+EntryStatus: TypeAlias = Literal["pending", "running", "done", "failed"]
+#: A run: in flight, or how its last session ended (``failed``: some trial failed, the others ran).
+RunStatus: TypeAlias = Literal["running", "done", "failed", "interrupted", "disk full"]
+STATUSES: tuple[str, ...] = get_args(EntryStatus)
+RUN_STATUSES: tuple[str, ...] = get_args(RunStatus)
 
 
 def _now() -> str:
@@ -67,7 +71,7 @@ class TrialEntry:
     trial: int
     policy: str
     rrd: str
-    status: str = "pending"
+    status: EntryStatus = "pending"
     rrd_written: bool = False
     record_time_s: float | None = None
     parts: dict[str, str] = field(default_factory=dict)
@@ -137,7 +141,7 @@ class Manifest:
     argv: list[str]
     versions: dict[str, str]
     trials: list[TrialEntry]
-    status: str = "running"
+    status: RunStatus = "running"
     created: str = field(default_factory=_now)
     updated: str = field(default_factory=_now)
     sessions: list[dict[str, Any]] = field(default_factory=list)
@@ -414,7 +418,7 @@ class RunFolder:
         e.error, e.traceback = result.error, result.traceback
         self.write_manifest()
 
-    def finalize(self, status: str) -> None:
+    def finalize(self, status: RunStatus) -> None:
         """Merge the parts of every done trial into the three tables and close the manifest. A part
         file that cannot be read any more sets its trial back to pending (redone on resume)."""
         entries = sorted(self.manifest.trials, key=lambda e: (e.map_size, e.trial, e.policy))

@@ -15,11 +15,14 @@ import traceback
 import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeAlias
 
 from explore.config import Config
 from explore.records import DecisionRecord, EpisodeStart, EpisodeSummary, StepRecord
 from explore.seeds import TrialSeeds
+
+#: How a trial ended: done, or failed (its error recorded; the run went on with the others).
+TrialStatus: TypeAlias = Literal["done", "failed"]
 
 #: Namespace of the deterministic recording ids (uuid5).
 RECORDING_NAMESPACE = uuid.UUID("6f1d2b0e-8a4c-5e7b-9c3d-2a1b0c9d8e7f")
@@ -187,7 +190,7 @@ class TrialResult:
     list), the time spent in the recorder, and the recording's relative path and SHA-256."""
 
     spec: TrialSpec
-    status: str
+    status: TrialStatus
     summary: dict[str, Any] = field(default_factory=dict)
     steps: dict[str, list] = field(default_factory=dict)
     decisions: dict[str, list] = field(default_factory=dict)

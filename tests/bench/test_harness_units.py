@@ -101,3 +101,22 @@ def test_version_and_short_help():
     for args in (["-h"], ["run", "-h"], ["report", "-h"]):
         run = invoke(*args)
         assert run.exit_code == 0 and "Usage: explore-bench" in run.stdout, (args, run.stderr)
+
+
+def test_the_status_literals_are_what_the_store_reads_and_the_tables_document():
+    """The statuses are ``Literal`` types (issue 23): a trial's result (``TrialStatus``), a manifest's
+    trial (``EntryStatus``) and run (``RunStatus``); the store refuses a trial status outside them."""
+    from typing import get_args
+
+    from bench.store import RUN_STATUSES, STATUSES, EntryStatus, RunStatus, TrialEntry
+    from bench.tables import TRIALS_SCHEMA
+    from bench.trials import TrialStatus
+
+    assert STATUSES == get_args(EntryStatus) == ("pending", "running", "done", "failed")
+    assert RUN_STATUSES == get_args(RunStatus) and set(get_args(TrialStatus)) <= set(STATUSES)
+    assert TRIALS_SCHEMA.field("status").metadata[b"description"].decode().endswith(
+        " or ".join(get_args(TrialStatus)))
+    entry = {"key": "40m/trial0/nearest", "map_size": 40.0, "trial": 0, "policy": "nearest", "status": "paused"}
+    with pytest.raises(ValueError, match="unknown status 'paused'"):
+        TrialEntry.from_json(entry)
+    assert TrialEntry.from_json({**entry, "status": "done"}).status == "done"
