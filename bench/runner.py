@@ -38,6 +38,7 @@ from bench.parse import (
     read_config_file,
     toml_value,
 )
+from bench.requests import as_json
 from bench.run_request import ALL_POLICIES, MAX_SPECS, RunOptions
 from bench.store import RunFolder, RunStatus, read_manifest, read_table
 from bench.trials import RunRequest, TrialJob, TrialResult, TrialSpec, size_label
@@ -65,6 +66,7 @@ class RunPlan:
     policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator, code
     trial_timeout_s: float = RunOptions.trial_timeout  # the time limit of one trial (0: none), its home
     code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
+    options: RunOptions | None = None  # what was asked (recorded in the session), before it was resolved
 
     @property
     def path(self) -> Path:
@@ -353,7 +355,7 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
                      "cores (their wall times grow)")
     check_writable(out)
     plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, address,
-                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes)
+                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes, options=o)
     if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts(), manifest=existing)
         if grown_from is not None and grown_from != request:
@@ -497,6 +499,8 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
                "policies": plan.policy_info, "trial_timeout_s": plan.trial_timeout_s}
     if plan.code_changes:
         session["code_changes"] = plan.code_changes
+    if plan.options is not None:
+        session["options"] = as_json(plan.options)  # the RunOptions as asked; the request above as resolved
     if executor.info:
         session["executor_info"] = dict(executor.info)
     specs = plan.request.specs()

@@ -5,7 +5,7 @@ Layout of ``<out>/<name>/``::
 
     manifest.json       request, resolved config per map size, command line, versions, root seed,
                         the status of every trial (with the checksums of its files), one entry per
-                        session that worked on the run
+                        session that worked on the run (with the ``RunOptions`` it asked: ``options``)
     steps.parquet       one row per (map_size, trial, policy, step)
     decisions.parquet   one row per (map_size, trial, policy, decision)
     trials.parquet      one row per (map_size, trial, policy), failed trials included

@@ -151,6 +151,28 @@ def test_resume_finished_run_recomputes_nothing(base_run, base_copy):
     assert compare_runs(base_run.path, base_copy, ignore=()) == []
 
 
+def test_sessions_record_their_options_and_a_folder_without_them_resumes(base_run, base_copy):
+    """Each session records the ``RunOptions`` it asked (``options``, beside the resolved request
+    and the command); a folder made before that (sessions without ``options``, as main's code wrote
+    them) resumes, recomputes nothing and compares equal."""
+    first = json.loads((base_run.path / "manifest.json").read_text())["sessions"][0]["options"]
+    assert first["trials"] == 2 and first["policies"] == ["nearest", "random"] and first["map_sizes"] == [40.0]
+    assert first["executor"] == {"executor": "local", "workers": 2, "address": None} and first["name"] == "base"
+    assert first["record"] is True and first["trial_timeout"] == 1800.0 and first["sets"] == {}
+    mpath = base_copy / "manifest.json"
+    m = json.loads(mpath.read_text())
+    for session in m["sessions"]:
+        del session["options"]
+    mpath.write_text(json.dumps(m))
+    run = invoke(*BASE_ARGS, "--out", str(base_copy.parent), "--name", "base", "--executor", "serial",
+                 "--no-record")
+    assert run.exit_code == 0 and "4 of 4 trials already done" in run.stderr, run.stderr
+    sessions = json.loads(mpath.read_text())["sessions"]
+    assert "options" not in sessions[0] and len(sessions) == 2
+    assert sessions[1]["options"]["executor"]["executor"] == "serial" and sessions[1]["options"]["record"] is False
+    assert compare_runs(base_run.path, base_copy, ignore=()) == []
+
+
 def test_resume_redoes_only_unfinished_trials(base_run, base_copy):
     """An interrupted run (one trial left "running", its files gone) is completed by the same
     command; the finished trials are not touched and the tables come out the same."""
