@@ -4,7 +4,8 @@ Each request is the one home of its command's defaults, bounds and cross-checks:
 refuses an impossible value with a ``UsageError`` naming the option, before anything is written.
 They are serialisable (``dataclasses.asdict``) and recorded where the command writes (the dataset
 folder's ``request.json``, the model card's ``request``). Light (no numpy, no torch): the CLI
-declares its options with these defaults.
+declares its options with these defaults. Checking a ``TrainRequest``'s model reads the policy
+registry (``explore.registry``, numpy): ``train --model`` takes every learned policy with a trainer.
 """
 
 from __future__ import annotations
