@@ -185,6 +185,8 @@ def run(
     allow_code_change: bool = typer.Option(RunOptions.allow_code_change, "--allow-code-change",
                                            help="Resume or grow a run although a policy's code changed (the "
                                                 "change is recorded in the manifest)."),
+    live: bool = typer.Option(RunOptions.live, "--live", help="Stream every running trial to a Rerun viewer "
+                              "(native if one can start, else a web viewer whose URL is printed once)."),
 ) -> None:
     """Run every policy on the same seeded trials; write recordings, tables and a manifest."""
     from bench.parse import parse_aliases, parse_assignments
@@ -207,7 +209,7 @@ def run(
         record=record, em_mode=em_mode.value if em_mode is not None else None, weights=weights,
         policy_args=parse_assignments(policy_arg, "--policy-arg", "NAME"), policy_aliases=parse_aliases(policy_alias),
         sets=parse_assignments(set_, "--set", "SECTION"), config_file=config_file, trial_timeout=trial_timeout,
-        allow_code_change=allow_code_change)
+        allow_code_change=allow_code_change, live=live)
     outcome = run_and_print(options, pairing=pairing, progress_interval=progress_interval, json_out=json_out,
                             echo=lambda line, err=False: typer.echo(line, err=err))
     if outcome.failed:

@@ -255,6 +255,7 @@ class Recorder:
         self.time_s = 0.0
         self.closed = False
         self.sha256: str | None = None
+        self.from_start = True  # the rows begin at the trial's start (a later live window does not)
         self.start: EpisodeStart | None = None
         self.summary: EpisodeSummary | None = None
         # per-step buffers
@@ -372,16 +373,48 @@ class Recorder:
     def encode(self, error: str | None = None) -> bytes:
         """The whole recording as RRD bytes (blueprint, properties, every entity, the footer)."""
         def send(rec: rr.RecordingStream) -> None:
-            lo, hi = self._bounds()
-            rec.send_blueprint(blueprint(lo, hi))
-            rec.send_recording_name(self.recording_name)
-            self._send_properties(rec, error)
-            self._send_static(rec)
-            self._send_steps(rec)
-            self._send_decisions(rec)
-            self._send_log(rec)
+            self.send_header(rec, error)
+            self.send_rows(rec)
 
         return recording_bytes(APPLICATION_ID, self.recording_id, send)
+
+    def send_header(self, rec: rr.RecordingStream, error: str | None = None) -> None:
+        """The blueprint, the recording's name and properties and the static entities."""
+        lo, hi = self._bounds()
+        rec.send_blueprint(blueprint(lo, hi))
+        rec.send_recording_name(self.recording_name)
+        self._send_properties(rec, error)
+        self._send_static(rec)
+
+    def send_rows(self, rec: rr.RecordingStream) -> None:
+        """Every buffered step, decision and log line (all of the trial, or one ``window``)."""
+        self._send_steps(rec)
+        self._send_decisions(rec)
+        self._send_log(rec)
+
+    def window(self, mark: tuple[int, ...] | None) -> tuple[Recorder, tuple[int, ...]]:
+        """The rows buffered since ``mark`` (None: since the start) as a recorder of their own, and
+        the mark of now: the live stream (bench/live.py) sends each window with ``send_rows``, the
+        code that writes the file. A window holds the newest whole-trajectory and ellipse rows
+        only (one per window), the whole true trajectory they index, and the start pose only in
+        the first window. Cheap (list slices), made in the trial's thread."""
+        now = (len(self.steps), len(self.occ), len(self.unc), len(self.decisions), len(self.log))
+        i_step, i_occ, i_unc, i_dec, i_log = mark if mark is not None else (0, 0, 0, 0, 0)
+        w = Recorder(self.path, recording_id=self.recording_id, recording_name=self.recording_name,
+                     properties=self.properties, budget_points=self.budget_points)
+        w.start, w.summary, w.from_start = self.start, self.summary, mark is None
+        w.steps, w.metrics = self.steps[i_step:], self.metrics[i_step:]
+        w.est_pose, w.true_pose = self.est_pose[i_step:], self.true_pose[i_step:]
+        w.robot_cov, w.lm_pos = self.robot_cov[i_step:], self.lm_pos[i_step:]
+        w.true_xy = self.true_xy[:]
+        if w.steps:
+            for mine, theirs in ((self.traj_est, w.traj_est), (self.traj_true, w.traj_true),
+                                 (self.lm_ellipses, w.lm_ellipses)):
+                if mine.last is not None:
+                    theirs.add(*mine.last)
+        w.occ, w.unc = self.occ[i_occ:], self.unc[i_unc:]
+        w.decisions, w.log = self.decisions[i_dec:], self.log[i_log:]
+        return w, now
 
     def finish(self) -> str | None:
         """The SHA-256 of the written recording (after the episode ended), or None."""
@@ -462,7 +495,7 @@ class Recorder:
         est = np.asarray(self.est_pose)
         tru = np.asarray(self.true_pose)
         s0 = steps
-        if self.start is not None:
+        if self.start is not None and self.from_start:
             start = np.asarray(self.start.world.start, dtype=np.float64)[None]
             est, tru, s0 = np.concatenate([start, est]), np.concatenate([start, tru]), np.concatenate([[0], steps])
         idx0 = [rr.TimeColumn("step", sequence=s0)]

@@ -61,6 +61,9 @@ class RunOptions:
     long run. (Measured again at load 5-9 on the 2 cores: random's 100 m trial 0, which runs to
     the 5000-step cap, took 328 s with its recording.)"""
     allow_code_change: bool = False
+    live: bool = False
+    """``--live``: stream every running trial to a Rerun viewer (bench/live.py). Not with Ray: its
+    workers may run on other machines, which cannot reach the viewer bound to this one's loopback."""
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -85,6 +88,9 @@ class RunOptions:
             raise UsageError(f"--em-mode must be belief or oracle, got {self.em_mode!r}")
         if self.name is not None:
             check_name(self.name)
+        if self.live and self.executor.executor == "ray":
+            raise UsageError("--live streams to a viewer on this machine's loopback, which Ray's workers on other "
+                             "machines cannot reach: use --executor local or serial with --live")
 
     @property
     def every_policy(self) -> bool:

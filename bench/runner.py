@@ -72,6 +72,8 @@ class RunPlan:
     policy_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # per policy: source, simulator, code
     trial_timeout_s: float = RunOptions.trial_timeout  # the time limit of one trial (0: none), its home
     code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
+    live: bool = RunOptions.live  # --live: a viewer is started and every trial streams to it
+    live_url: str | None = None  # the started viewer's SDK URL (bench.live), given to every trial
 
     @property
     def path(self) -> Path:
@@ -359,7 +361,8 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
                      "cores (their wall times grow)")
     check_writable(out)
     plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, address,
-                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes)
+                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes,
+                   live=o.live)
     if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts(), manifest=existing)
         if grown_from is not None and grown_from != request:
@@ -546,7 +549,7 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
         jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
                          properties={"config": plan.configs[s.map_size].to_dict(), "versions": vers,
                                      "run": {"name": plan.name, "command": plan.command()}},
-                         factory=factory, policy_args=args)
+                         factory=factory, policy_args=args, live=plan.live_url)
                 for s in todo for factory, args in [plan.request.definition(s.policy)]]
 
         def event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
@@ -624,11 +627,16 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
     for note in plan.notes:
         err.print(note, soft_wrap=True, markup=False, highlight=False)
     interval = PROGRESS_INTERVAL_S if progress_interval is None else progress_interval
-    with RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
-        try:
-            outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
-        finally:
-            release(plan)
+    live = start_live(plan, echo) if plan.live else None
+    try:
+        with RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
+            try:
+                outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
+            finally:
+                release(plan)
+    finally:
+        if live is not None:
+            live.stop()
     for key in outcome.redone:
         err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
                   highlight=False)
@@ -643,6 +651,25 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
         for line in pairing.report_lines(plan.path):
             echo(line, err=json_out)
     return outcome
+
+
+def start_live(plan: RunPlan, echo: Callable[..., None]) -> Any:
+    """``--live``: start the viewer (``bench.viewer.start_live_viewer``), print where to watch (once, on
+    stderr) and give its URL to the plan's trials. A viewer that cannot start is a note: the run goes
+    on without it. Returns the ``LiveViewer`` (None if none started)."""
+    from bench.viewer import start_live_viewer
+
+    try:
+        live = start_live_viewer(note=lambda line: echo(f"note: {line}", err=True))
+    except (RuntimeError, OSError, UsageError) as exc:
+        echo(f"note: the live viewer could not start ({one_line(exc)}); the run goes on without it", err=True)
+        return None
+    plan.live_url = live.sdk_url
+    if live.url is not None:
+        echo(f"live: open {live.url}", err=True)
+    else:
+        echo("live: streaming to the native viewer", err=True)
+    return live
 
 
 def run_json(plan: RunPlan, outcome: RunOutcome) -> str:

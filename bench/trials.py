@@ -213,6 +213,7 @@ class TrialJob:
     properties: dict[str, dict[str, Any]] = field(default_factory=dict)
     factory: str | None = None  # the registered policy that builds spec.policy (an alias names another)
     policy_args: dict[str, Any] = field(default_factory=dict)
+    live: str | None = None  # ``run --live``: the viewer's SDK URL the trial streams to (bench.live)
 
     @property
     def key(self) -> TrialSpec:
@@ -268,6 +269,13 @@ def run_trial_job(job: TrialJob) -> TrialResult:
         recorder = Recorder(rrd_path, recording_id=spec.recording_id(job.run_name),
                             recording_name=spec.recording_name(), properties=job.properties)
         observers.append(recorder)
+    live = None
+    if job.live is not None:
+        from bench.live import LiveStream
+
+        live = LiveStream(job.live, recorder, recording_id=spec.recording_id(job.run_name),
+                          recording_name=spec.recording_name(), properties=job.properties)
+        observers.append(live)
     t0 = time.perf_counter()
     try:
         summary = run_trial(job.cfg, spec.seed, spec.trial, spec.policy, Tee(*observers), factory=job.factory,
@@ -285,6 +293,8 @@ def run_trial_job(job: TrialJob) -> TrialResult:
                 wrote = spec.rrd_relpath
             except Exception:  # the recording is best effort once the trial failed
                 pass
+        if live is not None:
+            live.finish()  # the viewer gets the rows up to the failure (and the ERROR line)
         return TrialResult(spec, "failed", {"wall_time_s": time.perf_counter() - t0}, error=one_line(exc),
                            traceback=tb, record_time_s=recorder.time_s if recorder else 0.0, rrd=wrote,
                            disk_full=is_disk_full(exc))

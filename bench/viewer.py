@@ -7,6 +7,8 @@
 * :func:`serve_web` / :func:`stop` run ``rerun --serve-web`` in its own process group: the ``rerun``
   console script is a Python wrapper around the ``rerun_cli`` binary, so stopping means stopping
   the whole group, wrapper and child.
+* :func:`start_live_viewer` starts the viewer of ``run --live`` (native, else the web viewer, with
+  no recording: the trials stream to its gRPC port, :func:`sdk_url`; bench/live.py).
 * :func:`capture` loads the served viewer in headless Chromium (Debian's ``/usr/bin/chromium``,
   driven by Python ``playwright``, software rasterised) and takes a screenshot once the map view
   shows the recorder's colours; :func:`map_box` and :func:`colour_count` read such screenshots.
@@ -230,7 +232,7 @@ def free_port(preferred: int | None = None, exclude: Iterable[int] = (), host: s
 
 def viewer_url(web_port: int, grpc_port: int, host: str = HOST) -> str:
     """The web viewer's page, told to read the recordings from the gRPC proxy."""
-    return f"http://{host}:{web_port}/?url={quote(f'rerun+http://{host}:{grpc_port}/proxy', safe='')}"
+    return f"http://{host}:{web_port}/?url={quote(sdk_url(grpc_port, host), safe='')}"
 
 
 def group_members(pgid: int) -> list[int]:
@@ -407,6 +409,54 @@ def start_native(files: Sequence[Path], log: Path, grpc_port: int | None = None,
             return None
         time.sleep(0.05)
     return proc
+
+
+# -- run --live ------------------------------------------------------------------------------------
+def sdk_url(grpc_port: int, host: str = HOST) -> str:
+    """The URL a Rerun SDK streams to (the viewer's gRPC proxy)."""
+    return f"rerun+http://{host}:{grpc_port}/proxy"
+
+
+@dataclass
+class LiveViewer:
+    """The viewer of a ``--live`` run: the native one (``web_port`` None) or ``rerun --serve-web``."""
+
+    proc: subprocess.Popen
+    grpc_port: int
+    web_port: int | None
+    log: Path
+
+    @property
+    def sdk_url(self) -> str:
+        return sdk_url(self.grpc_port)
+
+    @property
+    def url(self) -> str | None:
+        """The web viewer's page (None for the native viewer)."""
+        return viewer_url(self.web_port, self.grpc_port) if self.web_port is not None else None
+
+    def stop(self) -> None:
+        stop(self.proc)
+        self.log.unlink(missing_ok=True)
+
+
+def start_live_viewer(note: Callable[[str], None]) -> LiveViewer:
+    """Start the native viewer if one can start here, else serve the web viewer on free loopback
+    ports (rerun's defaults when free). RuntimeError (one line) if neither starts."""
+    log = Path(tempfile.mkstemp(prefix="explore-bench-live-", suffix=".log")[1])
+    try:
+        if has_display():
+            grpc = free_port(DEFAULT_GRPC_PORT)
+            proc = start_native([], log, grpc)
+            if proc is not None:
+                return LiveViewer(proc, grpc, None, log)
+            note(f"the native viewer could not start ({log_tail(log, 1) or 'it exited at once'}); "
+                 "serving the web viewer instead")
+        server: WebServer = serve_web([], log=log)
+    except BaseException:
+        log.unlink(missing_ok=True)
+        raise
+    return LiveViewer(server.proc, server.grpc_port, server.web_port, log)
 
 
 class _Stop(Exception):

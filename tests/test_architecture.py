@@ -133,7 +133,7 @@ def test_the_cli_loads_heavy_libraries_only_in_the_commands_that_need_them():
 #: The shared floor: vocabulary and plumbing every station uses.
 FLOOR = frozenset({"bench", "bench.errors", "bench.files", "bench.parse", "bench.worker", "bench.tables",
                    "bench.requests", "bench.store", "bench.palette", "bench.progress", "bench.trials",
-                   "bench.executors", "bench.recorder", "bench.run_request"})
+                   "bench.executors", "bench.recorder", "bench.run_request", "bench.live"})
 #: station -> (the module prefix it owns, the modules other stations may import).
 STATIONS = {
     "run": (("bench.runner",), frozenset({"bench.runner"})),
