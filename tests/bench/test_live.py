@@ -66,6 +66,7 @@ def _close(proc: subprocess.Popen) -> None:
     proc.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_a_trial_streams_what_its_recording_holds(tmp_path):
     """One trial with --live, recorded and not (--no-record): the viewer receives the recording's
     id, its blueprint, every entity of the file and the same metric series, step by step; the file
@@ -111,6 +112,7 @@ def test_a_trial_streams_what_its_recording_holds(tmp_path):
         assert props["/__properties/trial"]["policy"] == ["nearest"]
 
 
+@pytest.mark.faults
 def test_a_trial_goes_on_when_nothing_listens(tmp_path):
     """A viewer that is gone before the trial starts: the trial is done as fast as without a viewer
     (it waits at most CLOSE_WAIT_S for the stream), its recording verifies, the stream gives up
@@ -186,6 +188,7 @@ def _viewer_processes(pid: int) -> list[int]:
     return [p for p in viewer.descendants(pid) if "--serve-web" in _cmdline(p)]
 
 
+@pytest.mark.faults
 @pytest.mark.parametrize("executor, sig", [("local", signal.SIGKILL), ("serial", signal.SIGSTOP)],
                          ids=["killed-local", "stopped-serial"])
 def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path, executor, sig):

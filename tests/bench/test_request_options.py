@@ -42,7 +42,7 @@ HOMES = {
             "policy_arg": (RunOptions, "policy_args"), "policy_alias": (RunOptions, "policy_aliases"),
             "set_": (RunOptions, "sets"), "config_file": (RunOptions, "config_file"),
             "trial_timeout": (RunOptions, "trial_timeout"), "allow_code_change": (RunOptions, "allow_code_change"),
-            "progress_interval": PROGRESS, "json_out": PRESENTATION,
+            "live": (RunOptions, "live"), "progress_interval": PROGRESS, "json_out": PRESENTATION,
             # the reference results fix trials, map sizes, profile and seed (bench.reference.pair_with)
             "reference_results": PRESENTATION},
     "dataset": {"out": (DatasetRequest, "out"), "maps": (DatasetRequest, "maps"),
@@ -143,6 +143,7 @@ def test_the_shared_options_set_the_fields_both_configs_have():
     (lambda: RunOptions(em_mode="both"), "--em-mode must be belief or oracle, got 'both'"),
     (lambda: RunOptions(name=".hidden"), "--name must be 1-100 letters"),
     (lambda: RunOptions(executor=ExecutorRequest("local", 0)), "--workers must be at least 1, got 0"),
+    (lambda: RunOptions(live=True, executor=ExecutorRequest("ray")), "--live streams to a viewer on this machine's"),
 ])
 def test_requests_refuse_impossible_values_in_one_line(make, needle):
     """The bounds live in the requests: a library caller meets the same refusal as the command line
