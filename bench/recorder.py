@@ -395,9 +395,11 @@ class Recorder:
     def window(self, mark: tuple[int, ...] | None) -> tuple[Recorder, tuple[int, ...]]:
         """The rows buffered since ``mark`` (None: since the start) as a recorder of their own, and
         the mark of now: the live stream (bench/live.py) sends each window with ``send_rows``, the
-        code that writes the file. A window holds the newest whole-trajectory and ellipse rows
-        only (one per window), the whole true trajectory they index, and the start pose only in
-        the first window. Cheap (list slices), made in the trial's thread."""
+        code that writes the file. A window holds every step's metrics, poses and landmark
+        estimates and every decision and log line, but the newest row only of what is large (the
+        whole-trajectory strips, the landmark ellipses, the two virtual-map images: one per window,
+        as the viewer shows the newest anyway), the whole true trajectory its strip indexes, and
+        the start pose only in the first window. Cheap (list slices), made in the trial's thread."""
         now = (len(self.steps), len(self.occ), len(self.unc), len(self.decisions), len(self.log))
         i_step, i_occ, i_unc, i_dec, i_log = mark if mark is not None else (0, 0, 0, 0, 0)
         w = Recorder(self.path, recording_id=self.recording_id, recording_name=self.recording_name,
@@ -412,7 +414,7 @@ class Recorder:
                                  (self.lm_ellipses, w.lm_ellipses)):
                 if mine.last is not None:
                     theirs.add(*mine.last)
-        w.occ, w.unc = self.occ[i_occ:], self.unc[i_unc:]
+        w.occ, w.unc = self.occ[i_occ:][-1:], self.unc[i_unc:][-1:]
         w.decisions, w.log = self.decisions[i_dec:], self.log[i_log:]
         return w, now
 

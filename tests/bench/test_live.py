@@ -47,6 +47,18 @@ def _chunks(path: Path) -> list:
         return list(RrdReader(str(path)).stream().to_chunks())
 
 
+def _newest(path: Path, entity: str, column: str) -> tuple[int, object]:
+    """(step, value) of the last step of ``entity``'s ``column``."""
+    rows = {}
+    for chunk in _chunks(path):
+        if chunk.entity_path == entity:
+            d = chunk.to_record_batch().to_pydict()
+            if column in d:
+                rows.update(zip(d["step"], d[column]))
+    step = max(rows)
+    return step, rows[step]
+
+
 def _receive(tmp_path: Path, name: str) -> tuple[subprocess.Popen, str, Path]:
     """A real Rerun gRPC server that writes what it receives to an .rrd (``rerun --save``)."""
     port = viewer.free_port()
@@ -110,6 +122,13 @@ def test_a_trial_streams_what_its_recording_holds(tmp_path):
                 props.setdefault(chunk.entity_path, {}).update(d)
         assert props["/__properties/summary"]["steps"] == [steps]
         assert props["/__properties/trial"]["policy"] == ["nearest"]
+        # what is large goes once per window: the newest map images and strips are the file's
+        for entity, column in (("/world/virtual_map/occupancy", "Image:buffer"),
+                               ("/world/virtual_map/uncertainty", "Image:buffer"),
+                               ("/world/trajectory/estimate", "LineStrips2D:strips"),
+                               ("/world/trajectory/true", "LineStrips2D:strips"),
+                               ("/world/landmarks/covariance", "LineStrips2D:strips")):
+            assert _newest(out, entity, column) == _newest(rrd, entity, column), (record, entity)
 
 
 @pytest.mark.faults
