@@ -309,3 +309,21 @@ def test_chromium_watches_a_live_run_grow_while_it_runs(tmp_path):
     print(f"at {first[0]:.0f} s: {u0} unknown / {b0} blue px; at {last[0]:.0f} s: {u1} / {b1} ({tmp_path})")
     assert u1 < u0 and b1 > b0, (u0, u1, b0, b1, tmp_path)
     verify_rrd(tmp_path / "live" / f"rrd/40m/trial0/{slow_policy.NAME}.rrd")
+
+
+@pytest.mark.slow
+def test_the_live_viewer_falls_back_to_the_web_viewer_without_an_x_server(monkeypatch):
+    """DISPLAY names no X server: the native viewer exits at once, a note says so, and the web viewer
+    serves the run on loopback (both ports listening); stopping it leaves no process behind."""
+    monkeypatch.setenv("DISPLAY", ":87")
+    notes: list[str] = []
+    live = viewer.start_live_viewer(note=notes.append)
+    try:
+        members = viewer.group_members(live.proc.pid)
+        assert live.web_port is not None and live.url == viewer.viewer_url(live.web_port, live.grpc_port)
+        assert live.sdk_url == f"rerun+http://{viewer.HOST}:{live.grpc_port}/proxy"
+        assert viewer._listening(live.web_port) and viewer._listening(live.grpc_port)
+        assert len(notes) == 1 and notes[0].startswith("the native viewer could not start ("), notes
+    finally:
+        live.stop()
+    assert not any(_alive(p) for p in members) and not live.log.exists()
