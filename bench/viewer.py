@@ -333,6 +333,8 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
     for sig, wait in ((signal.SIGTERM, timeout), (signal.SIGKILL, timeout)):
         try:
             os.killpg(pgid, sig)
+            if sig == signal.SIGTERM:
+                os.killpg(pgid, signal.SIGCONT)  # a stopped member handles its SIGTERM now
         except ProcessLookupError:
             pass
         deadline = time.monotonic() + wait

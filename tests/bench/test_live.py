@@ -212,15 +212,17 @@ def _viewer_processes(pid: int) -> list[int]:
                          ids=["killed-local", "stopped-serial"])
 def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path, executor, sig):
     """The web viewer of a --live run is killed (SIGKILL) or stopped (SIGSTOP: a viewer that takes
-    nothing more) while two trials stream to it: the run finishes on time, every trial done, every
-    recording written and verified, and the stream says once why it stopped."""
+    nothing more) while two trials stream to it: the run finishes (no stall: within the 240 s the
+    test waits, the trials take about 25 s), every trial done, every recording written and verified;
+    a worker whose stream failed says so once (with SIGKILL always: the next send fails)."""
     workers = ["--workers", "2"] if executor == "local" else []
-    proc, err, url = _start_live_run(tmp_path, ["--trials", "2", "--executor", executor, *workers], sleep_s=0.15)
+    proc, err, url = _start_live_run(tmp_path, ["--trials", "2", "--executor", executor, *workers], sleep_s=0.25)
     try:
         assert url.startswith(f"http://{viewer.HOST}:")
         servers = _viewer_processes(proc.pid)
         assert len(servers) == 1, [(p, _cmdline(p)) for p in viewer.descendants(proc.pid)]
-        err.wait_for(r".*/trial\d/slow step [1-9]\d", proc, timeout=120)  # a trial is 10+ steps in: streaming
+        # a trial is 10 to 59 steps in (of about 175, 12 s): streaming, with most of it to come
+        err.wait_for(r".*/trial\d/slow step [1-5]\d[,)]", proc, timeout=120)
         assert proc.poll() is None
         os.kill(servers[0], sig)
         t_signal = time.monotonic()
@@ -240,10 +242,12 @@ def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path
     assert sorted((t["trial"], t["status"]) for t in trials) == [(0, "done"), (1, "done")]
     for t in (0, 1):
         verify_rrd(run / f"rrd/40m/trial{t}/{slow_policy.NAME}.rrd")
-    stopped = [line for line in err.lines if line.startswith("live: ") and "streams no more trials" in line]
-    assert stopped, text
+    stopped = [line.strip() for line in err.lines if "streams no more trials" in line]  # a worker's, beside ours
+    assert len(stopped) <= (2 if executor == "local" else 1), text  # once per worker at most
+    if sig == signal.SIGKILL:  # a stopped viewer's socket buffers may take the rest of a short trial
+        assert stopped, text
     assert not any(_alive(p) for p in servers), "the viewer outlived the run"
-    print(f"{signal.Signals(sig).name} with {executor}: the run finished {took:.1f} s after it; {stopped[0].strip()}")
+    print(f"{signal.Signals(sig).name} with {executor}: the run finished {took:.1f} s after it; {stopped}")
 
 
 def test_live_with_ray_is_one_line_and_exit_2(tmp_path):
