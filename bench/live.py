@@ -2,8 +2,8 @@
 
 The run's process starts one viewer (``bench.viewer.start_live_viewer``): the native viewer where
 one can start (``bench.viewer.has_display`` and it stays up), else ``rerun --serve-web`` on
-127.0.0.1, whose URL the run prints once. Each trial, in whatever worker process, streams to that viewer's gRPC port
-(:class:`LiveStream`, an episode observer): its own recording (the trial's recording id, so the
+127.0.0.1, whose URL the run prints once. Each trial, in whatever worker process, streams to that
+viewer's gRPC port (:class:`LiveStream`, an episode observer): its own recording (the trial's recording id, so the
 viewer lists one recording per trial), the same blueprint and entities as its ``.rrd``, sent by the
 same code (``bench.recorder.Recorder.window`` / ``send_rows``). The ``.rrd`` files are written as
 without ``--live`` (the live stream only reads the recorder's buffers).
@@ -118,7 +118,7 @@ class LiveStream:
         if not self.alive:
             return
         self._offer(last=True)
-        if not self.done.wait(CLOSE_WAIT_S):  # the pump is stuck inside the SDK (a stopped viewer)
+        if self.error is None and not self.done.wait(CLOSE_WAIT_S):  # the pump is stuck in the SDK
             with self.cond:
                 self._give_up(f"the viewer took no data for {CLOSE_WAIT_S:g} s at the trial's end")
 

@@ -627,16 +627,11 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
     for note in plan.notes:
         err.print(note, soft_wrap=True, markup=False, highlight=False)
     interval = PROGRESS_INTERVAL_S if progress_interval is None else progress_interval
-    live = start_live(plan, echo) if plan.live else None
-    try:
-        with RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
-            try:
-                outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
-            finally:
-                release(plan)
-    finally:
-        if live is not None:
-            live.stop()
+    with live_viewer(plan, echo), RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
+        try:
+            outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
+        finally:
+            release(plan)
     for key in outcome.redone:
         err.print(f"redone: {key} (its files were missing or damaged)", soft_wrap=True, markup=False,
                   highlight=False)
@@ -653,23 +648,28 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
     return outcome
 
 
-def start_live(plan: RunPlan, echo: Callable[..., None]) -> Any:
-    """``--live``: start the viewer (``bench.viewer.start_live_viewer``), print where to watch (once, on
-    stderr) and give its URL to the plan's trials. A viewer that cannot start is a note: the run goes
-    on without it. Returns the ``LiveViewer`` (None if none started)."""
+@contextmanager
+def live_viewer(plan: RunPlan, echo: Callable[..., None]) -> Iterator[None]:
+    """``--live`` (else nothing): start the viewer (``bench.viewer.start_live_viewer``), print where
+    to watch (once, on stderr), give its URL to the plan's trials, and stop it when the block ends.
+    A viewer that cannot start is a note: the run goes on without it."""
+    if not plan.live:
+        yield
+        return
     from bench.viewer import start_live_viewer
 
     try:
         live = start_live_viewer(note=lambda line: echo(f"note: {line}", err=True))
     except (RuntimeError, OSError, UsageError) as exc:
         echo(f"note: the live viewer could not start ({one_line(exc)}); the run goes on without it", err=True)
-        return None
+        yield
+        return
     plan.live_url = live.sdk_url
-    if live.url is not None:
-        echo(f"live: open {live.url}", err=True)
-    else:
-        echo("live: streaming to the native viewer", err=True)
-    return live
+    echo(f"live: open {live.url}" if live.url is not None else "live: streaming to the native viewer", err=True)
+    try:
+        yield
+    finally:
+        live.stop()
 
 
 def run_json(plan: RunPlan, outcome: RunOutcome) -> str:
