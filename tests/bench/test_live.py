@@ -226,7 +226,8 @@ def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path
         assert proc.poll() is None
         os.kill(servers[0], sig)
         t_signal = time.monotonic()
-        out, _ = proc.communicate(timeout=240)
+        proc.wait(timeout=240)  # stderr is the reader thread's; stdout (the JSON) is small
+        out = proc.stdout.read()
         took = time.monotonic() - t_signal
     finally:
         if proc.poll() is None:
@@ -248,6 +249,30 @@ def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path
         assert stopped, text
     assert not any(_alive(p) for p in servers), "the viewer outlived the run"
     print(f"{signal.Signals(sig).name} with {executor}: the run finished {took:.1f} s after it; {stopped}")
+
+
+@pytest.mark.faults
+def test_ctrl_c_during_a_live_run_stops_the_viewer_with_the_run(tmp_path):
+    """SIGINT while trials stream: the run stops as without --live (exit 130, the manifest
+    "interrupted", the resume command printed) and no viewer process is left."""
+    proc, err, _ = _start_live_run(tmp_path, ["--trials", "2", "--executor", "local", "--workers", "2"],
+                                   sleep_s=0.25)
+    try:
+        servers = _viewer_processes(proc.pid)
+        assert len(servers) == 1
+        err.wait_for(r".*/trial\d/slow step [1-9]\d", proc, timeout=120)
+        os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole foreground group
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    err.thread.join(5)
+    text = "".join(err.lines)
+    assert proc.returncode == 130, text
+    assert "resume with:" in text
+    assert json.loads((tmp_path / "live" / "manifest.json").read_text())["status"] == "interrupted"
+    assert not any(_alive(p) for p in servers), "the viewer outlived the run"
 
 
 def test_live_with_ray_is_one_line_and_exit_2(tmp_path):
@@ -288,7 +313,7 @@ def test_chromium_watches_a_live_run_grow_while_it_runs(tmp_path):
             finally:
                 browser.close()
         running_at_end = proc.poll() is None
-        out, _ = proc.communicate(timeout=300)
+        proc.wait(timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
