@@ -18,7 +18,8 @@ import os
 import shlex
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
@@ -67,6 +68,8 @@ class RunPlan:
     trial_timeout_s: float = RunOptions.trial_timeout  # the time limit of one trial (0: none), its home
     code_changes: list[dict[str, Any]] = field(default_factory=list)  # --allow-code-change: what changed
     options: RunOptions | None = None  # what was asked (recorded in the session), before it was resolved
+    live: bool = RunOptions.live  # --live: a viewer is started and every trial streams to it
+    live_url: str | None = None  # the started viewer's SDK URL (bench.live), given to every trial
 
     @property
     def path(self) -> Path:
@@ -355,7 +358,8 @@ def plan_run(options: RunOptions) -> RunPlan:  # noqa: C901 (debt: the resume an
                      "cores (their wall times grow)")
     check_writable(out)
     plan = RunPlan(request, configs, out, name or "", executor, n_workers, record, notes, address,
-                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes, options=o)
+                   changes=changes, policy_info=info, trial_timeout_s=timeout_s, code_changes=code_changes, options=o,
+                   live=o.live)
     if name is not None:
         RunFolder.check(plan.path, request.to_dict(), plan.config_dicts(), manifest=existing)
         if grown_from is not None and grown_from != request:
@@ -517,7 +521,7 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
         jobs = [TrialJob(s, plan.configs[s.map_size], str(plan.path), plan.name, plan.record,
                          properties={"config": plan.configs[s.map_size].to_dict(), "versions": vers,
                                      "run": {"name": plan.name, "command": plan.command()}},
-                         factory=factory, policy_args=args)
+                         factory=factory, policy_args=args, live=plan.live_url)
                 for s in todo for factory, args in [plan.request.definition(s.policy)]]
 
         def event(kind: str, spec: TrialSpec, result: TrialResult | None) -> None:
@@ -595,7 +599,7 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
     for note in plan.notes:
         err.print(note, soft_wrap=True, markup=False, highlight=False)
     interval = PROGRESS_INTERVAL_S if progress_interval is None else progress_interval
-    with RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
+    with live_viewer(plan, echo), RunProgress(err, interval_s=interval, where=str(plan.path)) as progress:
         try:
             outcome = execute(plan, on_event=progress.on_event, on_plan=progress.on_plan, executor=pool)
         finally:
@@ -614,6 +618,30 @@ def run_and_print(options: RunOptions, *, pairing: Any = None, progress_interval
         for line in pairing.report_lines(plan.path):
             echo(line, err=json_out)
     return outcome
+
+
+@contextmanager
+def live_viewer(plan: RunPlan, echo: Callable[..., None]) -> Iterator[None]:
+    """``--live`` (else nothing): start the viewer (``bench.viewer.start_live_viewer``), print where
+    to watch (once, on stderr), give its URL to the plan's trials, and stop it when the block ends.
+    A viewer that cannot start is a note: the run goes on without it."""
+    if not plan.live:
+        yield
+        return
+    from bench.viewer import start_live_viewer
+
+    try:
+        live = start_live_viewer(note=lambda line: echo(f"note: {line}", err=True))
+    except (RuntimeError, OSError, UsageError) as exc:
+        echo(f"note: the live viewer could not start ({one_line(exc)}); the run goes on without it", err=True)
+        yield
+        return
+    plan.live_url = live.sdk_url
+    echo(f"live: open {live.url}" if live.url is not None else "live: streaming to the native viewer", err=True)
+    try:
+        yield
+    finally:
+        live.stop()
 
 
 def run_json(plan: RunPlan, outcome: RunOutcome) -> str:
