@@ -90,8 +90,11 @@ class GraphPolicy:
     kit: ClassVar[LearnedModel]
     name = "graph"
 
-    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None,
+                 margin: float = 0.0) -> None:
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+        self.cfg, self.margin = cfg, float(margin)
         path = weights or cfg.graph.weights
         self.model, self.meta = self.kit.load(Path(path) if path else shipped_weights(self.kit, cfg.profile), cfg)
         self.scorer = self.kit.scorer(self.model, cfg)
@@ -104,6 +107,16 @@ class GraphPolicy:
     def score_graph(self, g: ExplorationGraph) -> np.ndarray:
         return self.scorer(g)
 
+    def choose(self, s: np.ndarray) -> int:
+        """The arg-max of the scores (the first on a tie), except that with ``margin`` > 0 the nearest
+        frontier (candidate 0) is kept unless the best scores more than ``margin`` above it (in the
+        scores' own units: the gnn's logits, the GCN's probabilities). ``margin`` 0 is the plain
+        arg-max. A run sets it with ``--policy-arg gnn.margin=M`` (docs/gcn.md, "Deviation margin")."""
+        choice = int(np.argmax(s))
+        if self.margin > 0 and s[choice] - s[0] <= self.margin:
+            return 0
+        return choice
+
     def decide(self, state: DecisionState) -> Decision:
         """The decision time splits into the graph build and the forward pass (frontier outputs)."""
         t0 = time.perf_counter()
@@ -111,7 +124,7 @@ class GraphPolicy:
         t1 = time.perf_counter()
         s = self.score_graph(g)
         t2 = time.perf_counter()
-        choice = int(np.argmax(s))
+        choice = self.choose(s)
         return Decision(choice, s, state.candidates.positions[choice].copy(), {self.kit.output: s},
                         timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
 

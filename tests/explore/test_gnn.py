@@ -484,3 +484,27 @@ def test_input_ranges_are_the_min_and_max_over_all_inputs():
         for j, name in enumerate(names):
             assert got[name] == [round(float(a[:, j].min()), 4), round(float(a[:, j].max()), 4)], name
     assert input_ranges([]) == {}
+
+
+def test_deviation_margin_keeps_the_nearest_frontier_unless_another_scores_more_than_it_above(mid_trial_state):
+    from explore.policies import DecisionState
+
+    st = mid_trial_state
+    cands = st.candidates()
+    ds = DecisionState(st.cfg, st.grid, st.steps, st.slam, st.marginals, st.vmap, cands, st.sim)
+    plain = GNNPolicy(st.cfg, np.random.default_rng(0))
+    s = plain.decide(ds).scores
+    gap = float(s.max() - s[0])
+    assert plain.decide(ds).choice == int(np.argmax(s))
+    assert GNNPolicy(st.cfg, np.random.default_rng(0), margin=0.0).decide(ds).choice == int(np.argmax(s))
+    if gap > 0:  # the network prefers another frontier here: a margin below the gap keeps its choice
+        assert GNNPolicy(st.cfg, np.random.default_rng(0), margin=gap / 2).decide(ds).choice == int(np.argmax(s))
+    assert GNNPolicy(st.cfg, np.random.default_rng(0), margin=gap + 1.0).decide(ds).choice == 0
+    # the rule itself, on hand-made scores: deviate only when best - nearest > margin
+    pol = GNNPolicy(st.cfg, np.random.default_rng(0), margin=1.0)
+    assert pol.choose(np.array([0.0, 1.0, 0.5])) == 0
+    assert pol.choose(np.array([0.0, 1.5, 0.5])) == 1
+    assert pol.choose(np.array([2.0, 1.5, 0.5])) == 0
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="margin"):
+            GNNPolicy(st.cfg, np.random.default_rng(0), margin=bad)
