@@ -27,12 +27,15 @@ from bench.recorder import APPLICATION_ID, verify_rrd
 from bench.trials import TrialJob, TrialSpec
 from bench.worker import PLUGINS_ENV
 from explore.config import make_config
-from tests.bench import slow_policy
 from tests.bench.test_harness_recorder import _series
 from tests.bench.test_viewer import _alive, _browser_or_skip, _cmdline
 
 REPO = Path(__file__).resolve().parents[2]
 EXPLORE_BENCH = [sys.executable, "-m", "bench.cli"]
+
+# The "slow" plugin (tests/bench/slow_policy.py) by name only: importing it here would register the
+# policy in every test process that collects this file, where other tests expect "slow" unknown.
+SLOW_MODULE, SLOW_NAME, SLOW_SLEEP_ENV = "tests.bench.slow_policy", "slow", "SLOW_POLICY_SLEEP_S"
 
 
 def _rerun_cli() -> str:
@@ -164,7 +167,7 @@ def _run_env(sleep_s: float) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items()
            if not k.startswith("PYTEST") and k not in ("DISPLAY", "WAYLAND_DISPLAY")}  # the web viewer
     path = os.pathsep.join([str(REPO), os.environ["PYTHONPATH"]]) if os.environ.get("PYTHONPATH") else str(REPO)
-    env.update({PLUGINS_ENV: slow_policy.__name__, "PYTHONPATH": path, slow_policy.SLEEP_ENV: str(sleep_s),
+    env.update({PLUGINS_ENV: SLOW_MODULE, "PYTHONPATH": path, SLOW_SLEEP_ENV: str(sleep_s),
                 "OPENBLAS_NUM_THREADS": "1"})
     return env
 
@@ -195,7 +198,7 @@ class _Lines:
 
 def _start_live_run(tmp_path: Path, args: list[str], sleep_s: float) -> tuple[subprocess.Popen, _Lines, str]:
     proc = subprocess.Popen([*EXPLORE_BENCH, "run", "--live", "--out", str(tmp_path), "--name", "live",
-                             "--map-sizes", "40", "--policies", slow_policy.NAME, "--json", "--progress-interval", "1",
+                             "--map-sizes", "40", "--policies", SLOW_NAME, "--json", "--progress-interval", "1",
                              *args],
                             cwd=tmp_path, env=_run_env(sleep_s), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -242,7 +245,7 @@ def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path
     trials = pq.read_table(run / "trials.parquet").to_pylist()
     assert sorted((t["trial"], t["status"]) for t in trials) == [(0, "done"), (1, "done")]
     for t in (0, 1):
-        verify_rrd(run / f"rrd/40m/trial{t}/{slow_policy.NAME}.rrd")
+        verify_rrd(run / f"rrd/40m/trial{t}/{SLOW_NAME}.rrd")
     stopped = [line.strip() for line in err.lines if "streams no more trials" in line]  # a worker's, beside ours
     assert len(stopped) <= (2 if executor == "local" else 1), text  # once per worker at most
     if sig == signal.SIGKILL:  # a stopped viewer's socket buffers may take the rest of a short trial
@@ -337,7 +340,7 @@ def test_chromium_watches_a_live_run_grow_while_it_runs(tmp_path):
     (u0, b0), (u1, b1) = unknown_and_blue(first[1]), unknown_and_blue(last[1])
     print(f"at {first[0]:.0f} s: {u0} unknown / {b0} blue px; at {last[0]:.0f} s: {u1} / {b1} ({tmp_path})")
     assert u1 < u0 and b1 > b0, (u0, u1, b0, b1, tmp_path)
-    verify_rrd(tmp_path / "live" / f"rrd/40m/trial0/{slow_policy.NAME}.rrd")
+    verify_rrd(tmp_path / "live" / f"rrd/40m/trial0/{SLOW_NAME}.rrd")
 
 
 @pytest.mark.slow
