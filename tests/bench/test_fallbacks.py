@@ -79,9 +79,15 @@ def test_a_qr_fallback_is_in_the_trials_table_the_manifest_and_the_recording(tmp
 @pytest.mark.slow
 def test_the_real_case_carries_its_fallback_step_in_the_summary():
     """The trial that found the fallback (80 m, seed 0, trial 12 of gcn; 15-40 s on a loaded
-    2-core machine): it falls back at step 53 and runs to its end (843 steps)."""
+    2-core machine): it falls back at step 53 and runs to its end (843 steps). It is driven by the
+    gcn weights it was found with (shipped until issue 22 retrained them, kept in tests/data): the
+    retrained GCN takes another path on that world, and no trial of the reproduction with it falls
+    back."""
+    from pathlib import Path
+
     from explore.config import make_config
     from explore.episode import run_trial
 
-    s = run_trial(make_config("paper", 80), 0, 12, "gcn")
+    weights = Path(__file__).resolve().parents[1] / "data" / "gcn_paper_before_issue22.pt"
+    s = run_trial(make_config("paper", 80), 0, 12, "gcn", weights=weights)
     assert (s.reason, s.steps, s.qr_fallback_step) == ("explored", 843, 53)
