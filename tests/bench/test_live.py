@@ -196,6 +196,16 @@ class _Lines:
         raise AssertionError(f"no line matching {pattern!r} within {timeout:g} s: {''.join(self.lines)}")
 
 
+def _reap(proc: subprocess.Popen, err: _Lines) -> str:
+    """End a live run's test: kill its process group if it is still going (an assertion failed
+    first), wait for it, let the stderr reader finish, and return what the run wrote there."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    err.thread.join(5)
+    return "".join(err.lines)
+
+
 def _start_live_run(tmp_path: Path, args: list[str], sleep_s: float) -> tuple[subprocess.Popen, _Lines, str]:
     proc = subprocess.Popen([*EXPLORE_BENCH, "run", "--live", "--out", str(tmp_path), "--name", "live",
                              "--map-sizes", "40", "--policies", SLOW_NAME, "--json", "--progress-interval", "1",
@@ -233,11 +243,7 @@ def test_a_viewer_killed_or_stopped_mid_run_neither_stalls_nor_fails_it(tmp_path
         out = proc.stdout.read()
         took = time.monotonic() - t_signal
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    err.thread.join(5)
-    text = "".join(err.lines)
+        text = _reap(proc, err)
     assert proc.returncode == 0, text
     summary = json.loads(out)
     assert summary["status"] == "done" and summary["failed"] == []
@@ -267,11 +273,7 @@ def test_ctrl_c_during_a_live_run_stops_the_viewer_with_the_run(tmp_path):
         os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole foreground group
         proc.wait(timeout=120)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    err.thread.join(5)
-    text = "".join(err.lines)
+        text = _reap(proc, err)
     assert proc.returncode == 130, text
     assert "resume with:" in text
     assert json.loads((tmp_path / "live" / "manifest.json").read_text())["status"] == "interrupted"
@@ -318,10 +320,8 @@ def test_chromium_watches_a_live_run_grow_while_it_runs(tmp_path):
         running_at_end = proc.poll() is None
         proc.wait(timeout=300)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 0, "".join(err.lines)
+        text = _reap(proc, err)
+    assert proc.returncode == 0, text
     ready = [s for s in shots if viewer.map_shows_recording(s[1]) and s[2]]
     assert running_at_end and len(ready) >= 2, f"{len(shots)} screenshots, {len(ready)} showed the trial while it ran"
     first, last = ready[0], ready[-1]
