@@ -106,7 +106,12 @@ class Grid:
     def stencil(self, radius: float) -> np.ndarray:
         """Cell offsets (k, 2) as (di, dj) of every cell whose centre can lie within radius of a
         point in the centre cell."""
-        r = int(math.ceil(radius / self.resolution)) + 1
+        res = self.resolution
+        r = int(math.ceil(radius / res)) + 1
         d = np.arange(-r, r + 1)
         di, dj = np.meshgrid(d, d, indexing="ij")
-        return np.stack([di.ravel(), dj.ravel()], axis=1)
+        # the nearest point of the centre cell (side res, centred on 0) to the offset cell's centre;
+        # the slack covers the round-off of the cell a point is placed in
+        gap = np.hypot(np.maximum(np.abs(dj) * res - 0.5 * res, 0.0), np.maximum(np.abs(di) * res - 0.5 * res, 0.0))
+        keep = gap <= radius + 1e-6 * res
+        return np.stack([di[keep], dj[keep]], axis=1)

@@ -115,6 +115,9 @@ def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range,
           var_b, var_r, skip_cells, replace_prior, views, info, updated):  # pragma: no cover - compiled
     """In place: the views of poses[start:] added to views, info and updated, in trajectory order."""
     wide = bearing_limit > 1.5707963267948966 + 1e-9  # pi/2 and a margin above its rounding
+    # behind the sensor (qx <= 0) with a wide limit, |atan2(qy, qx)| < limit iff |qy| / |qx| exceeds
+    # tan(pi - limit); above this bound (0.1 % and 1e-12 of slack over it) the test cannot fail
+    behind = math.tan(math.pi - bearing_limit) * 1.001 + 1e-12 if wide else 0.0
     for p in range(start, poses.shape[0]):
         px, py, th = poses[p, 0], poses[p, 1], poses[p, 2]
         ct, st = math.cos(th), math.sin(th)
@@ -140,8 +143,9 @@ def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range,
             qx = ct * dx + st * dy
             qy = -st * dx + ct * dy
             # where qx > 0 the bearing atan2(qy, qx) lies in (-pi/2, pi/2], inside a limit wider
-            # than pi/2, so the test (and the atan2) is needed only behind the sensor
-            if qx <= 0.0 or not wide:
+            # than pi/2, so the test (and the atan2) is needed only behind the sensor, and there
+            # only in the wedge |qy| <= behind * |qx| around the limit
+            if not wide or (qx <= 0.0 and abs(qy) <= -behind * qx):
                 b = math.atan2(qy, qx)
                 if not (-bearing_limit < b < bearing_limit):
                     continue

@@ -267,3 +267,85 @@ def test_skip_free_e_step_ignores_the_previous_map(mid_trial_state):
     assert vm.fusion is None
     plain = build_virtual_map(state.cfg, state.grid, slam.poses, cov, slam.landmarks)
     assert not np.array_equal(full.info, plain.info)  # the skip made a difference here
+
+
+@pytest.mark.parametrize("radius, res", [(5.0, 2.0), (6.0, 2.0), (4.0, 1.0), (5.0, 0.5), (2.0, 3.0)])
+def test_stencil_holds_every_cell_in_reach_of_its_centre_cell(radius, res, rng):
+    """Every cell whose centre lies within ``radius`` of a point of the centre cell (its corners
+    and edges included) is in the stencil; a cell out of reach of the whole centre cell is not."""
+    grid = Grid(40.0, 6.0, res)
+    st = {tuple(o) for o in grid.stencil(radius).tolist()}
+    r = int(math.ceil(radius / res)) + 2
+    pts = np.concatenate([rng.uniform(-0.5, 0.5, (4000, 2)),
+                          [[sx * 0.5, sy * 0.5] for sx in (-1, 0, 1) for sy in (-1, 0, 1)]]) * res
+    for di in range(-r, r + 1):
+        for dj in range(-r, r + 1):
+            d = np.hypot(dj * res - pts[:, 0], di * res - pts[:, 1])
+            if d.min() < radius:
+                assert (di, dj) in st, (di, dj)
+            far = math.hypot(max(abs(dj) * res - 0.5 * res, 0.0), max(abs(di) * res - 0.5 * res, 0.0))
+            if far > radius + 1e-3 * res:
+                assert (di, dj) not in st, (di, dj)
+
+
+@pytest.mark.parametrize("profile", ["paper", "lab"])
+def test_tight_stencil_gives_the_square_stencils_map_bit_for_bit(profile, mid_trial_state, rng):
+    """The kernel skips out-of-range cells itself, and a pose views each cell once, so the stencil
+    of reachable cells (``Grid.stencil``) and the whole square around the pose give the same
+    views, information and updated cells, bit for bit; also for poses on cell boundaries."""
+    from explore.virtual_map import _rebuild
+
+    cfg = make_config(profile, 40)
+    grid = Grid.from_config(cfg)
+    s, m = cfg.sensor, cfg.map
+    slam = mid_trial_state.slam
+    cov = np.ascontiguousarray(slam.marginals().pose_cov)
+    poses = np.array(slam.poses, dtype=float)
+    edge = poses[: len(poses) // 2].copy()  # the same poses moved onto cell corners and edges
+    edge[:, :2] = grid.min_xy + np.round((edge[:, :2] - grid.min_xy) / (0.5 * grid.resolution)) * 0.5 * grid.resolution
+    poses = np.ascontiguousarray(np.concatenate([poses, edge]))
+    cov = np.ascontiguousarray(np.concatenate([cov, cov[: len(edge)]]))
+    r = int(math.ceil(s.max_range / grid.resolution)) + 1
+    d = np.arange(-r, r + 1)
+    di, dj = np.meshgrid(d, d, indexing="ij")
+    square = np.ascontiguousarray(np.stack([di.ravel(), dj.ravel()], 1), dtype=np.int64)
+    tight = np.ascontiguousarray(grid.stencil(s.max_range), dtype=np.int64)
+    assert len(tight) < 0.6 * len(square)  # 29 of 81 offsets (paper), 45 of 81 (lab)
+    args = (grid.n, grid.min_xy, grid.resolution)
+    rest = (s.max_range, s.min_range, s.bearing_limit, s.sigma_bearing ** 2, s.sigma_range ** 2,
+            1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior)
+    a = _rebuild(poses, cov, *args, square, *rest)
+    b = _rebuild(poses, cov, *args, tight, *rest)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    assert a[0].sum() > 0
+
+
+@pytest.mark.parametrize("limit", [1.2, 2.0, 2.8, 3.139847324337799, math.pi])
+def test_views_match_a_brute_force_bearing_test_for_any_limit(limit, mid_trial_state):
+    """The kernel tests the bearing only where it can fail (behind the sensor, near the limit);
+    the views per cell equal those of the plain test, the bearing in the sensor's frame against the
+    limit at every cell centre in range, for limits below pi/2, wide ones and pi itself."""
+    from dataclasses import replace
+
+    from explore.virtual_map import _rebuild
+
+    cfg = make_config("paper", 40)
+    grid = Grid.from_config(cfg)
+    s, m = replace(cfg.sensor, bearing_limit=limit), cfg.map
+    slam = mid_trial_state.slam
+    cov = np.ascontiguousarray(slam.marginals().pose_cov)
+    poses = np.ascontiguousarray(slam.poses, dtype=float)
+    views, _, _ = _rebuild(poses, cov, grid.n, grid.min_xy, grid.resolution,
+                           np.ascontiguousarray(grid.stencil(s.max_range), dtype=np.int64), s.max_range,
+                           s.min_range, s.bearing_limit, s.sigma_bearing ** 2, s.sigma_range ** 2,
+                           1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior)
+    expect = np.zeros(grid.size, dtype=np.int64)
+    for pose in poses:
+        d = grid.centres - pose[:2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        ct, st = math.cos(pose[2]), math.sin(pose[2])
+        b = np.arctan2(-st * d[:, 0] + ct * d[:, 1], ct * d[:, 0] + st * d[:, 1])  # in the sensor's frame
+        expect += (r < s.max_range) & (-limit < b) & (b < limit)
+    assert np.array_equal(views, expect)
+    assert views.sum() > 0
