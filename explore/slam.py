@@ -482,9 +482,9 @@ class Slam:
         # iSAM2's delta of the last read (Slam._read_changed)
         self._estimate: gtsam.Values | None = None
         self._delta: np.ndarray | None = None
-        self._delta_ids = np.empty(0, dtype=np.int64)  # the key lists of Slam._delta_vector
-        self._delta_lm_keys: list[int] = []
-        self._delta_pose_keys: list[int] = []
+        self._delta_ids = np.empty(0, dtype=np.int64)  # the key vector of Slam._delta_vector
+        self._delta_keys = gtsam.KeyVector()
+        self._delta_key_poses = 0
         self.estimate_reads_full = 0  # steps that read the whole estimate / only what changed
         self.estimate_reads_partial = 0
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -571,13 +571,17 @@ class Slam:
 
     def _delta_vector(self, ids: np.ndarray, n_poses: int) -> np.ndarray:
         """iSAM2's delta as one vector: the landmarks in id order, then the poses (gtsam's
-        ``VectorValues.vector(keys)``, about half the time of the whole ``vector()``). The key list
-        grows with the poses and is rebuilt only when a landmark is added."""
-        if not np.array_equal(self._delta_ids, ids):
-            self._delta_ids, self._delta_lm_keys = ids, [L(int(j)) for j in ids.tolist()]
-        poses = self._delta_pose_keys  # X(i) at index i
-        poses.extend(X(i) for i in range(len(poses), n_poses))
-        return self.isam.getDelta().vector(self._delta_lm_keys + poses[:n_poses])
+        ``VectorValues.vector(keys)``, about half the time of the whole ``vector()``). The keys are
+        a ``gtsam.KeyVector`` (a Python list is converted at every call, which doubles the cost at
+        5000 poses) that grows with the poses and is rebuilt only when a landmark is added."""
+        if not np.array_equal(self._delta_ids, ids) or self._delta_key_poses > n_poses:
+            self._delta_ids = ids
+            self._delta_keys = gtsam.KeyVector([L(int(j)) for j in ids.tolist()] + [X(i) for i in range(n_poses)])
+        else:
+            for i in range(self._delta_key_poses, n_poses):
+                self._delta_keys.append(X(i))
+        self._delta_key_poses = n_poses
+        return self.isam.getDelta().vector(self._delta_keys)
 
     def _read_changed(self, ids: np.ndarray, n_poses: int,
                       delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -694,7 +698,7 @@ class Slam:
             new._inc, new._inc_owned = self._inc.copy(), True
         new.isam = gtsam.ISAM2(self.isam)
         new._estimate = gtsam.Values(self.estimate())
-        new._delta_pose_keys = list(self._delta_pose_keys)
+        new._delta_keys = gtsam.KeyVector(self._delta_keys)
         new.odometry = list(self.odometry)
         new._unchecked = list(self._unchecked)
         new._odo_factors = list(self._odo_factors)
