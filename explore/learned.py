@@ -36,6 +36,9 @@ from explore.policies import Decision, DecisionState
 
 #: Where the shipped weights live: ``<model>_<profile>.pt``.
 MODELS_DIR = Path(__file__).parent / "models"
+DETOUR_UNIT = 10.0
+"""Metres: ``GraphPolicy``'s ``detour`` charges its scores per this many metres of straight-line
+distance beyond the nearest frontier's (the gnn's distance unit, two sensor ranges of the paper)."""
 
 
 class Scorer(Protocol):
@@ -91,10 +94,11 @@ class GraphPolicy:
     name = "graph"
 
     def __init__(self, cfg: Config, rng: np.random.Generator, weights: str | Path | None = None,
-                 margin: float = 0.0) -> None:
-        if not (np.isfinite(margin) and margin >= 0):
-            raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
-        self.cfg, self.margin = cfg, float(margin)
+                 margin: float = 0.0, detour: float = 0.0) -> None:
+        for key, v in (("margin", margin), ("detour", detour)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
+        self.cfg, self.margin, self.detour = cfg, float(margin), float(detour)
         path = weights or cfg.graph.weights
         self.model, self.meta = self.kit.load(Path(path) if path else shipped_weights(self.kit, cfg.profile), cfg)
         self.scorer = self.kit.scorer(self.model, cfg)
@@ -106,6 +110,16 @@ class GraphPolicy:
 
     def score_graph(self, g: ExplorationGraph) -> np.ndarray:
         return self.scorer(g)
+
+    def adjusted(self, s: np.ndarray, distances: np.ndarray) -> np.ndarray:
+        """The scores the choice is taken on: with ``detour`` > 0, each candidate's score less
+        ``detour`` per ``DETOUR_UNIT`` of its straight-line distance beyond the nearest frontier's
+        (candidate 0; ``distances`` (K,) in metres from the robot); with ``detour`` 0, ``s`` itself.
+        A run sets it with ``--policy-arg gnn.detour=W`` (docs/gcn.md, "Detour charge")."""
+        if self.detour == 0.0:
+            return s
+        d = np.asarray(distances, dtype=float)
+        return np.asarray(s, dtype=float) - self.detour * (d - d[0]) / DETOUR_UNIT
 
     def choose(self, s: np.ndarray) -> int:
         """The arg-max of the scores (the first on a tie), except that with ``margin`` > 0 the nearest
@@ -124,8 +138,10 @@ class GraphPolicy:
         t1 = time.perf_counter()
         s = self.score_graph(g)
         t2 = time.perf_counter()
-        choice = self.choose(s)
-        return Decision(choice, s, state.candidates.positions[choice].copy(), {self.kit.output: s},
+        pos = state.candidates.positions
+        a = s if self.detour == 0.0 else self.adjusted(s, np.hypot(*(pos - state.slam.pose[:2]).T))
+        choice = self.choose(a)
+        return Decision(choice, a, pos[choice].copy(), {self.kit.output: s},
                         timings={"graph_s": t1 - t0, "forward_s": t2 - t1})
 
 

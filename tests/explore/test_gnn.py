@@ -508,3 +508,26 @@ def test_deviation_margin_keeps_the_nearest_frontier_unless_another_scores_more_
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="margin"):
             GNNPolicy(st.cfg, np.random.default_rng(0), margin=bad)
+
+
+def test_detour_charge_lowers_each_score_by_its_distance_beyond_the_nearest_frontier(mid_trial_state):
+    from explore.learned import DETOUR_UNIT
+    from explore.policies import DecisionState
+
+    st = mid_trial_state
+    cands = st.candidates()
+    ds = DecisionState(st.cfg, st.grid, st.steps, st.slam, st.marginals, st.vmap, cands, st.sim)
+    plain = GNNPolicy(st.cfg, np.random.default_rng(0)).decide(ds)
+    d = np.hypot(*(cands.positions - st.slam.pose[:2]).T)
+    assert np.array_equal(plain.scores, plain.extras["logit"])  # detour 0: the plain arg-max, bit for bit
+    for w in (0.5, 2.0):
+        got = GNNPolicy(st.cfg, np.random.default_rng(0), detour=w).decide(ds)
+        want = plain.extras["logit"] - w * (d - d[0]) / DETOUR_UNIT  # by hand, per candidate
+        np.testing.assert_allclose(got.scores, want, rtol=0, atol=1e-12)
+        assert np.array_equal(got.extras["logit"], plain.extras["logit"])  # the network's own scores kept
+        assert got.choice == int(np.argmax(want))
+    # a charge far above the logits' spread keeps the nearest frontier (candidate 0 is the nearest)
+    assert GNNPolicy(st.cfg, np.random.default_rng(0), detour=1e6).decide(ds).choice == int(np.argmin(d))
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="detour"):
+            GNNPolicy(st.cfg, np.random.default_rng(0), detour=bad)
