@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 
 from bench import viewer
 from bench.cli import app
+from bench.executors import ray_available
 from bench.recorder import APPLICATION_ID, verify_rrd
 from bench.trials import TrialJob, TrialSpec
 from bench.worker import PLUGINS_ENV
@@ -285,7 +286,10 @@ def test_live_with_ray_is_one_line_and_exit_2(tmp_path):
                                  "--policies", "nearest", "--trials", "1"])
     assert r.exit_code == 2, r.output
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--live" in lines[0] and "--executor local or serial" in lines[0], r.stderr
+    if ray_available():
+        assert len(lines) == 1 and "--live" in lines[0] and "--executor local or serial" in lines[0], r.stderr
+    else:  # the README's set-up has no Ray: that refusal comes first, one line as well
+        assert len(lines) == 1 and "--executor ray needs Ray, which is not installed here" in lines[0], r.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -14,6 +14,7 @@ from typer.main import get_command
 
 from bench.cli import app
 from bench.errors import UsageError
+from bench.executors import ray_available
 from bench.learn.requests import SHARED_TRAIN_OPTIONS, DaggerConfig, DatasetRequest, DatasetSpec, TrainRequest
 from bench.parse import parse_pairs
 from bench.progress import PROGRESS_INTERVAL_S
@@ -145,7 +146,9 @@ def test_the_shared_options_set_the_fields_both_configs_have():
     (lambda: RunOptions(em_mode="both"), "--em-mode must be belief or oracle, got 'both'"),
     (lambda: RunOptions(name=".hidden"), "--name must be 1-100 letters"),
     (lambda: RunOptions(executor=ExecutorRequest("local", 0)), "--workers must be at least 1, got 0"),
-    (lambda: RunOptions(live=True, executor=ExecutorRequest("ray")), "--live streams to a viewer on this machine's"),
+    # without Ray installed (the README's set-up) the Ray request is refused first, in one line too
+    (lambda: RunOptions(live=True, executor=ExecutorRequest("ray")),
+     "--live streams to a viewer on this machine's" if ray_available() else "--executor ray needs Ray"),
 ])
 def test_requests_refuse_impossible_values_in_one_line(make, needle):
     """The bounds live in the requests: a library caller meets the same refusal as the command line
