@@ -354,6 +354,8 @@ def timing(
                                      "policy's weights (default: the shipped ones)."),
     against: Optional[Path] = Option(TimingRequest.against, "--against", metavar="DIR", help="Also time the splits "
                                      "with the checkout DIR's code, interleaved, and print the ratios."),
+    pairs: int = Option(TimingRequest.pairs, "--pairs", metavar="N", help="With --against: N trials each, the "
+                        "order alternating, and the median ratio."),
 ) -> None:
     """Time the science core: whole trials, the split of a step, the learned policies' decision
     (bench/tools/timing.py; timings of this machine, never asserted)."""
@@ -361,7 +363,8 @@ def timing(
     from bench.tools.timing import time_core  # first: it pins the threads before numpy is imported
 
     request = TimingRequest(profile, trials, seed, tuple(parse_pairs(split, "--split")), bucket, json_out,
-                            parse_decisions(decisions, {"gcn": gcn, "gnn": gnn}), gcn_trials, weights, against)
+                            parse_decisions(decisions, {"gcn": gcn, "gnn": gnn}), gcn_trials, weights, against,
+                            pairs)
     time_core(request, echo=echo)
 
 

@@ -26,7 +26,8 @@ class TimingRequest:
     pairs, any learned policy of explore.registry) only the decision-time split of those models
     instead, on ``gcn_trials`` trials per size with ``weights`` (default: the shipped ones).
     ``json``: also write the figures there. ``against``: another checkout whose code times the same
-    splits, interleaved (the ratios printed)."""
+    splits, interleaved (the ratios printed), ``pairs`` times per split, the order alternating (the
+    other checkout first in odd pairs), with the median ratio over the pairs."""
 
     profile: str = "paper"
     trials: int = 10
@@ -38,12 +39,14 @@ class TimingRequest:
     gcn_trials: int = 2
     weights: Path | None = None
     against: Path | None = None
+    pairs: int = 1
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise UsageError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         for option, value, least in (("--trials", self.trials, 1), ("--seed", self.seed, 0),
-                                     ("--bucket", self.bucket, 1), ("--gcn-trials", self.gcn_trials, 1)):
+                                     ("--bucket", self.bucket, 1), ("--gcn-trials", self.gcn_trials, 1),
+                                     ("--pairs", self.pairs, 1)):
             check(value >= least, option, f"at least {least}", value)
         from explore.registry import learned_names, policy_names
 
@@ -57,6 +60,8 @@ class TimingRequest:
                 raise UsageError(f"--decisions: {model!r} is not a learned policy; learned: {', '.join(learned)}")
             for size in sizes:
                 check(0 < size < float("inf"), f"--decisions {model}", "positive map sizes", size)
+        if self.pairs > 1 and self.against is None:
+            raise UsageError("--pairs: repeats the --against comparison; give --against DIR too")
         if self.against is not None:
             tool = Path(self.against) / "bench" / "tools" / "timing.py"
             if not tool.is_file():

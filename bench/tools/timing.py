@@ -17,7 +17,9 @@ median marginal recovery per step against the median SLAM update per step of the
 of another checkout DIR too (DIR's own ``run_split``, in a subprocess with PYTHONPATH and the
 working folder set to DIR), interleaved split by split (DIR's trial, then this tree's), and prints
 this tree's whole-trial speedup in wall and in CPU time (the fairer one on a loaded machine) and
-the per-bucket medians side by side.
+the per-bucket medians side by side; ``--pairs N`` repeats each such pair N times, the order
+alternating (there first in odd pairs), and prints every pair's ratio and their median (one pair
+moves with the machine's speed between its two trials).
 ``--json FILE`` writes the same figures as JSON: per (map size, policy) of ``--split`` the
 pose-count buckets (keys ``map_size``, ``policy``, ``poses_lo``, ``poses_hi``, ``steps``,
 ``slam_s``, ``marginals_s``, ``vmap_s``, ``metrics_s``, ``total_s``: median seconds per step),
@@ -213,7 +215,7 @@ def request_from_argv(argv: list[str] | None) -> TimingRequest:
     ap = _Parser(prog="python -m bench.tools.timing", description=__doc__,
                  formatter_class=argparse.RawDescriptionHelpFormatter)
     for name in ("--profile", "--trials", "--seed", "--split", "--bucket", "--json", "--gcn-trials", "--weights",
-                 "--against"):
+                 "--against", "--pairs"):
         ap.add_argument(name, default=None, help="see explore-bench timing --help")
     ap.add_argument("--decisions", action="append", metavar="MODEL=L1,L2", help="see explore-bench timing --help")
     for short in SHORTHANDS:
@@ -222,7 +224,7 @@ def request_from_argv(argv: list[str] | None) -> TimingRequest:
     args = {k: v for k, v in given.items() if v is not None and k not in SHORTHANDS}
     if "decisions" in args or any(given[s] is not None for s in SHORTHANDS):
         args["decisions"] = parse_decisions(args.get("decisions"), {s: given[s] for s in SHORTHANDS})
-    for key in ("trials", "seed", "bucket", "gcn_trials"):
+    for key in ("trials", "seed", "bucket", "gcn_trials", "pairs"):
         if key in args:
             args[key] = parse_int(args[key], f"--{key.replace('_', '-')}", -2**63)
     if "split" in args:
@@ -279,6 +281,15 @@ def against_lines(other: dict, split: dict, buckets: list[dict]) -> list[str]:
     return lines
 
 
+def pairs_line(pairs: list) -> str:
+    """The whole-trial ratios (there / here) of every pair and their median, CPU and wall."""
+    cpu = [s["against"]["split"]["cpu_s"] / s["cpu_s"] for s, _ in pairs]
+    wall = [s["against"]["split"]["wall_s"] / s["wall_s"] for s, _ in pairs]
+    return (f"against over {len(pairs)} pairs: CPU {', '.join(f'{x:.2f}x' for x in cpu)} (median "
+            f"{statistics.median(cpu):.2f}x); wall {', '.join(f'{x:.2f}x' for x in wall)} (median "
+            f"{statistics.median(wall):.2f}x) faster here")
+
+
 def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> dict:
     """The timings of ``request`` (each block handed to ``echo`` as it comes); returns the JSON
     document (with the request under ``request``), also written to ``request.json`` when given."""
@@ -300,17 +311,31 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
                                "steps": steps}
         doc["splits"], doc["buckets"] = [], []
         for size, policy in r.split:
-            other = (split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
-                     if r.against is not None else None)
-            sp = run_split(r.profile, size, policy, 0, r.seed)
-            echo("\n".join(split_lines(r.profile, sp, r.bucket)))
-            split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                     "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s, "target": sp.target()}
+            pairs = []
+            for k in range(r.pairs if r.against is not None else 1):
+                there_first = k % 2 == 0
+                if r.pairs > 1:
+                    echo(f"-- pair {k + 1} of {r.pairs} ({'there' if there_first else 'here'} first)")
+                other = (split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
+                         if r.against is not None and there_first else None)
+                sp = run_split(r.profile, size, policy, 0, r.seed)
+                if r.against is not None and not there_first:
+                    other = split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
+                echo("\n".join(split_lines(r.profile, sp, r.bucket)))
+                split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                         "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s, "target": sp.target()}
+                if other is not None:
+                    echo("\n".join(against_lines(other, split, sp.buckets(r.bucket))))
+                    split["against"] = {"checkout": str(Path(str(r.against)).resolve()), **other}
+                pairs.append((split, sp))
+            split, sp = pairs[0]
+            if len(pairs) > 1:
+                echo(pairs_line(pairs))
+                split["pairs"] = [{"here": {k: s[k] for k in ("steps", "reason", "wall_s", "cpu_s", "target")},
+                                   "there": s["against"]["split"], "there_buckets": s["against"]["buckets"],
+                                   "here_buckets": p.buckets(r.bucket)} for s, p in pairs]
             doc["splits"].append(split)
             doc["buckets"] += sp.buckets(r.bucket)
-            if other is not None:
-                echo("\n".join(against_lines(other, split, sp.buckets(r.bucket))))
-                split["against"] = {"checkout": str(Path(str(r.against)).resolve()), **other}
     if r.json is not None:
         Path(r.json).write_text(json.dumps(doc, indent=1) + "\n")
     return doc

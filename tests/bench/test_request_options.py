@@ -62,7 +62,7 @@ HOMES = {
                "json_out": (TimingRequest, "json"), "decisions": (TimingRequest, "decisions"),
                "gcn": (TimingRequest, "decisions"), "gnn": (TimingRequest, "decisions"),
                "gcn_trials": (TimingRequest, "gcn_trials"), "weights": (TimingRequest, "weights"),
-               "against": (TimingRequest, "against")},
+               "against": (TimingRequest, "against"), "pairs": (TimingRequest, "pairs")},
     "reproduce": {"which": (ReproduceRequest, "which"), "trials": (ReproduceRequest, "trials"),
                   "out": (ReproduceRequest, "out"), "committed": (ReproduceRequest, "committed"),
                   "workers": (ExecutorRequest, "workers"), "address": (ExecutorRequest, "address"),

@@ -28,6 +28,8 @@ from tests.bench.harness_helpers import invoke
     (["--seed", "-1"], "--seed must be at least 0"),
     (["--no-such-option"], "No such option: --no-such-option"),
     (["--against", "/nonexistent-checkout"], "--against /nonexistent-checkout: not a checkout of this project"),
+    (["--pairs", "3"], "--pairs: repeats the --against comparison; give --against DIR too"),
+    (["--pairs", "0", "--against", "."], "--pairs must be at least 1, got 0"),
 ])
 def test_bad_values_are_one_line_and_exit_2(tmp_path, args, needle):
     out = tmp_path / "t.json"
@@ -84,17 +86,18 @@ def test_the_timing_command_records_its_request(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["request"] == {"profile": "paper", "trials": 1, "seed": 0, "split": [[20.0, "nearest"]], "bucket": 20,
                               "json": str(out), "decisions": [], "gcn_trials": 2, "weights": None,
-                              "against": None}
+                              "against": None, "pairs": 1}
     assert doc["whole_trials"]["trials"] == 1 and "20 m nearest trial 0:" in run.stdout
 
 
 def test_against_another_checkout_times_both_interleaved(tmp_path):
     """``--against DIR`` runs DIR's timing tool in a subprocess for the same split and prints the
-    ratios; against this very checkout both trials take the same steps to the same end."""
+    ratios; against this very checkout both trials take the same steps to the same end. With
+    ``--pairs 2`` the second pair runs this tree first, and the median ratio is printed."""
     out = tmp_path / "timing.json"
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.run([sys.executable, "-m", "bench.tools.timing", "--trials", "1", "--split", "20:random",
-                           "--bucket", "20", "--json", str(out), "--against", str(root)],
+                           "--bucket", "20", "--json", str(out), "--against", str(root), "--pairs", "2"],
                           cwd=root, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     (split,) = json.loads(out.read_text())["splits"]
@@ -104,3 +107,9 @@ def test_against_another_checkout_times_both_interleaved(tmp_path):
     assert [b["poses_lo"] for b in there["buckets"]] and there["split"]["wall_s"] > 0
     assert there["split"]["cpu_s"] > 0 and split["cpu_s"] > 0
     assert "x faster here" in proc.stdout and f"{split['steps']} steps" in proc.stdout
+    assert [p["here"]["steps"] for p in split["pairs"]] == [split["steps"]] * 2
+    assert [p["there"]["steps"] for p in split["pairs"]] == [split["steps"]] * 2
+    assert split["pairs"][0]["there"] == there["split"]
+    assert "-- pair 1 of 2 (there first)" in proc.stdout and "-- pair 2 of 2 (here first)" in proc.stdout
+    cpu = sorted(p["there"]["cpu_s"] / p["here"]["cpu_s"] for p in split["pairs"])
+    assert f"(median {(cpu[0] + cpu[1]) / 2:.2f}x)" in proc.stdout.split("against over 2 pairs: CPU")[1]
