@@ -185,6 +185,8 @@ def train(
                                  "alike."),
     tau: float = Option(GnnTrainConfig.tau, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / "
                         "tau)."),
+    target_scale: str = Option(GnnTrainConfig.target_scale, "--target-scale", help="gnn: decision (each decision's "
+                               "rewards min-max normalised) or fixed (raw rewards over the median reward span)."),
     workers: shell.RolloutWorkersOpt = None,
     executor: shell.ExecutorOpt = None,
     address: shell.AddressOpt = None,
@@ -211,7 +213,8 @@ def train(
     request = train_request(
         data, model, weights, dict(batch_graphs=batch_graphs, epochs=epochs, lr=lr, hidden=hidden, seed=seed),
         gcn=dict(rounds=rounds, loss_nodes=loss_nodes),
-        gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight),
+        gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight,
+                 target_scale=target_scale),
         dagger=dict(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, sizes=sizes,
                     executor=shell.executor(executor, workers, address)), heldout=heldout, chosen_on=chosen_on)
     with bar("{task.fields[stage]}", "{task.fields[info]}", None, stage=model, info="") as update:

@@ -341,9 +341,13 @@ def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
     return -(weights[g] * ce).sum() / weights.sum()
 
 
-def target_distribution(rewards: np.ndarray, tau: float) -> np.ndarray:
-    """q ∝ exp(normalised reward / tau) over one decision's candidates."""
-    r = normalise(rewards) / tau
+def target_distribution(rewards: np.ndarray, tau: float, scale: float | None = None) -> np.ndarray:
+    """q ∝ exp(normalised reward / tau) over one decision's candidates; with ``scale`` S (the
+    ``target_scale`` "fixed" of ``GnnTrainConfig``), q ∝ exp((r - r_max) / (tau S)) on the raw rewards."""
+    if scale is None:
+        r = normalise(rewards) / tau
+    else:
+        r = np.asarray(rewards, dtype=float) / (tau * scale)
     q = np.exp(r - r.max())
     return (q / q.sum()).astype(np.float32)
 

@@ -159,7 +159,8 @@ def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | 
     from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
     inputs = [graph_inputs(s.graph, tc.feature_set) for s in samples]
-    targets = [target_distribution(s.rewards, tc.tau) for s in samples]
+    unit = scale if tc.target_scale == "fixed" else None
+    targets = [target_distribution(s.rewards, tc.tau, unit) for s in samples]
     weights = decision_weights(samples, tc, scale)
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
     return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
@@ -212,10 +213,11 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         raise ValueError(f"{data} has no training decisions")
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
-    # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set and a single map size
-    # are left out, so that work folders made before these options resume with them
+    # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets
+    # and a single map size are left out, so that work folders made before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
-                  and not (k == "feature_set" and v == LEGACY_FEATURE_SET)}
+                  and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
+                  and not (k == "target_scale" and v == "decision")}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -386,6 +388,12 @@ def _inputs_lines(card: dict) -> list[str]:
     return lines
 
 
+def _target_text(s: dict, card: dict) -> str:
+    if s.get("target_scale", "decision") == "fixed":
+        return f"q ∝ exp((r − r_max) / ({s['tau']} × {card['reward_scale']:.3g})), raw EM rewards over the median reward span"
+    return f"q ∝ exp(normalised EM reward / {s['tau']})"
+
+
 def card_markdown(card: dict, name: str) -> str:
     d, s, g = card["dataset"], card["schedule"], card["dagger"]
     lines = [
@@ -393,7 +401,7 @@ def card_markdown(card: dict, name: str) -> str:
         "",
         f"The `gnn` policy: {s['layers']} message-passing layers (hidden {s['hidden']}, mean + max aggregation,",
         "edge inputs, graph context), frontier readout, listwise loss (softmax over one decision's frontiers",
-        f"against q ∝ exp(normalised EM reward / {s['tau']})), trained with DAgger on EM labels.",
+        f"against {_target_text(s, card)}), trained with DAgger on EM labels.",
         "",
         f"- Teacher data: {d['maps']} maps of {d['map_size']:g} m, profile `{d['profile']}`, training seed domain, "
         f"root seed {d['seed']}; {d['train_maps']} maps ({d['train_decisions']} decisions) for training, "

@@ -258,6 +258,22 @@ def test_receptive_field_and_batching_give_the_whole_graph_logits():
     assert not np.allclose(short, whole[1], atol=1e-6)
 
 
+def test_fixed_scale_targets_weigh_a_reward_difference_alike_in_every_decision():
+    """target_scale "fixed": q ∝ exp((r - r_max) / (tau S)) by hand; with S the decision's own span it
+    is the per-decision (min-max) target; the same near candidates beside a far, costly one keep
+    their fixed-scale odds, where min-max normalisation flattens them."""
+    tau, s = 0.05, 2.0
+    r = np.array([-1.0, -1.1, -3.0])
+    q = target_distribution(r, tau, s)
+    e = np.exp((r - r.max()) / (tau * s))
+    np.testing.assert_allclose(q, e / e.sum(), rtol=1e-6)
+    np.testing.assert_allclose(target_distribution(r, tau, float(np.ptp(r))), target_distribution(r, tau), rtol=1e-5)
+    far = np.array([-1.0, -1.1, -40.0])  # a candidate far away: min-max squeezes the two near ones together
+    assert target_distribution(far, tau, s)[0] / target_distribution(far, tau, s)[1] == pytest.approx(q[0] / q[1], rel=1e-5)
+    mm = target_distribution(far, tau)
+    assert mm[0] / mm[1] < 0.5 * q[0] / q[1]
+
+
 def test_listwise_loss_is_the_per_decision_softmax_cross_entropy():
     rng = np.random.default_rng(1)
     graphs = [random_graph(rng, n_f=3), random_graph(rng, n_f=5)]
