@@ -30,6 +30,7 @@ the incremental path linearises the few new factors of a step with gtsam too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numba
@@ -483,7 +484,7 @@ class Slam:
         self._estimate: gtsam.Values | None = None
         self._delta: np.ndarray | None = None
         self._delta_ids = np.empty(0, dtype=np.int64)  # the key vector of Slam._delta_vector
-        self._delta_keys = gtsam.KeyVector()
+        self._delta_keys: Any = gtsam.KeyVector()
         self._delta_key_poses = 0
         self.estimate_reads_full = 0  # steps that read the whole estimate / only what changed
         self.estimate_reads_partial = 0

@@ -390,7 +390,8 @@ def _inputs_lines(card: dict) -> list[str]:
 
 def _target_text(s: dict, card: dict) -> str:
     if s.get("target_scale", "decision") == "fixed":
-        return f"q ∝ exp((r − r_max) / ({s['tau']} × {card['reward_scale']:.3g})), raw EM rewards over the median reward span"
+        return (f"q ∝ exp((r − r_max) / ({s['tau']} × {card['reward_scale']:.3g})), raw EM rewards over the median "
+                "reward span")
     return f"q ∝ exp(normalised EM reward / {s['tau']})"
 
 

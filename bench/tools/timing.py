@@ -43,6 +43,7 @@ import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -311,7 +312,7 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
                                "steps": steps}
         doc["splits"], doc["buckets"] = [], []
         for size, policy in r.split:
-            pairs = []
+            pairs: list[tuple[dict[str, Any], Any]] = []
             for k in range(r.pairs if r.against is not None else 1):
                 there_first = k % 2 == 0
                 if r.pairs > 1:
@@ -322,8 +323,9 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
                 if r.against is not None and not there_first:
                     other = split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
                 echo("\n".join(split_lines(r.profile, sp, r.bucket)))
-                split = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
-                         "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s, "target": sp.target()}
+                split: dict[str, Any] = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
+                                         "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s,
+                                         "target": sp.target()}
                 if other is not None:
                     echo("\n".join(against_lines(other, split, sp.buckets(r.bucket))))
                     split["against"] = {"checkout": str(Path(str(r.against)).resolve()), **other}

@@ -301,7 +301,8 @@ def test_chromium_watches_a_live_run_grow_while_it_runs(tmp_path):
     _browser_or_skip()
     from playwright.sync_api import sync_playwright
 
-    proc, err, url = _start_live_run(tmp_path, ["--trials", "1", "--executor", "serial"], sleep_s=1.5)
+    # 2 s a decision: about 80 s of trial, so that a viewer slowed by a loaded machine still catches it
+    proc, err, url = _start_live_run(tmp_path, ["--trials", "1", "--executor", "serial"], sleep_s=2.0)
     shots: list[tuple[float, np.ndarray, bool]] = []
     try:
         with sync_playwright() as p:

@@ -269,7 +269,8 @@ def test_fixed_scale_targets_weigh_a_reward_difference_alike_in_every_decision()
     np.testing.assert_allclose(q, e / e.sum(), rtol=1e-6)
     np.testing.assert_allclose(target_distribution(r, tau, float(np.ptp(r))), target_distribution(r, tau), rtol=1e-5)
     far = np.array([-1.0, -1.1, -40.0])  # a candidate far away: min-max squeezes the two near ones together
-    assert target_distribution(far, tau, s)[0] / target_distribution(far, tau, s)[1] == pytest.approx(q[0] / q[1], rel=1e-5)
+    qf = target_distribution(far, tau, s)
+    assert qf[0] / qf[1] == pytest.approx(q[0] / q[1], rel=1e-5)
     mm = target_distribution(far, tau)
     assert mm[0] / mm[1] < 0.5 * q[0] / q[1]
 
