@@ -311,17 +311,22 @@ def time_core(request: TimingRequest, echo: Callable[[str], None] = print) -> di
         doc["whole_trials"] = {"map_size": 40.0, "policy": "nearest", "trials": r.trials, "wall_s": walls,
                                "steps": steps}
         doc["splits"], doc["buckets"] = [], []
+
+        def elsewhere(size: float, policy: str) -> dict | None:  # the other checkout's split, if any
+            if r.against is None:
+                return None
+            return split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
+
         for size, policy in r.split:
             pairs: list[tuple[dict[str, Any], Any]] = []
             for k in range(r.pairs if r.against is not None else 1):
                 there_first = k % 2 == 0
                 if r.pairs > 1:
                     echo(f"-- pair {k + 1} of {r.pairs} ({'there' if there_first else 'here'} first)")
-                other = (split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
-                         if r.against is not None and there_first else None)
+                other = elsewhere(size, policy) if there_first else None
                 sp = run_split(r.profile, size, policy, 0, r.seed)
-                if r.against is not None and not there_first:
-                    other = split_elsewhere(str(r.against), r.profile, size, policy, r.seed, r.bucket, echo)
+                if other is None:
+                    other = elsewhere(size, policy)
                 echo("\n".join(split_lines(r.profile, sp, r.bucket)))
                 split: dict[str, Any] = {"map_size": size, "policy": policy, "trial": sp.trial, "steps": sp.steps,
                                          "reason": sp.reason, "wall_s": sp.wall_s, "cpu_s": sp.cpu_s,
