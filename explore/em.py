@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,11 +44,11 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from explore.config import Config, override
-from explore.geometry import Grid, compose
+from explore.geometry import TWO_PI, Grid
 from explore.planner import path_cost, plan
 from explore.policies import Decision, DecisionState
 from explore.robot import Measurements, Simulator
-from explore.slam import exact_marginals
+from explore.slam import bearing_range_jacobians_whitened, exact_marginals
 from explore.virtual_map import VirtualMap, build_virtual_map
 
 
@@ -94,12 +95,24 @@ def labels(cfg: Config, raw: np.ndarray) -> np.ndarray:
 
 
 def predict_poses(pose: np.ndarray, commands: np.ndarray) -> np.ndarray:
-    """Noise-free poses (K, 3) after each command (K, 3) from pose (3,)."""
-    out = np.empty((commands.shape[0], 3))
-    p = np.asarray(pose, dtype=float)
-    for k, u in enumerate(commands):
-        p = compose(p, u)
-        out[k] = p
+    """Noise-free poses (K, 3) after each command (K, 3) from pose (3,): ``geometry.compose`` applied
+    K times, bit for bit (tests), with the headings first (they do not depend on x, y), the cosines
+    and sines of all of them in one call, and the positions accumulated in the same order."""
+    n = commands.shape[0]
+    out = np.empty((n, 3))
+    if n == 0:
+        return out
+    x, y, t = (float(v) for v in np.asarray(pose, dtype=float))
+    dx, dy, dt = (commands[:, i].tolist() for i in range(3))
+    before = np.empty(n)  # the heading each command starts from
+    for k in range(n):
+        before[k] = t
+        t = (t + dt[k] + math.pi) % TWO_PI - math.pi  # geometry.wrap
+        out[k, 2] = t
+    c, s = np.cos(before).tolist(), np.sin(before).tolist()
+    for k in range(n):
+        x, y = x + c[k] * dx[k] - s[k] * dy[k], y + s[k] * dx[k] + c[k] * dy[k]
+        out[k, 0], out[k, 1] = x, y
     return out
 
 
@@ -120,23 +133,23 @@ def predicted_measurements(cfg: Config, poses: np.ndarray, landmarks: np.ndarray
 
 def between_jacobian_prev(u: np.ndarray) -> np.ndarray:
     """d error / d x_prev of a Pose2 BetweenFactor at zero residual: -Ad(u^-1) (gtsam convention;
-    the Jacobian on x_next is the identity)."""
-    dx, dy, dt = u
+    the Jacobian on x_next is the identity). u (3,) gives (3, 3); u (K, 3) gives (K, 3, 3)."""
+    u = np.asarray(u, dtype=float)
+    dx, dy, dt = u[..., 0], u[..., 1], u[..., 2]
     c, s = np.cos(dt), np.sin(dt)
-    return -np.array([[c, s, s * dx - c * dy], [-s, c, c * dx + s * dy], [0.0, 0.0, 1.0]])
+    out = np.full(u.shape[:-1] + (3, 3), -0.0)  # the negated matrix's zeros are -0.0
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = -c, -s, -(s * dx - c * dy)
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s, -c, -(c * dx + s * dy)
+    out[..., 2, 2] = -1.0
+    return out
 
 
 def bearing_range_jacobians(pose: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """H_x (2, 3) (right perturbation of the pose) and H_l (2, 2) of (bearing, range)."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    dx, dy = point[0] - pose[0], point[1] - pose[1]
-    qx, qy = c * dx + s * dy, -s * dx + c * dy
-    r2 = qx * qx + qy * qy
-    r = np.sqrt(r2)
-    hx = np.array([[qy / r2, -qx / r2, -1.0], [-qx / r, -qy / r, 0.0]])
-    g0, g1 = -qy / r2, qx / r2
-    hl = np.array([[g0 * c - g1 * s, g0 * s + g1 * c], [dx / r, dy / r]])
-    return hx, hl
+    """H_x (2, 3) (right perturbation of the pose) and H_l (2, 2) of (bearing, range), unwhitened
+    (``explore.slam.bearing_range_jacobians_whitened`` with unit weights)."""
+    hx, hl = bearing_range_jacobians_whitened(np.asarray(pose, dtype=float)[None], np.asarray(point, dtype=float)[None],
+                                              np.ones(2))
+    return hx[0], hl[0]
 
 
 def linearization_pose_and_landmarks(slam) -> tuple[np.ndarray, np.ndarray]:
@@ -159,6 +172,27 @@ class _BeliefContext:
         self.w_odom = 1.0 / np.array([m.sigma_xy, m.sigma_xy, m.sigma_theta])
         self.w_meas = 1.0 / np.array([s.sigma_bearing, s.sigma_range])
 
+    def jacobian(self, commands: np.ndarray, new_lin: np.ndarray, kk: np.ndarray, jj: np.ndarray,
+                 touched: np.ndarray) -> np.ndarray:
+        """The whitened Jacobian of a candidate's predicted factors: rows the K odometry factors
+        (3 each), then the measurements (2 each, in ``predicted_measurements`` order); columns S =
+        x_last and the touched landmarks (3 + 2 per landmark, ``touched`` order), then the K new
+        poses. ``new_lin``: the new poses predicted from the linearisation point."""
+        n_s, n_k = 3 + 2 * touched.size, commands.shape[0]
+        J = np.zeros((3 * n_k + 2 * kk.size, n_s + 3 * n_k))
+        three, two = np.arange(3), np.arange(2)
+        rows = 3 * np.arange(n_k)[:, None] + three  # (K, 3)
+        prev = np.concatenate([[0], n_s + 3 * np.arange(n_k - 1)])[:, None] + three
+        J[rows[:, :, None], prev[:, None, :]] = between_jacobian_prev(commands) * self.w_odom[:, None]
+        J[rows, n_s + rows] = self.w_odom
+        if kk.size:
+            hx, hl = bearing_range_jacobians_whitened(new_lin[kk], self.lin_landmarks[jj], self.w_meas)
+            mrows = 3 * n_k + 2 * np.arange(kk.size)[:, None] + two  # (n, 2)
+            J[mrows[:, :, None], (n_s + 3 * kk)[:, None, None] + three] = hx
+            lcols = (3 + 2 * np.searchsorted(touched, jj))[:, None, None] + two
+            J[mrows[:, :, None], lcols] = hl
+        return J
+
     def predicted_map(self, commands: np.ndarray) -> VirtualMap:
         cfg, slam = self.cfg, self.slam
         new = predict_poses(slam.pose, commands)
@@ -167,24 +201,14 @@ class _BeliefContext:
         touched = np.unique(jj)
         s_cols = np.concatenate([[0, 1, 2], np.stack([3 + 2 * touched, 4 + 2 * touched], 1).ravel()]).astype(int)
         n_s, n_k = s_cols.size, new.shape[0]
-        rank = {int(j): 3 + 2 * i for i, j in enumerate(touched)}
-        J = np.zeros((3 * n_k + 2 * kk.size, n_s + 3 * n_k))
-        for k in range(n_k):
-            prev = 0 if k == 0 else n_s + 3 * (k - 1)
-            J[3 * k:3 * k + 3, prev:prev + 3] = between_jacobian_prev(commands[k]) * self.w_odom[:, None]
-            J[3 * k:3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] = np.diag(self.w_odom)
-        row = 3 * n_k
-        for k, j in zip(kk.tolist(), jj.tolist()):
-            hx, hl = bearing_range_jacobians(new_lin[k], self.lin_landmarks[j])
-            J[row:row + 2, n_s + 3 * k:n_s + 3 * k + 3] = hx * self.w_meas[:, None]
-            J[row:row + 2, rank[j]:rank[j] + 2] = hl * self.w_meas[:, None]
-            row += 2
+        J = self.jacobian(commands, new_lin, kk, jj, touched)
         sigma_ss = self.sss[np.ix_(s_cols, s_cols)]
         prior = np.linalg.inv(sigma_ss)
         info = J.T @ J
         info[:n_s, :n_s] += prior
         joint = np.linalg.inv(info)
-        new_cov = np.stack([joint[n_s + 3 * k:n_s + 3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] for k in range(n_k)])
+        diag = n_s + 3 * np.arange(n_k)[:, None] + np.arange(3)  # (K, 3)
+        new_cov = joint[diag[:, :, None], diag[:, None, :]]
         gain = self.G[:, s_cols] @ prior
         delta = joint[:n_s, :n_s] - sigma_ss
         gd = (gain @ delta).reshape(-1, 3, n_s)

@@ -7,14 +7,18 @@ from gtsam.symbol_shorthand import L, X
 
 from explore.config import make_config
 from explore.em import (
+    _BeliefContext,
     bearing_range_jacobians,
     between_jacobian_prev,
     em_rewards,
     labels,
     normalise,
+    predict_poses,
     predicted_measurements,
 )
 from explore.episode import run_trial, start_trial
+from explore.geometry import compose
+from explore.planner import plan
 from explore.policies import DecisionState
 from explore.seeds import TrialSeeds
 from tests.explore.helpers import advance
@@ -80,6 +84,57 @@ def test_predicted_measurements_respect_sensor_limits():
     assert sorted(zip(k.tolist(), j.tolist())) == [(0, 0), (1, 2)]
     np.testing.assert_allclose(r, [3.0, 1.0])
     np.testing.assert_allclose(np.abs(b), [0.0, 0.0], atol=1e-12)
+
+
+def test_predict_poses_is_compose_bit_for_bit(rng):
+    """The batched headings and accumulated positions give compose's numbers exactly, also for
+    headings that wrap and for the zero-length plan."""
+    for _ in range(200):
+        n = int(rng.integers(0, 40))
+        pose = np.array([rng.uniform(-60, 60), rng.uniform(-60, 60), rng.uniform(-np.pi, np.pi)])
+        cmds = np.column_stack([rng.uniform(0, 2, n), rng.normal(0, 0.3, n), rng.uniform(-3.2, 3.2, n)])
+        ref, p = np.empty((n, 3)), pose
+        for k in range(n):
+            p = compose(p, cmds[k])
+            ref[k] = p
+        assert predict_poses(pose, cmds).tobytes() == ref.tobytes()
+
+
+def _jacobian_reference(ctx, commands, new_lin, kk, jj, touched):
+    """The candidate Jacobian block by block (the loop the vectorised one replaced)."""
+    n_s, n_k = 3 + 2 * touched.size, commands.shape[0]
+    rank = {int(j): 3 + 2 * i for i, j in enumerate(touched)}
+    J = np.zeros((3 * n_k + 2 * kk.size, n_s + 3 * n_k))
+    for k in range(n_k):
+        prev = 0 if k == 0 else n_s + 3 * (k - 1)
+        dx, dy, dt = commands[k]
+        c, s = np.cos(dt), np.sin(dt)
+        B = -np.array([[c, s, s * dx - c * dy], [-s, c, c * dx + s * dy], [0.0, 0.0, 1.0]])
+        J[3 * k:3 * k + 3, prev:prev + 3] = B * ctx.w_odom[:, None]
+        J[3 * k:3 * k + 3, n_s + 3 * k:n_s + 3 * k + 3] = np.diag(ctx.w_odom)
+    row = 3 * n_k
+    for k, j in zip(kk.tolist(), jj.tolist()):
+        hx, hl = bearing_range_jacobians(new_lin[k], ctx.lin_landmarks[j])
+        J[row:row + 2, n_s + 3 * k:n_s + 3 * k + 3] = hx * ctx.w_meas[:, None]
+        J[row:row + 2, rank[j]:rank[j] + 2] = hl * ctx.w_meas[:, None]
+        row += 2
+    return J
+
+
+def test_candidate_jacobian_matches_the_block_loop(mid_trial_state):
+    ds = decision_state(mid_trial_state)
+    ctx = _BeliefContext(ds)
+    seen = 0
+    for goal in ds.candidates.positions:
+        commands = plan(ds.cfg, ds.slam.pose, goal)
+        new_lin = predict_poses(ctx.lin_pose, commands)
+        kk, jj, _, _ = predicted_measurements(ds.cfg, predict_poses(ds.slam.pose, commands), ds.slam.landmarks)
+        touched = np.unique(jj)
+        J = ctx.jacobian(commands, new_lin, kk, jj, touched)
+        ref = _jacobian_reference(ctx, commands, new_lin, kk, jj, touched)
+        assert J.shape == ref.shape and J.tobytes() == ref.tobytes()
+        seen += kk.size
+    assert seen > 0  # some candidate re-observes a landmark
 
 
 # Tolerance: both paths compute the marginals of the same linearised system (the exact one through
