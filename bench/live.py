@@ -21,7 +21,7 @@ No viewer can stall or fail a trial:
   streams no more trials to that viewer (``_FAILED``). A window left waiting for ``STALL_S`` (a pump
   stuck inside the SDK) gives up the same way, from the trial's side.
 * At the trial's end the last window is offered and the trial waits at most ``CLOSE_WAIT_S`` for the
-  pump, else gives up on the stream as above; a pump stuck in the SDK (a send or ``disconnect``
+  pump to send it and close its gRPC client (which sends what the client still holds), else gives up on the stream as above; a pump stuck in the SDK (a send or ``disconnect``
   waiting on a stopped viewer) is left behind as a daemon thread, ended when the viewer is stopped
   at the end of the run or the worker exits. So a stopped viewer costs each worker at most
   ``CLOSE_WAIT_S`` at one trial's end, and then nothing.
@@ -178,6 +178,11 @@ class LiveStream:
                 rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
                 self.windows_sent += 1
                 if last:
+                    # the flush hands the data to the gRPC client; closing the client sends what it
+                    # still holds (bounded by the SDK's own timeout), and only then is the trial's
+                    # end told that the stream is done (it waits at most CLOSE_WAIT_S for that)
+                    rec.disconnect()
+                    rec = None
                     return
         except Exception as exc:  # the viewer is gone, stopped or too slow: the trial goes on
             with self.cond:
