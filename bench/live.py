@@ -21,9 +21,10 @@ No viewer can stall or fail a trial:
   streams no more trials to that viewer (``_FAILED``). A window left waiting for ``STALL_S`` (a pump
   stuck inside the SDK) gives up the same way, from the trial's side.
 * At the trial's end the last window is offered and the trial waits at most ``CLOSE_WAIT_S`` for the
-  pump to send it and close its gRPC client (which sends what the client still holds), else gives up on the stream as above; a pump stuck in the SDK (a send or ``disconnect``
-  waiting on a stopped viewer) is left behind as a daemon thread, ended when the viewer is stopped
-  at the end of the run or the worker exits. So a stopped viewer costs each worker at most
+  pump to send it and close its gRPC client (which sends what the client still holds), else gives
+  up on the stream as above; a pump stuck in the SDK (a send or ``disconnect`` waiting on a stopped
+  viewer) is left behind as a daemon thread, ended when the viewer is stopped at the end of the run
+  or the worker exits. So a stopped viewer costs each worker at most
   ``CLOSE_WAIT_S`` at one trial's end, and then nothing.
 * The viewer's side is bounded by rerun itself: the web server's proxy keeps at most
   ``--server-memory-limit`` (rerun's default, 1 GiB) for late-joining browsers, the native viewer

@@ -514,7 +514,9 @@ def _execute(plan: RunPlan, executor: Executor, on_event: Event | None, on_plan:
     except OSError as exc:
         raise _disk_error(plan, exc) from None
     try:
-        todo = [s for s in specs if not folder.is_done(s)]
+        # largest maps first (their trials take the longest): the run's last trials are then short
+        # ones, so no worker waits long for the others at the end; rows are sorted when written
+        todo = sorted((s for s in specs if not folder.is_done(s)), key=lambda s: -s.map_size)
         outcome = RunOutcome(plan.path, specs, [s for s in specs if folder.is_done(s)], redone=list(folder.redone))
         if on_plan is not None:
             on_plan(len(specs), len(outcome.skipped))

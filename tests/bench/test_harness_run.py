@@ -354,3 +354,21 @@ def test_a_run_grows_by_the_missing_trials_only(base_run, base_copy, tmp_path):
     assert again.exit_code == 0, again.stderr
     assert "6 of 6 trials already done" in again.stderr and "grows by" not in again.stderr
     assert compare_runs(fresh.path, base_copy) == []
+
+
+def test_the_largest_maps_run_first_and_the_tables_keep_their_order(tmp_path):
+    """Trials are handed out largest map first (so a run does not end on a long trial while the
+    other workers idle); the tables and the manifest are still sorted by (size, trial, policy)."""
+    from bench.requests import ExecutorRequest
+    from bench.run_request import RunOptions
+    from bench.runner import execute, plan_run
+
+    plan = plan_run(RunOptions(trials=1, policies=("nearest",), map_sizes=(40.0, 60.0), out=tmp_path, name="order",
+                               executor=ExecutorRequest("serial"), record=False))
+    started = []
+    execute(plan, on_event=lambda kind, spec, _r: started.append(spec.map_size) if kind == "start" else None)
+    assert started == [60.0, 40.0]
+    trials = read_tables(plan.path)["trials"].to_pylist()
+    assert [(r["map_size"], r["trial"], r["policy"]) for r in trials] == [(40.0, 0, "nearest"), (60.0, 0, "nearest")]
+    entries = json.loads((plan.path / "manifest.json").read_text())["trials"]
+    assert [e["map_size"] for e in entries] == [40.0, 60.0]
