@@ -84,7 +84,8 @@ class TrialState:
         t1 = time.perf_counter()
         marg = slam.marginals()
         t2 = time.perf_counter()
-        vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks, previous=self.vmap)
+        # the E-step waits until something reads it (a decision, a recording): docs/performance.md
+        vmap = build_virtual_map(cfg, grid, slam.poses, marg.pose_cov, slam.landmarks, previous=self.vmap, lazy=True)
         t3 = time.perf_counter()
         self.marginals, self.vmap = marg, vmap
         est, true = slam.pose, self.sim.pose
@@ -177,6 +178,7 @@ class Episode:
             self.reason = "no_frontier"
             return None
         assert state.marginals is not None and state.vmap is not None
+        state.vmap.complete()  # the map's E-step, before (and so outside) the policy's decision time
         return DecisionState(self.cfg, state.grid, state.steps, state.slam, state.marginals, state.vmap, cands,
                              state.sim if self.simulator else None)
 

@@ -8,6 +8,14 @@ previous=map)`` continues the fusion from that map's state with the new poses al
 same sequence of floating-point operations as the rebuild from scratch, so the result is bit for bit
 the same (tests/explore/test_virtual_map.py checks it step by step). Any other step is rebuilt.
 
+A trial's maps are lazy (``build_virtual_map(..., lazy=True)``, what ``TrialState.step`` builds):
+the views and occupancy are counted at every step (on from the previous map's where the estimates
+are a prefix: views do not depend on the marginals), and the E-step only when a map's information
+or tr(Sigma_v) is first read (a decision, a recording), continuing the latest fusion an earlier map
+computed. Nothing else reads them, so a trial of the nearest or random frontier policy without a
+recording runs no E-step at all, and EM, gcn and gnn one per decision. The numbers are the eager
+map's, bit for bit (the tests read them now and then, as decisions do, against the rebuild).
+
 Occupancy (§3.2). The lab code applies, per pose in trajectory order and per cell in the sensor
 footprint, an occupied hit when the cell's log-odds is positive and a free hit otherwise, clamping
 after each hit. A cell starts positive only if an estimated landmark lies in it, and hits never
@@ -33,31 +41,86 @@ import numpy as np
 from explore.config import Config
 from explore.geometry import Grid
 
+#: The kernel's grid and sensor arguments: n, min_xy, res, stencil, max_range, min_range, bearing_limit,
+#: var_b, var_r (``build_virtual_map``).
+_Consts = tuple[int, float, float, np.ndarray, float, float, float, float, float]
+
 
 @dataclass(frozen=True)
 class _Fusion:
     """What a later map needs to continue the fusion from this one: the poses and marginals the map
-    was built from (arrays that are replaced, never mutated), the cells updated by at least one
-    view, and the scalar arguments of the kernel (continuing needs the same ones)."""
+    was built from (arrays that are replaced, never mutated), its views and fused information, the
+    cells updated by at least one view, and the scalar arguments of the kernel (continuing needs the
+    same ones)."""
 
     poses: np.ndarray
     pose_cov: np.ndarray
+    views: np.ndarray
+    info: np.ndarray
     updated: np.ndarray
     args: tuple
+
+
+class _EStep:
+    """The E-step of one map, computed when first read (``build_virtual_map(lazy=True)``): the
+    arguments it needs, the latest fusion known when the map was built (to continue from), and,
+    once computed, the information and tr(Sigma_v) per cell and the map's own fusion."""
+
+    __slots__ = ("args", "basis", "info", "cov_trace", "fusion")
+
+    def __init__(self, args: tuple[Config, np.ndarray, _Consts, float] | None, basis: _Fusion | None,
+                 info: np.ndarray | None = None,
+                 fusion: _Fusion | None = None) -> None:
+        self.args, self.basis, self.fusion = args, basis, fusion
+        self.info = info
+        self.cov_trace = None if info is None else _cov_trace(info)
 
 
 @dataclass(frozen=True)
 class VirtualMap:
     """prob (C,) occupancy probability per cell (row-major, C = n*n); info (C, 2, 2) virtual
-    landmark information; cov_trace (C,) tr(Sigma_v); explored fraction of inner cells."""
+    landmark information; cov_trace (C,) tr(Sigma_v); explored fraction of inner cells. A map built
+    with ``lazy=True`` computes info and cov_trace (the E-step) when one of them is first read; the
+    numbers are the same either way."""
 
     grid: Grid
     prob: np.ndarray
-    info: np.ndarray
-    cov_trace: np.ndarray
     views: np.ndarray
     explored: float
-    fusion: _Fusion | None = field(default=None, repr=False, compare=False)
+    poses: np.ndarray = field(repr=False, compare=False)
+    views_key: tuple = field(repr=False, compare=False)
+    _estep: _EStep = field(repr=False, compare=False)
+
+    @property
+    def info(self) -> np.ndarray:
+        if self._estep.info is None:
+            _compute_estep(self)
+        assert self._estep.info is not None
+        return self._estep.info
+
+    @property
+    def cov_trace(self) -> np.ndarray:
+        if self._estep.cov_trace is None:
+            _compute_estep(self)
+        assert self._estep.cov_trace is not None
+        return self._estep.cov_trace
+
+    @property
+    def fusion(self) -> _Fusion | None:
+        """The latest fusion this map can be continued from: its own once its E-step is computed,
+        else the one it would have continued from."""
+        e = self._estep
+        return e.fusion if e.info is not None else e.basis
+
+    @property
+    def estep_computed(self) -> bool:
+        return self._estep.info is not None
+
+    def complete(self) -> VirtualMap:
+        """This map with its E-step computed (a lazy map computes it now; see ``build_virtual_map``)."""
+        if self._estep.info is None:
+            _compute_estep(self)
+        return self
 
     def cov(self) -> np.ndarray:
         """Virtual-landmark covariances (C, 2, 2)."""
@@ -91,11 +154,12 @@ def ci_weight(a: np.ndarray, b: np.ndarray) -> float:
 
 @numba.njit(cache=True)
 def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bearing_limit,
-             var_b, var_r, info0, skip_cells, replace_prior):  # pragma: no cover - compiled
+             var_b, var_r, info0, skip_cells, replace_prior, with_info):  # pragma: no cover - compiled
     """Views per cell (occupancy footprint) and the fused information per cell (E-step).
 
     poses (P, 3), pose_cov (P, 3, 3), stencil (S, 2) of (di, dj); skip_cells (C,) bool cells the
-    E-step leaves alone. Returns views (C,) int64, info (C, 2, 2) and updated (C,) bool."""
+    E-step leaves alone; ``with_info`` False: the views only (info stays the prior). Returns views
+    (C,) int64, info (C, 2, 2) and updated (C,) bool."""
     C = n * n
     views = np.zeros(C, dtype=np.int64)
     info = np.empty((C, 2, 2))
@@ -106,14 +170,15 @@ def _rebuild(poses, pose_cov, n, min_xy, res, stencil, max_range, min_range, bea
         info[c, 1, 1] = info0
     updated = np.zeros(C, dtype=np.bool_)
     _fuse(poses, pose_cov, 0, n, min_xy, res, stencil, max_range, min_range, bearing_limit, var_b, var_r,
-          skip_cells, replace_prior, views, info, updated)
+          skip_cells, replace_prior, views, info, updated, with_info)
     return views, info, updated
 
 
 @numba.njit(cache=True)
 def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range, bearing_limit,
-          var_b, var_r, skip_cells, replace_prior, views, info, updated):  # pragma: no cover - compiled
-    """In place: the views of poses[start:] added to views, info and updated, in trajectory order."""
+          var_b, var_r, skip_cells, replace_prior, views, info, updated, with_info):  # pragma: no cover - compiled
+    """In place: the views of poses[start:] added to views, info and updated, in trajectory order
+    (``with_info`` False: to views only)."""
     wide = bearing_limit > 1.5707963267948966 + 1e-9  # pi/2 and a margin above its rounding
     # behind the sensor (qx <= 0) with a wide limit, |atan2(qy, qx)| < limit iff |qy| / |qx| exceeds
     # tan(pi - limit); above this bound (0.1 % and 1e-12 of slack over it) the test cannot fail
@@ -151,7 +216,7 @@ def _fuse(poses, pose_cov, start, n, min_xy, res, stencil, max_range, min_range,
                     continue
             c = i * n + j
             views[c] += 1
-            if r <= min_range or not use_pose or skip_cells[c]:
+            if not with_info or r <= min_range or not use_pose or skip_cells[c]:
                 continue
             r2 = r * r
             # H_x (2x3) and H_l (2x2), gtsam right-perturbation on the pose
@@ -216,11 +281,13 @@ def explored_fraction(cfg: Config, grid: Grid, prob: np.ndarray) -> float:
 
 
 def build_virtual_map(cfg: Config, grid: Grid, poses: np.ndarray, pose_cov: np.ndarray,
-                      landmarks: np.ndarray, previous: VirtualMap | None = None) -> VirtualMap:
+                      landmarks: np.ndarray, previous: VirtualMap | None = None, lazy: bool = False) -> VirtualMap:
     """Rebuild occupancy and virtual landmarks from poses (P, 3), their marginals (P, 3, 3) and the
     landmark estimates (M, 2). ``previous``: the map of an earlier step of the same trajectory; where
     its poses and marginals are a bit-for-bit prefix of these, its fusion is continued with the new
-    poses (module doc), the same result as without it."""
+    poses (module doc), the same result as without it. ``lazy``: the views (occupancy) now, counted
+    on from ``previous`` where its poses are a prefix of these, and the E-step when info or cov_trace
+    is first read (continuing the latest fusion ``previous`` knows), the same numbers as eager."""
     s, m = cfg.sensor, cfg.map
     stencil = _stencil(grid, s.max_range)
     poses = np.ascontiguousarray(poses, dtype=float)
@@ -228,46 +295,96 @@ def build_virtual_map(cfg: Config, grid: Grid, poses: np.ndarray, pose_cov: np.n
     consts = (grid.n, grid.min_xy, grid.resolution, stencil, s.max_range, s.min_range, s.bearing_limit,
               s.sigma_bearing ** 2, s.sigma_range ** 2)
     info0 = 1.0 / m.sigma0 ** 2
-    fusion = None
+    no_skip = np.zeros(grid.size, dtype=np.bool_)
+    vkey = (grid, s.max_range, s.min_range, s.bearing_limit)
+    if lazy:
+        views = _views(poses, pose_cov, consts, info0, no_skip, m.first_view_replaces_prior, vkey, previous)
+        prob = _probability(cfg, grid, landmarks, views)
+        basis = previous.fusion if previous is not None else None
+        return VirtualMap(grid, prob, views, explored_fraction(cfg, grid, prob), poses, vkey,
+                          _EStep((cfg, pose_cov, consts, info0), basis))
     if m.estep_skip_free:  # the skipped cells depend on the final occupancy: two full passes
-        views, info, _ = _rebuild(poses, pose_cov, *consts, info0, np.zeros(grid.size, dtype=np.bool_),
-                                  m.first_view_replaces_prior)
+        views, info, _ = _rebuild(poses, pose_cov, *consts, info0, no_skip, m.first_view_replaces_prior, True)
         prob = _probability(cfg, grid, landmarks, views)
         views, info, _ = _rebuild(poses, pose_cov, *consts, info0, prob < m.explored_low,
-                                  m.first_view_replaces_prior)
+                                  m.first_view_replaces_prior, True)
+        return VirtualMap(grid, prob, views, explored_fraction(cfg, grid, prob), poses, vkey,
+                          _EStep(None, None, info))
+    views, info, fusion = _fused(poses, pose_cov, consts, info0, no_skip, m.first_view_replaces_prior, grid,
+                                 previous.fusion if previous is not None else None, None)
+    prob = _probability(cfg, grid, landmarks, views)
+    return VirtualMap(grid, prob, views, explored_fraction(cfg, grid, prob), poses, vkey,
+                      _EStep(None, None, info, fusion))
+
+
+def _fused(poses: np.ndarray, pose_cov: np.ndarray, consts: _Consts, info0: float, no_skip: np.ndarray,
+           replace_prior: bool, grid: Grid, basis: _Fusion | None,
+           views_known: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, _Fusion]:
+    """Views, information and the fusion of poses/pose_cov: continued from ``basis`` where it is
+    continuable (``_continuable``), else rebuilt. ``views_known``: the views of these poses when
+    already counted (the lazy path), which the result then shares."""
+    key = consts[:3] + consts[4:] + (info0, replace_prior)
+    start = _continuable(basis, grid, key, poses, pose_cov)
+    if start:
+        assert basis is not None
+        views, info, updated = basis.views.copy(), basis.info.copy(), basis.updated.copy()
+        _fuse(poses, pose_cov, start, *consts, no_skip, replace_prior, views, info, updated, True)
     else:
-        key = consts[:3] + consts[4:] + (info0, m.first_view_replaces_prior)
-        start = _continuable(previous, grid, key, poses, pose_cov)
-        no_skip = np.zeros(grid.size, dtype=np.bool_)
-        if start:
-            assert previous is not None and previous.fusion is not None
-            views, info, updated = previous.views.copy(), previous.info.copy(), previous.fusion.updated.copy()
-            _fuse(poses, pose_cov, start, *consts, no_skip, m.first_view_replaces_prior, views, info, updated)
-        else:
-            views, info, updated = _rebuild(poses, pose_cov, *consts, info0, no_skip, m.first_view_replaces_prior)
-        prob = _probability(cfg, grid, landmarks, views)
-        fusion = _Fusion(poses, pose_cov, updated, key)
+        views, info, updated = _rebuild(poses, pose_cov, *consts, info0, no_skip, replace_prior, True)
+    if views_known is not None:
+        views = views_known
+    return views, info, _Fusion(poses, pose_cov, views, info, updated, key + (grid,))
+
+
+def _views(poses: np.ndarray, pose_cov: np.ndarray, consts: _Consts, info0: float, no_skip: np.ndarray,
+           replace_prior: bool, vkey: tuple, previous: VirtualMap | None) -> np.ndarray:
+    """The views per cell alone (the lazy path): counted on from ``previous``'s where its poses are
+    a bit-for-bit prefix of these and its grid and sensor the same (views depend on the estimates
+    only), else counted afresh."""
+    k = previous.poses.shape[0] if previous is not None and previous.views_key == vkey else 0
+    if previous is not None and k and k <= poses.shape[0] and np.array_equal(previous.poses, poses[:k]):
+        views = previous.views.copy()
+        info, updated = np.empty((0, 2, 2)), np.empty(0, dtype=np.bool_)
+        _fuse(poses, pose_cov, k, *consts, no_skip, replace_prior, views, info, updated, False)
+        return views
+    views, _, _ = _rebuild(poses, pose_cov, *consts, info0, no_skip, replace_prior, False)
+    return views
+
+
+def _compute_estep(vm: VirtualMap) -> None:
+    e = vm._estep
+    assert e.args is not None
+    cfg, pose_cov, consts, info0 = e.args
+    m = cfg.map
+    if m.estep_skip_free:
+        _, info, _ = _rebuild(vm.poses, pose_cov, *consts, info0, vm.prob < m.explored_low,
+                              m.first_view_replaces_prior, True)
+        fusion = None
+    else:
+        _, info, fusion = _fused(vm.poses, pose_cov, consts, info0, np.zeros(vm.grid.size, dtype=np.bool_),
+                                 m.first_view_replaces_prior, vm.grid, e.basis, vm.views)
+    e.info, e.cov_trace, e.fusion, e.args, e.basis = info, _cov_trace(info), fusion, None, None
+
+
+def _cov_trace(info: np.ndarray) -> np.ndarray:
     det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] ** 2
-    cov_trace = (info[:, 0, 0] + info[:, 1, 1]) / det
-    return VirtualMap(grid, prob, info, cov_trace, views, explored_fraction(cfg, grid, prob), fusion)
+    return (info[:, 0, 0] + info[:, 1, 1]) / det
 
 
 def _probability(cfg: Config, grid: Grid, landmarks: np.ndarray, views: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-occupancy_logodds(cfg, grid, landmarks, views)))
 
 
-def _continuable(previous: VirtualMap | None, grid: Grid, key: tuple, poses: np.ndarray,
-                 pose_cov: np.ndarray) -> int:
-    """The number of poses of ``previous`` to continue from (0: rebuild): all of them, where its
-    poses and marginals are bit for bit the first ones of these and it was built with the same
-    kernel arguments."""
-    if previous is None or previous.fusion is None or previous.fusion.args != key or previous.grid != grid:
+def _continuable(basis: _Fusion | None, grid: Grid, key: tuple, poses: np.ndarray, pose_cov: np.ndarray) -> int:
+    """The number of poses of the fusion ``basis`` to continue from (0: rebuild): all of them, where
+    its poses and marginals are bit for bit the first ones of these and it was built with the same
+    kernel arguments on the same grid."""
+    if basis is None or basis.args != key + (grid,):
         return 0
-    f = previous.fusion
-    k = f.poses.shape[0]
+    k = basis.poses.shape[0]
     if k == 0 or k > poses.shape[0]:
         return 0
-    if not (np.array_equal(f.poses, poses[:k]) and np.array_equal(f.pose_cov, pose_cov[:k])):
+    if not (np.array_equal(basis.poses, poses[:k]) and np.array_equal(basis.pose_cov, pose_cov[:k])):
         return 0
     return k
 

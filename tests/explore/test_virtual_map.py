@@ -212,14 +212,48 @@ def test_continued_fusion_equals_the_rebuild_bit_for_bit(profile, size, trial):
             np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
         assert vm.explored == full.explored
         np.testing.assert_array_equal(vm.fusion.updated, full.fusion.updated)
-        k = previous.fusion.poses.shape[0]
-        prefix = (np.array_equal(previous.fusion.poses, slam.poses[:k])
-                  and np.array_equal(previous.fusion.pose_cov, marg.pose_cov[:k]))
+        f = previous.fusion  # the scan's maps were never read: none of them has a fusion of its own
+        k = f.poses.shape[0] if f is not None else 0
+        prefix = k > 0 and (np.array_equal(f.poses, slam.poses[:k]) and np.array_equal(f.pose_cov, marg.pose_cov[:k]))
         kinds["continued" if prefix else "rebuilt"] += 1
 
     steps = _random_frontier_trial(profile, size, trial, 400, check)
     assert steps >= 150
     assert kinds["continued"] >= 0.2 * steps and kinds["rebuilt"] >= 10, kinds
+
+
+@pytest.mark.parametrize("profile,size,trial,every", [("paper", 40, 2, 5), ("lab", 40, 3, 3), ("paper", 60, 0, 7)])
+def test_a_lazy_e_step_read_now_and_then_equals_the_rebuild_bit_for_bit(profile, size, trial, every):
+    """``TrialState.step`` builds lazy maps: the views every step (counted on where the estimates
+    are a prefix), the E-step only when read. Read only every few steps (as decisions do), each map
+    read equals the eager rebuild in every array, the views of every step equal the rebuild's, and
+    some E-steps continued a fusion several steps old."""
+    kinds = {"continued": 0, "rebuilt": 0, "views": 0}
+    count = [0]
+
+    def check(state, previous):
+        slam, marg, vm = state.slam, state.marginals, state.vmap
+        assert not vm.estep_computed
+        full = build_virtual_map(state.cfg, state.grid, slam.poses, marg.pose_cov, slam.landmarks)
+        np.testing.assert_array_equal(vm.views, full.views)
+        np.testing.assert_array_equal(vm.prob, full.prob)
+        assert vm.explored == full.explored
+        kinds["views"] += 1
+        count[0] += 1
+        if count[0] % every:
+            return
+        f = vm.fusion  # the latest one known before the read: what the E-step may continue
+        k = f.poses.shape[0] if f is not None else 0
+        prefix = k > 0 and np.array_equal(f.poses, slam.poses[:k]) and np.array_equal(f.pose_cov, marg.pose_cov[:k])
+        kinds["continued" if prefix and k < slam.n_poses - 1 else "rebuilt"] += 1
+        for name in ("info", "cov_trace"):
+            np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
+        assert vm.estep_computed and vm.fusion is not f
+        np.testing.assert_array_equal(vm.fusion.updated, full.fusion.updated)
+
+    steps = _random_frontier_trial(profile, size, trial, 300, check)
+    assert steps >= 120 and kinds["views"] == steps
+    assert kinds["continued"] >= 1 and kinds["rebuilt"] >= 3, kinds  # both paths ran
 
 
 def test_a_map_whose_prefix_moved_is_rebuilt(mid_trial_state):
@@ -239,9 +273,10 @@ def test_a_map_whose_prefix_moved_is_rebuilt(mid_trial_state):
     other_cfg = make_config(cfg.profile, 60)
     stale.append(build_virtual_map(other_cfg, Grid.from_config(other_cfg), slam.poses[:k], cov[:k], slam.landmarks))
     for prev in stale:
-        vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks, previous=prev)
-        for name in ("prob", "info", "cov_trace", "views"):
-            np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
+        for lazy in (False, True):
+            vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks, previous=prev, lazy=lazy)
+            for name in ("prob", "info", "cov_trace", "views"):
+                np.testing.assert_array_equal(getattr(vm, name), getattr(full, name), err_msg=name)
     # the untouched prefix is continued, to the same arrays
     prev = build_virtual_map(cfg, grid, slam.poses[:k], cov[:k], slam.landmarks)
     vm = build_virtual_map(cfg, grid, slam.poses, cov, slam.landmarks, previous=prev)
@@ -313,7 +348,7 @@ def test_tight_stencil_gives_the_square_stencils_map_bit_for_bit(profile, mid_tr
     assert len(tight) < 0.6 * len(square)  # 29 of 81 offsets (paper), 45 of 81 (lab)
     args = (grid.n, grid.min_xy, grid.resolution)
     rest = (s.max_range, s.min_range, s.bearing_limit, s.sigma_bearing ** 2, s.sigma_range ** 2,
-            1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior)
+            1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior, True)
     a = _rebuild(poses, cov, *args, square, *rest)
     b = _rebuild(poses, cov, *args, tight, *rest)
     for x, y in zip(a, b):
@@ -339,7 +374,8 @@ def test_views_match_a_brute_force_bearing_test_for_any_limit(limit, mid_trial_s
     views, _, _ = _rebuild(poses, cov, grid.n, grid.min_xy, grid.resolution,
                            np.ascontiguousarray(grid.stencil(s.max_range), dtype=np.int64), s.max_range,
                            s.min_range, s.bearing_limit, s.sigma_bearing ** 2, s.sigma_range ** 2,
-                           1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior)
+                           1.0 / m.sigma0 ** 2, np.zeros(grid.size, dtype=np.bool_), m.first_view_replaces_prior,
+                           False)  # the views-only pass of the lazy maps (the full pass counts the same views)
     expect = np.zeros(grid.size, dtype=np.int64)
     for pose in poses:
         d = grid.centres - pose[:2]
