@@ -186,7 +186,8 @@ def train(
     tau: float = Option(GnnTrainConfig.tau, "--tau", help="gnn: target temperature, q ∝ exp(normalised EM reward / "
                         "tau)."),
     target_scale: str = Option(GnnTrainConfig.target_scale, "--target-scale", help="gnn: decision (each decision's "
-                               "rewards min-max normalised) or fixed (raw rewards over the median reward span)."),
+                               "rewards min-max normalised), fixed (raw rewards over the median reward span) or "
+                               "capped (over the decision's span, at most the median span)."),
     workers: shell.RolloutWorkersOpt = None,
     executor: shell.ExecutorOpt = None,
     address: shell.AddressOpt = None,

@@ -341,13 +341,19 @@ def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
     return -(weights[g] * ce).sum() / weights.sum()
 
 
-def target_distribution(rewards: np.ndarray, tau: float, scale: float | None = None) -> np.ndarray:
+def target_distribution(rewards: np.ndarray, tau: float, scale: float | None = None,
+                        capped: bool = False) -> np.ndarray:
     """q ∝ exp(normalised reward / tau) over one decision's candidates; with ``scale`` S (the
-    ``target_scale`` "fixed" of ``GnnTrainConfig``), q ∝ exp((r - r_max) / (tau S)) on the raw rewards."""
+    ``target_scale`` "fixed" of ``GnnTrainConfig``), q ∝ exp((r - r_max) / (tau S)) on the raw rewards;
+    ``capped`` (``target_scale`` "capped"): the unit is the decision's own span r_max - r_min where
+    that is below S, else S (the sharper of the other two; min-max where the span is at most S)."""
     if scale is None:
         r = normalise(rewards) / tau
     else:
-        r = np.asarray(rewards, dtype=float) / (tau * scale)
+        r = np.asarray(rewards, dtype=float)
+        span = float(np.ptp(r))
+        unit = min(span, scale) if capped else scale
+        r = r / (tau * unit) if unit > 0 else np.zeros_like(r)
     q = np.exp(r - r.max())
     return (q / q.sum()).astype(np.float32)
 

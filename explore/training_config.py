@@ -79,12 +79,14 @@ class GnnTrainConfig:
     epochs_warm: int = bounded(3, "--epochs-warm", AT_LEAST_0)
     weight_decay: float = bounded(1e-5, "weight_decay", NON_NEGATIVE)
     tau: float = bounded(0.05, "--tau", POSITIVE)
-    target_scale: str = bounded("decision", "--target-scale", (lambda v: v in ("decision", "fixed"),
-                                                                "decision or fixed"))
+    target_scale: str = bounded("decision", "--target-scale", (lambda v: v in ("decision", "fixed", "capped"),
+                                                                "decision, fixed or capped"))
     """The unit of the listwise targets: "decision" (each decision's rewards min-max normalised, q ∝
     exp(normalised reward / tau), the shipped recipe) or "fixed" (q ∝ exp((r - r_max) / (tau * S)),
     S the median reward span of the teacher decisions, the stake weight's unit), so that a reward
-    difference weighs the same in every decision, whatever its farthest candidate costs."""
+    difference weighs the same in every decision, whatever its farthest candidate costs; or "capped"
+    (the unit is the decision's own span where that is below S, else S: min-max in compact decisions,
+    the fixed scale where a far candidate would squeeze the near ones together)."""
     critical_weight: float = bounded(1.0, "--critical-weight", POSITIVE)
     """Loss weight of a critical decision (EM rejects the nearest frontier) against 1 for the others."""
     stake_weight: float = bounded(10.0, "--stake-weight", NON_NEGATIVE)

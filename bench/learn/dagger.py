@@ -159,8 +159,8 @@ def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | 
     from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
     inputs = [graph_inputs(s.graph, tc.feature_set) for s in samples]
-    unit = scale if tc.target_scale == "fixed" else None
-    targets = [target_distribution(s.rewards, tc.tau, unit) for s in samples]
+    unit = scale if tc.target_scale in ("fixed", "capped") else None
+    targets = [target_distribution(s.rewards, tc.tau, unit, tc.target_scale == "capped") for s in samples]
     weights = decision_weights(samples, tc, scale)
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
     return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
@@ -392,6 +392,9 @@ def _target_text(s: dict, card: dict) -> str:
     if s.get("target_scale", "decision") == "fixed":
         return (f"q ∝ exp((r − r_max) / ({s['tau']} × {card['reward_scale']:.3g})), raw EM rewards over the median "
                 "reward span")
+    if s.get("target_scale", "decision") == "capped":
+        return (f"q ∝ exp((r − r_max) / ({s['tau']} × min(r_max − r_min, {card['reward_scale']:.3g}))), raw EM "
+                "rewards over the decision's span, capped at the median reward span")
     return f"q ∝ exp(normalised EM reward / {s['tau']})"
 
 

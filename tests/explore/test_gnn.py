@@ -275,6 +275,22 @@ def test_fixed_scale_targets_weigh_a_reward_difference_alike_in_every_decision()
     assert mm[0] / mm[1] < 0.5 * q[0] / q[1]
 
 
+def test_capped_targets_are_min_max_in_compact_decisions_and_fixed_scale_past_the_cap():
+    """target_scale "capped": the unit is min(span, S): a decision whose span is below S gets its
+    min-max target, one with a far candidate the fixed-scale target; equal rewards give the uniform
+    target."""
+    tau, s = 0.05, 2.0
+    compact = np.array([-1.0, -1.1, -1.5])  # span 0.5 < S
+    np.testing.assert_allclose(target_distribution(compact, tau, s, capped=True), target_distribution(compact, tau),
+                               rtol=1e-5)
+    far = np.array([-1.0, -1.1, -40.0])  # span 39 > S
+    np.testing.assert_allclose(target_distribution(far, tau, s, capped=True), target_distribution(far, tau, s),
+                               rtol=1e-6)
+    e = np.exp((compact - compact.max()) / (tau * 0.5))  # by hand
+    np.testing.assert_allclose(target_distribution(compact, tau, s, capped=True), e / e.sum(), rtol=1e-5)
+    assert target_distribution(np.array([3.0, 3.0]), tau, s, capped=True).tolist() == [0.5, 0.5]
+
+
 def test_listwise_loss_is_the_per_decision_softmax_cross_entropy():
     rng = np.random.default_rng(1)
     graphs = [random_graph(rng, n_f=3), random_graph(rng, n_f=5)]
