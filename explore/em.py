@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from explore.config import Config, override
-from explore.geometry import TWO_PI, Grid
+from explore.geometry import Grid, wrap
 from explore.planner import path_cost, plan
 from explore.policies import Decision, DecisionState
 from explore.robot import Measurements, Simulator
@@ -107,7 +106,7 @@ def predict_poses(pose: np.ndarray, commands: np.ndarray) -> np.ndarray:
     before = np.empty(n)  # the heading each command starts from
     for k in range(n):
         before[k] = t
-        t = (t + dt[k] + math.pi) % TWO_PI - math.pi  # geometry.wrap
+        t = float(wrap(t + dt[k]))
         out[k, 2] = t
     c, s = np.cos(before).tolist(), np.sin(before).tolist()
     for k in range(n):

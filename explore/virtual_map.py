@@ -12,8 +12,8 @@ A trial's maps are lazy (``build_virtual_map(..., lazy=True)``, what ``TrialStat
 the views and occupancy are counted at every step (on from the previous map's where the estimates
 are a prefix: views do not depend on the marginals), and the E-step only when a map's information
 or tr(Sigma_v) is first read (a decision, a recording), continuing the latest fusion an earlier map
-computed. Nothing else reads them, so a trial of the nearest or random frontier policy without a
-recording runs no E-step at all, and EM, gcn and gnn one per decision. The numbers are the eager
+computed. ``Episode.decision_state`` completes the map before the policy's timer starts, so a trial
+without a recording runs one E-step per decision instead of one per step. The numbers are the eager
 map's, bit for bit (the tests read them now and then, as decisions do, against the rebuild).
 
 Occupancy (§3.2). The lab code applies, per pose in trajectory order and per cell in the sensor
@@ -69,8 +69,7 @@ class _EStep:
     __slots__ = ("args", "basis", "info", "cov_trace", "fusion")
 
     def __init__(self, args: tuple[Config, np.ndarray, _Consts, float] | None, basis: _Fusion | None,
-                 info: np.ndarray | None = None,
-                 fusion: _Fusion | None = None) -> None:
+                 info: np.ndarray | None = None, fusion: _Fusion | None = None) -> None:
         self.args, self.basis, self.fusion = args, basis, fusion
         self.info = info
         self.cov_trace = None if info is None else _cov_trace(info)
@@ -93,17 +92,15 @@ class VirtualMap:
 
     @property
     def info(self) -> np.ndarray:
-        if self._estep.info is None:
-            _compute_estep(self)
-        assert self._estep.info is not None
-        return self._estep.info
+        info = self.complete()._estep.info
+        assert info is not None
+        return info
 
     @property
     def cov_trace(self) -> np.ndarray:
-        if self._estep.cov_trace is None:
-            _compute_estep(self)
-        assert self._estep.cov_trace is not None
-        return self._estep.cov_trace
+        cov_trace = self.complete()._estep.cov_trace
+        assert cov_trace is not None
+        return cov_trace
 
     @property
     def fusion(self) -> _Fusion | None:

@@ -389,10 +389,11 @@ def _inputs_lines(card: dict) -> list[str]:
 
 
 def _target_text(s: dict, card: dict) -> str:
-    if s.get("target_scale", "decision") == "fixed":
+    mode = s.get("target_scale", "decision")
+    if mode == "fixed":
         return (f"q ∝ exp((r − r_max) / ({s['tau']} × {card['reward_scale']:.3g})), raw EM rewards over the median "
                 "reward span")
-    if s.get("target_scale", "decision") == "capped":
+    if mode == "capped":
         return (f"q ∝ exp((r − r_max) / ({s['tau']} × min(r_max − r_min, {card['reward_scale']:.3g}))), raw EM "
                 "rewards over the decision's span, capped at the median reward span")
     return f"q ∝ exp(normalised EM reward / {s['tau']})"
