@@ -22,9 +22,11 @@ graph (``explore.graph.build_graph``) and reads more off it:
   ages in steps / 100, counts) still load and are evaluated with their own inputs;
 * ``layers`` message-passing layers, each m_uv = ReLU(W h_u + V e_uv), aggregated by mean *and*
   max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
-* a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit; the policy takes the
-  arg-max, training uses a softmax over the frontiers of one decision (listwise cross-entropy
-  against q ∝ exp(normalised EM reward / tau)).
+* a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit, with ``distance_term``
+  less w · d_f / 10 m (d_f the frontier's distance in metres, w = softplus(a) >= 0 learned with the
+  rest), so that a metre of travel costs the same at every map size; the policy takes the arg-max,
+  training uses a softmax over the frontiers of one decision (listwise cross-entropy against q ∝
+  exp(normalised EM reward / tau)).
 
 Pure torch on CPU; no global random state (parameters come from a ``torch.Generator``). Weight
 files are ``torch.save`` dictionaries with a format tag, the feature set, the profile and the
@@ -93,6 +95,15 @@ ranges met in training."""
 N_NODE, N_CTX, N_EDGE = len(NODE_FEATURES), len(CONTEXT_FEATURES), len(EDGE_FEATURES)
 assert all(tuple(map(len, names)) == (N_NODE, N_CTX, N_EDGE) for names in FEATURE_NAMES.values())
 _EPS = 1e-6
+_DISTANCE = NODE_FEATURES.index("distance_fraction")
+TRAVEL_RAW_INIT = 0.0
+"""Start of the distance term's a (w = softplus(a) = ln 2 logit units per 10 m)."""
+
+
+def travel_cost(u):
+    """Distance in units of ``DISTANCE_SCALE`` from the input u = d / (d + DISTANCE_SCALE): u / (1 - u)
+    (numpy or torch; exact up to float32 rounding, about 1e-6 m at 100 m)."""
+    return u / (1.0 - u)
 
 
 @dataclass(frozen=True)
@@ -280,7 +291,9 @@ def _init_linear(lin: nn.Linear, gen: torch.Generator) -> nn.Linear:
 
 class GNN(nn.Module):
     """Message passing on the exploration graph with mean + max aggregation, edge inputs, a graph
-    context vector and a frontier readout. ``forward`` returns one logit per frontier node."""
+    context vector and a frontier readout. ``forward`` returns one logit per frontier node.
+    ``distance_term``: the readout less ``travel_weight`` per ``DISTANCE_SCALE`` metres of the
+    frontier's distance (``travel_cost``), the weight learned (``GnnTrainConfig.distance_term``)."""
 
     # the feature standardisation, registered as buffers (saved with the weights)
     x_mean: torch.Tensor
@@ -289,10 +302,12 @@ class GNN(nn.Module):
     c_std: torch.Tensor
 
     def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None,
-                 feature_set: str = FEATURE_SET) -> None:
+                 feature_set: str = FEATURE_SET, distance_term: bool = False) -> None:
         super().__init__()
         if feature_set not in FEATURE_NAMES:
             raise ValueError(f"unknown gnn input set {feature_set!r}")
+        if distance_term and feature_set != FEATURE_SET:
+            raise ValueError(f"the distance term reads the distances of {FEATURE_SET!r}, not {feature_set!r}")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.hidden, self.layers, self.feature_set = hidden, layers, feature_set
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
@@ -304,6 +319,14 @@ class GNN(nn.Module):
         self.upd = nn.ModuleList(_init_linear(nn.Linear(3 * h + N_CTX, h), gen) for _ in range(layers))
         self.out1 = _init_linear(nn.Linear(h + N_NODE + N_CTX, h), gen)
         self.out2 = _init_linear(nn.Linear(h, 1), gen)
+        self.distance_term = distance_term
+        if distance_term:  # a constant start: the other parameters are those of a model without the term
+            self.travel_raw = nn.Parameter(torch.tensor(TRAVEL_RAW_INIT))
+
+    @property
+    def travel_weight(self) -> float:
+        """w of the distance term (logit units per ``DISTANCE_SCALE`` metres); 0 without it."""
+        return float(nn.functional.softplus(self.travel_raw.detach())) if self.distance_term else 0.0
 
     def set_standardisation(self, x_mean, x_std, c_mean, c_std) -> None:
         with torch.no_grad():
@@ -324,7 +347,10 @@ class GNN(nn.Module):
             h = h + torch.relu(self.upd[k](torch.cat([h, mean, mx, cn], 1)))
         f = b.frontier
         z = torch.relu(self.out1(torch.cat([h[f], x[f], c[b.frontier_graph]], 1)))
-        return self.out2(z).squeeze(-1)
+        out = self.out2(z).squeeze(-1)
+        if self.distance_term:
+            out = out - nn.functional.softplus(self.travel_raw) * travel_cost(b.x[f, _DISTANCE])
+        return out
 
 
 def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
@@ -392,7 +418,7 @@ def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
 
 def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
     gen = torch.Generator().manual_seed(tc.seed)
-    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set)
+    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set, tc.distance_term)
     model.set_standardisation(*standardisation(inputs))
     return model
 
@@ -512,6 +538,7 @@ class NumpyScorer:
         self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:]
         w2, b2 = wb(model.out2)
         self.w_o2, self.b_o2 = w2[:, 0], float(b2[0])
+        self.travel_weight = model.travel_weight
         # load (or compile, the first time on a machine) both kernels now, not in the first decision
         z = np.zeros((1, h), dtype=np.float32)
         one = np.zeros(1, dtype=np.int64)
@@ -545,7 +572,10 @@ class NumpyScorer:
             h = h + np.maximum(np.concatenate([h, mean, mx], 1) @ u_hmm + (c @ u_c + u_b), 0.0)
         f = gi.frontier_nodes
         z = np.maximum(h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1), 0.0)
-        return (z @ self.w_o2 + self.b_o2).astype(float)
+        out = (z @ self.w_o2 + self.b_o2).astype(float)
+        if self.travel_weight:
+            out -= self.travel_weight * travel_cost(gi.x[f, _DISTANCE].astype(float))
+        return out
 
 
 def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
@@ -555,8 +585,9 @@ def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
 
 
 def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
-    return pack(FORMAT, {**meta, "feature_set": model.feature_set, "hidden": model.hidden, "layers": model.layers},
-                model.state_dict(), path)
+    extra = {"distance_term": True} if model.distance_term else {}  # files without the term stay as they were
+    return pack(FORMAT, {**meta, "feature_set": model.feature_set, "hidden": model.hidden, "layers": model.layers,
+                         **extra}, model.state_dict(), path)
 
 
 def load_weights(path: Path, cfg: Config | None = None,
@@ -576,7 +607,8 @@ def load_weights(path: Path, cfg: Config | None = None,
         check_meta(meta, (("profile", cfg.profile), ("angle_feature", cfg.graph.angle_feature),
                           ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)), "GNN", p, cfg.profile)
     try:
-        model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)), feature_set=str(fs))
+        model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)), feature_set=str(fs),
+                    distance_term=bool(meta.get("distance_term", False)))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
     load_state(model, state, "GNN", p)

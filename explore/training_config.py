@@ -97,6 +97,10 @@ class GnnTrainConfig:
     feature_set: str = bounded(FEATURE_SET, "feature_set",
                                (lambda v: v in ACCEPTED_FEATURE_SETS, " or ".join(ACCEPTED_FEATURE_SETS)))
     """The input set (``FEATURE_NAMES``); ``LEGACY_FEATURE_SET`` is that of the weights shipped before issue 22."""
+    distance_term: bool = bounded(False, "--distance-term", (lambda v: isinstance(v, bool), "true or false"))
+    """The readout less a learned w >= 0 per 10 m of the frontier's distance (``explore.gnn.GNN``): a
+    detour costs in proportion to its length at every map size, where the bounded distance input
+    d / (d + 10 m) saturates; False (the default) is the readout of every file shipped so far."""
     lr_decay: float = bounded(1.0, "lr_decay", (lambda v: math.isfinite(v) and 0 < v <= 1, "in (0, 1]"))
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the
@@ -105,3 +109,6 @@ class GnnTrainConfig:
 
     def __post_init__(self) -> None:
         check_bounds(self)
+        if self.distance_term and self.feature_set != FEATURE_SET:
+            raise ValueError(f"--distance-term reads the distances of the input set {FEATURE_SET!r}, "
+                             f"not {self.feature_set!r}")

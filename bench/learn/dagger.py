@@ -213,11 +213,12 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         raise ValueError(f"{data} has no training decisions")
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
-    # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets
-    # and a single map size are left out, so that work folders made before these options resume with them
+    # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
+    # no distance term and a single map size are left out, so that work folders made before these options
+    # resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
-                  and not (k == "target_scale" and v == "decision")}
+                  and not (k == "target_scale" and v == "decision") and not (k == "distance_term" and not v)}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -317,6 +318,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         "dagger": {**asdict(dc), "rounds_detail": rounds_info, "total_decisions": len(samples)},
         "schedule": asdict(tc),
         "reward_scale": scale,
+        **({"travel_weight": model.travel_weight} if model.distance_term else {}),
         "inputs": {"feature_set": tc.feature_set,
                    "bounds": ({k: list(v) for k, v in INPUT_BOUNDS.items()} if tc.feature_set == FEATURE_SET else None),
                    "ranges_by_map_size": {f"{size:g}": input_ranges((graph_inputs(s.graph, tc.feature_set) for s in ss),
@@ -399,13 +401,19 @@ def _target_text(s: dict, card: dict) -> str:
     return f"q ∝ exp(normalised EM reward / {s['tau']})"
 
 
+def _travel_text(card: dict) -> str:
+    w = card.get("travel_weight")
+    return "" if not w else f" less a learned {w:.3g} per 10 m of the frontier's distance"
+
+
 def card_markdown(card: dict, name: str) -> str:
     d, s, g = card["dataset"], card["schedule"], card["dagger"]
     lines = [
         f"# Model card: {name}",
         "",
         f"The `gnn` policy: {s['layers']} message-passing layers (hidden {s['hidden']}, mean + max aggregation,",
-        "edge inputs, graph context), frontier readout, listwise loss (softmax over one decision's frontiers",
+        "edge inputs, graph context), frontier readout" + _travel_text(card) + ", listwise loss (softmax over one "
+        "decision's frontiers",
         f"against {_target_text(s, card)}), trained with DAgger on EM labels.",
         "",
         f"- Teacher data: {d['maps']} maps of {d['map_size']:g} m, profile `{d['profile']}`, training seed domain, "

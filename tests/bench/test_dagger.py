@@ -1,7 +1,9 @@
 """DAgger training of the gnn on a real tiny dataset: rounds, resume, reproducibility, measures, CLI."""
 
 import json
+import math
 import re
+import shutil
 import signal
 from dataclasses import asdict, replace
 
@@ -92,6 +94,27 @@ def test_training_resumes_and_is_reproducible(tiny, tmp_path):
     assert json.loads((work / "spec.json").read_text())["train"]["stake_weight"] == 10.0  # the default
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, out, replace(TC, stake_weight=2.0), DC)
+
+
+def test_a_distance_term_is_learned_recorded_and_kept_apart_in_the_work_folder(tiny, tmp_path):
+    """--distance-term: the weight per 10 m moves from its start in training, the card and the weight
+    file carry it, and the work folder records it (a folder without it is refused by a run with it)."""
+    from explore.gnn import TRAVEL_RAW_INIT
+
+    data, out, _ = tiny
+    tc = replace(TC, distance_term=True)
+    new = tmp_path / "term.pt"
+    card = train_gnn(data, new, tc, DC)
+    start = math.log1p(math.exp(TRAVEL_RAW_INIT))
+    assert card["travel_weight"] > 0 and card["travel_weight"] != pytest.approx(start, abs=1e-4)
+    model, meta = load_weights(new, make_config("paper", 20))
+    assert meta["distance_term"] is True and model.travel_weight == card["travel_weight"]
+    assert f"less a learned {card['travel_weight']:.3g} per 10 m" in new.with_suffix(".card.md").read_text()
+    assert json.loads((tmp_path / "term.dagger" / "spec.json").read_text())["train"]["distance_term"] is True
+    assert "distance_term" not in json.loads((out.parent / "gnn.dagger" / "spec.json").read_text())["train"]
+    shutil.copytree(out.parent / "gnn.dagger", tmp_path / "other.dagger")
+    with pytest.raises(ValueError, match="other settings"):
+        train_gnn(data, tmp_path / "other.pt", tc, DC)
 
 
 def test_rollout_folder_refuses_another_learner(tiny, tmp_path):

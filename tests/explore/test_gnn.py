@@ -258,6 +258,38 @@ def test_receptive_field_and_batching_give_the_whole_graph_logits():
     assert not np.allclose(short, whole[1], atol=1e-6)
 
 
+def test_the_distance_term_charges_its_learned_weight_per_10_m_in_torch_numpy_and_weight_files(tmp_path):
+    """GnnTrainConfig.distance_term: the logits are those of the same network without the term less
+    softplus(a) * d / 10 m, d the frontier's distance of the graph (by hand, from the graph's own
+    metres); the numpy scorer gives the torch logits; a weight file keeps the term and its weight;
+    the legacy input set cannot have it."""
+    rng = np.random.default_rng(5)
+    g = random_graph(rng, n_l=6, n_p=50, n_f=5)
+    plain = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(3)).eval()
+    model = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(3), distance_term=True).eval()
+    with torch.no_grad():
+        model.travel_raw.fill_(0.4)
+    assert model.travel_weight == pytest.approx(math.log1p(math.exp(0.4)))
+    d = g.features[g.frontier_nodes, 1].astype(float)  # metres, as the graph holds them
+    want = scores(plain, g) - model.travel_weight * d / 10.0
+    np.testing.assert_allclose(scores(model, g), want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(NumpyScorer(model)(g), want, rtol=1e-4, atol=1e-4)
+    # the gradient reaches a (the term is learned with the rest)
+    b = collate([graph_inputs(g)], [np.full(5, 0.2, np.float32)])
+    listwise_loss(model(b), b, 1).backward()
+    assert model.travel_raw.grad is not None and float(model.travel_raw.grad) != 0.0
+    paper = make_config("paper")
+    path = tmp_path / "term.pt"
+    save_weights(model, weights_meta(paper, GnnTrainConfig(hidden=16, distance_term=True), {}), path)
+    loaded, meta = load_weights(path, paper)
+    assert meta["distance_term"] is True and loaded.travel_weight == model.travel_weight
+    np.testing.assert_allclose(NumpyScorer(loaded)(g), want, rtol=1e-4, atol=1e-4)
+    save_weights(plain, weights_meta(paper, GnnTrainConfig(hidden=16), {}), tmp_path / "plain.pt")
+    assert "distance_term" not in load_weights(tmp_path / "plain.pt", paper)[1]  # files without it unchanged
+    with pytest.raises(ValueError, match="--distance-term reads the distances"):
+        GnnTrainConfig(distance_term=True, feature_set=LEGACY_FEATURE_SET)
+
+
 def test_fixed_scale_targets_weigh_a_reward_difference_alike_in_every_decision():
     """target_scale "fixed": q ∝ exp((r - r_max) / (tau S)) by hand; with S the decision's own span it
     is the per-decision (min-max) target; the same near candidates beside a far, costly one keep
