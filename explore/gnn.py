@@ -24,7 +24,9 @@ graph (``explore.graph.build_graph``) and reads more off it:
   max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
 * a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit, with ``distance_term``
   less w · d_f / 10 m (d_f the frontier's distance in metres, w = softplus(a) >= 0 learned with the
-  rest), so that a metre of travel costs the same at every map size; the policy takes the arg-max,
+  rest), so that a metre of travel costs the same at every map size; with ``compare`` the readout
+  also reads h_f - h_0, the frontier's state against the nearest frontier's (candidate 0), so that
+  it scores a candidate against the default choice; the policy takes the arg-max,
   training uses a softmax over the frontiers of one decision (listwise cross-entropy against q ∝
   exp(normalised EM reward / tau)).
 
@@ -293,7 +295,8 @@ class GNN(nn.Module):
     """Message passing on the exploration graph with mean + max aggregation, edge inputs, a graph
     context vector and a frontier readout. ``forward`` returns one logit per frontier node.
     ``distance_term``: the readout less ``travel_weight`` per ``DISTANCE_SCALE`` metres of the
-    frontier's distance (``travel_cost``), the weight learned (``GnnTrainConfig.distance_term``)."""
+    frontier's distance (``travel_cost``), the weight learned (``GnnTrainConfig.distance_term``);
+    ``compare``: the readout also reads h_f - h_0 (``GnnTrainConfig.compare_readout``)."""
 
     # the feature standardisation, registered as buffers (saved with the weights)
     x_mean: torch.Tensor
@@ -302,14 +305,14 @@ class GNN(nn.Module):
     c_std: torch.Tensor
 
     def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None,
-                 feature_set: str = FEATURE_SET, distance_term: bool = False) -> None:
+                 feature_set: str = FEATURE_SET, distance_term: bool = False, compare: bool = False) -> None:
         super().__init__()
         if feature_set not in FEATURE_NAMES:
             raise ValueError(f"unknown gnn input set {feature_set!r}")
         if distance_term and feature_set != FEATURE_SET:
             raise ValueError(f"the distance term reads the distances of {FEATURE_SET!r}, not {feature_set!r}")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
-        self.hidden, self.layers, self.feature_set = hidden, layers, feature_set
+        self.hidden, self.layers, self.feature_set, self.compare = hidden, layers, feature_set, compare
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
             self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
         h = hidden
@@ -317,7 +320,7 @@ class GNN(nn.Module):
         self.msg = nn.ModuleList(_init_linear(nn.Linear(h, h), gen) for _ in range(layers))
         self.msg_e = nn.ModuleList(_init_linear(nn.Linear(N_EDGE, h), gen) for _ in range(layers))
         self.upd = nn.ModuleList(_init_linear(nn.Linear(3 * h + N_CTX, h), gen) for _ in range(layers))
-        self.out1 = _init_linear(nn.Linear(h + N_NODE + N_CTX, h), gen)
+        self.out1 = _init_linear(nn.Linear(h + N_NODE + N_CTX + (h if compare else 0), h), gen)
         self.out2 = _init_linear(nn.Linear(h, 1), gen)
         self.distance_term = distance_term
         if distance_term:  # a constant start: the other parameters are those of a model without the term
@@ -346,7 +349,11 @@ class GNN(nn.Module):
             mx = torch.segment_reduce(m, "max", lengths=b.in_degree, unsafe=True).clamp_min(0.0)
             h = h + torch.relu(self.upd[k](torch.cat([h, mean, mx, cn], 1)))
         f = b.frontier
-        z = torch.relu(self.out1(torch.cat([h[f], x[f], c[b.frontier_graph]], 1)))
+        parts = [h[f], x[f], c[b.frontier_graph]]
+        if self.compare:  # each decision's frontiers are contiguous and sorted by decision: its first is candidate 0
+            hf = h[f]
+            parts.append(hf - hf[torch.searchsorted(b.frontier_graph, b.frontier_graph)])
+        z = torch.relu(self.out1(torch.cat(parts, 1)))
         out = self.out2(z).squeeze(-1)
         if self.distance_term:
             out = out - nn.functional.softplus(self.travel_raw) * travel_cost(b.x[f, _DISTANCE])
@@ -418,7 +425,7 @@ def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
 
 def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
     gen = torch.Generator().manual_seed(tc.seed)
-    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set, tc.distance_term)
+    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set, tc.distance_term, tc.compare_readout)
     model.set_standardisation(*standardisation(inputs))
     return model
 
@@ -535,7 +542,9 @@ class NumpyScorer:
             w, b = wb(u)
             self.upd.append((np.ascontiguousarray(w[:3 * h]), w[3 * h:], b))  # [h, mean, max] rows; context rows
         w, self.b_o1 = wb(model.out1)
-        self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:]
+        fc = h + fn + N_CTX
+        self.w_o1_h, self.w_o1_x, self.w_o1_c = w[:h], w[h:h + fn], w[h + fn:fc]
+        self.w_o1_d = w[fc:] if model.compare else None
         w2, b2 = wb(model.out2)
         self.w_o2, self.b_o2 = w2[:, 0], float(b2[0])
         self.travel_weight = model.travel_weight
@@ -571,7 +580,10 @@ class NumpyScorer:
             _aggregate(h @ wm, e, we, bias, src, ptr, mean, mx)
             h = h + np.maximum(np.concatenate([h, mean, mx], 1) @ u_hmm + (c @ u_c + u_b), 0.0)
         f = gi.frontier_nodes
-        z = np.maximum(h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1), 0.0)
+        pre = h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1)
+        if self.w_o1_d is not None:
+            pre += (h[f] - h[f[0]]) @ self.w_o1_d
+        z = np.maximum(pre, 0.0)
         out = (z @ self.w_o2 + self.b_o2).astype(float)
         if self.travel_weight:
             out -= self.travel_weight * travel_cost(gi.x[f, _DISTANCE].astype(float))
@@ -585,7 +597,8 @@ def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
 
 
 def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
-    extra = {"distance_term": True} if model.distance_term else {}  # files without the term stay as they were
+    # files without these options stay as they were
+    extra = {**({"distance_term": True} if model.distance_term else {}), **({"compare": True} if model.compare else {})}
     return pack(FORMAT, {**meta, "feature_set": model.feature_set, "hidden": model.hidden, "layers": model.layers,
                          **extra}, model.state_dict(), path)
 
@@ -608,7 +621,7 @@ def load_weights(path: Path, cfg: Config | None = None,
                           ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)), "GNN", p, cfg.profile)
     try:
         model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)), feature_set=str(fs),
-                    distance_term=bool(meta.get("distance_term", False)))
+                    distance_term=bool(meta.get("distance_term", False)), compare=bool(meta.get("compare", False)))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
     load_state(model, state, "GNN", p)

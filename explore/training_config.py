@@ -101,6 +101,9 @@ class GnnTrainConfig:
     """The readout less a learned w >= 0 per 10 m of the frontier's distance (``explore.gnn.GNN``): a
     detour costs in proportion to its length at every map size, where the bounded distance input
     d / (d + 10 m) saturates; False (the default) is the readout of every file shipped so far."""
+    compare_readout: bool = bounded(False, "--compare-readout", (lambda v: isinstance(v, bool), "true or false"))
+    """The readout also reads h_f - h_0, each frontier's state against the nearest frontier's
+    (``explore.gnn.GNN``'s ``compare``); False (the default) is the readout of every file shipped so far."""
     lr_decay: float = bounded(1.0, "lr_decay", (lambda v: math.isfinite(v) and 0 < v <= 1, "in (0, 1]"))
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the

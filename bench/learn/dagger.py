@@ -214,11 +214,12 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
-    # no distance term and a single map size are left out, so that work folders made before these options
-    # resume with them
+    # no distance term, the plain readout and a single map size are left out, so that work folders made
+    # before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
-                  and not (k == "target_scale" and v == "decision") and not (k == "distance_term" and not v)}
+                  and not (k == "target_scale" and v == "decision")
+                  and not (k in ("distance_term", "compare_readout") and not v)}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -401,9 +402,10 @@ def _target_text(s: dict, card: dict) -> str:
     return f"q ∝ exp(normalised EM reward / {s['tau']})"
 
 
-def _travel_text(card: dict) -> str:
+def _readout_text(card: dict) -> str:
     w = card.get("travel_weight")
-    return "" if not w else f" less a learned {w:.3g} per 10 m of the frontier's distance"
+    compare = " (reading each frontier against the nearest)" if card["schedule"].get("compare_readout") else ""
+    return compare + ("" if not w else f" less a learned {w:.3g} per 10 m of the frontier's distance")
 
 
 def card_markdown(card: dict, name: str) -> str:
@@ -412,7 +414,7 @@ def card_markdown(card: dict, name: str) -> str:
         f"# Model card: {name}",
         "",
         f"The `gnn` policy: {s['layers']} message-passing layers (hidden {s['hidden']}, mean + max aggregation,",
-        "edge inputs, graph context), frontier readout" + _travel_text(card) + ", listwise loss (softmax over one "
+        "edge inputs, graph context), frontier readout" + _readout_text(card) + ", listwise loss (softmax over one "
         "decision's frontiers",
         f"against {_target_text(s, card)}), trained with DAgger on EM labels.",
         "",

@@ -57,6 +57,7 @@ HOMES = {
               "critical_weight": (GnnTrainConfig, "critical_weight"), "stake_weight": (GnnTrainConfig, "stake_weight"),
               "tau": (GnnTrainConfig, "tau"), "target_scale": (GnnTrainConfig, "target_scale"),
               "distance_term": (GnnTrainConfig, "distance_term"),
+              "compare_readout": (GnnTrainConfig, "compare_readout"),
               "heldout": (TrainRequest, "heldout_fraction"),
               "chosen_on": (TrainRequest, "chosen_on"), **EXECUTOR,
               **{name: (None, name) for name in SHARED_TRAIN_OPTIONS}},

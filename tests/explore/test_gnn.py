@@ -290,6 +290,30 @@ def test_the_distance_term_charges_its_learned_weight_per_10_m_in_torch_numpy_an
         GnnTrainConfig(distance_term=True, feature_set=LEGACY_FEATURE_SET)
 
 
+def test_the_comparing_readout_reads_each_frontier_against_its_own_decisions_nearest(tmp_path):
+    """GnnTrainConfig.compare_readout: batched decisions give each graph's own logits (the nearest
+    frontier is found per decision), numpy = torch, the weight file keeps it, and the h_f - h_0 input
+    matters (zeroing its weights changes every logit but candidate 0's)."""
+    rng = np.random.default_rng(6)
+    graphs = [random_graph(rng, n_p=40, n_f=3), random_graph(rng, n_l=7, n_p=70, n_f=6)]
+    model = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(4), compare=True).eval()
+    with torch.no_grad():
+        whole = [model(collate([graph_inputs(g)])).numpy() for g in graphs]
+        both = model(collate([graph_inputs(g) for g in graphs])).numpy()
+    np.testing.assert_allclose(both, np.concatenate(whole), rtol=1e-5, atol=1e-6)
+    for g, w in zip(graphs, whole):
+        np.testing.assert_allclose(NumpyScorer(model)(g), w, rtol=1e-4, atol=1e-5)
+    paper = make_config("paper")
+    save_weights(model, weights_meta(paper, GnnTrainConfig(hidden=16, compare_readout=True), {}), tmp_path / "c.pt")
+    loaded, meta = load_weights(tmp_path / "c.pt", paper)
+    assert meta["compare"] is True and loaded.compare
+    np.testing.assert_allclose(NumpyScorer(loaded)(graphs[1]), whole[1], rtol=1e-4, atol=1e-5)
+    with torch.no_grad():
+        model.out1.weight[:, -16:] = 0.0
+        blind = model(collate([graph_inputs(graphs[1])])).numpy()
+    assert blind[0] == pytest.approx(whole[1][0], abs=1e-6) and not np.allclose(blind[1:], whole[1][1:], atol=1e-4)
+
+
 def test_fixed_scale_targets_weigh_a_reward_difference_alike_in_every_decision():
     """target_scale "fixed": q ∝ exp((r - r_max) / (tau S)) by hand; with S the decision's own span it
     is the per-decision (min-max) target; the same near candidates beside a far, costly one keep
