@@ -53,7 +53,13 @@ from explore.em import normalise
 from explore.graph import ExplorationGraph
 from explore.learned import EMTeacher, GraphPolicy, LearnedModel, Sample
 from explore.learned import shipped_weights as shipped
-from explore.training_config import ACCEPTED_FEATURE_SETS, FEATURE_SET, LEGACY_FEATURE_SET, GnnTrainConfig
+from explore.training_config import (
+    ACCEPTED_FEATURE_SETS,
+    FEATURE_SET,
+    LEGACY_FEATURE_SET,
+    GnnTrainConfig,
+    distance_term_refusal,
+)
 from explore.weights import WeightsError, check_meta, load_state, pack, unpack
 
 FORMAT = "explore-bench-gnn/1"
@@ -309,8 +315,9 @@ class GNN(nn.Module):
         super().__init__()
         if feature_set not in FEATURE_NAMES:
             raise ValueError(f"unknown gnn input set {feature_set!r}")
-        if distance_term and feature_set != FEATURE_SET:
-            raise ValueError(f"the distance term reads the distances of {FEATURE_SET!r}, not {feature_set!r}")
+        why = distance_term_refusal(feature_set) if distance_term else None
+        if why:
+            raise ValueError(why)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.hidden, self.layers, self.feature_set, self.compare = hidden, layers, feature_set, compare
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
@@ -349,9 +356,9 @@ class GNN(nn.Module):
             mx = torch.segment_reduce(m, "max", lengths=b.in_degree, unsafe=True).clamp_min(0.0)
             h = h + torch.relu(self.upd[k](torch.cat([h, mean, mx, cn], 1)))
         f = b.frontier
-        parts = [h[f], x[f], c[b.frontier_graph]]
+        hf = h[f]
+        parts = [hf, x[f], c[b.frontier_graph]]
         if self.compare:  # each decision's frontiers are contiguous and sorted by decision: its first is candidate 0
-            hf = h[f]
             parts.append(hf - hf[torch.searchsorted(b.frontier_graph, b.frontier_graph)])
         z = torch.relu(self.out1(torch.cat(parts, 1)))
         out = self.out2(z).squeeze(-1)
@@ -580,9 +587,10 @@ class NumpyScorer:
             _aggregate(h @ wm, e, we, bias, src, ptr, mean, mx)
             h = h + np.maximum(np.concatenate([h, mean, mx], 1) @ u_hmm + (c @ u_c + u_b), 0.0)
         f = gi.frontier_nodes
-        pre = h[f] @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1)
+        hf = h[f]
+        pre = hf @ self.w_o1_h + x[f] @ self.w_o1_x + (c @ self.w_o1_c + self.b_o1)
         if self.w_o1_d is not None:
-            pre += (h[f] - h[f[0]]) @ self.w_o1_d
+            pre += (hf - hf[0]) @ self.w_o1_d
         z = np.maximum(pre, 0.0)
         out = (z @ self.w_o2 + self.b_o2).astype(float)
         if self.travel_weight:

@@ -112,6 +112,14 @@ class GnnTrainConfig:
 
     def __post_init__(self) -> None:
         check_bounds(self)
-        if self.distance_term and self.feature_set != FEATURE_SET:
-            raise ValueError(f"--distance-term reads the distances of the input set {FEATURE_SET!r}, "
-                             f"not {self.feature_set!r}")
+        why = distance_term_refusal(self.feature_set) if self.distance_term else None
+        if why:
+            raise ValueError(why)
+
+
+def distance_term_refusal(feature_set: str) -> str | None:
+    """Why the readout's distance term cannot go with ``feature_set`` (it reads the distances of
+    ``FEATURE_SET``), or None; the one rule for ``GnnTrainConfig`` and ``explore.gnn.GNN``."""
+    if feature_set == FEATURE_SET:
+        return None
+    return f"--distance-term reads the distances of the input set {FEATURE_SET!r}, not {feature_set!r}"
