@@ -16,10 +16,11 @@ graph (``explore.graph.build_graph``) and reads more off it:
 * edge inputs: edge type (odometry, measurement, nearest-frontier, frontier-landmark), length,
   time direction of an odometry edge;
 * the input set ``FEATURE_SET`` (issue 22) is scale-free or bounded by construction
-  (``INPUT_BOUNDS``: traces as s / (1 + s) and contrasts (s - s_c) / (s + s_c), ages as fractions of
-  the trajectory, distances as d / (d + 10 m), counts as shares), so that a network trained on 40 m
-  maps reads inputs of the same range on 100 m maps; weights of ``LEGACY_FEATURE_SET`` (log traces,
-  ages in steps / 100, counts) still load and are evaluated with their own inputs;
+  (``INPUT_BOUNDS``: traces as s / (1 + s) and contrasts (s - s_c) / (s + s_c), ages as u / (1 + u)
+  of u = steps / 100, distances as d / (d + 10 m), counts as shares), so that a network trained on
+  40 m maps reads inputs of the same range on 100 m maps; weights of ``FRACTION_AGE_FEATURE_SET``
+  (the same with ages as fractions of the trajectory) and of ``LEGACY_FEATURE_SET`` (log traces, ages
+  in steps / 100, counts) still load and are evaluated with their own inputs;
 * ``layers`` message-passing layers, each m_uv = ReLU(W h_u + V e_uv), aggregated by mean *and*
   max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
 * a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit, with ``distance_term``
@@ -55,7 +56,9 @@ from explore.learned import EMTeacher, GraphPolicy, LearnedModel, Sample
 from explore.learned import shipped_weights as shipped
 from explore.training_config import (
     ACCEPTED_FEATURE_SETS,
+    BOUNDED_FEATURE_SETS,
     FEATURE_SET,
+    FRACTION_AGE_FEATURE_SET,
     LEGACY_FEATURE_SET,
     GnnTrainConfig,
     distance_term_refusal,
@@ -78,28 +81,37 @@ LEGACY_CONTEXT_FEATURES = (
 )
 LEGACY_EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "log1p_length",
                         "forward")
+AGE_SCALE = 100.0
+"""Steps: the ages of ``FEATURE_SET`` are u / (1 + u) with u = steps / 100, a fixed unit (as the legacy
+set's steps / 100), so that an age means the same drift at every map size, bounded below 1."""
 # FEATURE_SET: sq(s) = s / (1 + s) of a trace s (m^2); ct(s, s_c) = (s - s_c) / (s + s_c) against the
-# current pose's trace; ages as fractions of the trajectory (poses so far - 1); degree over the graph's
-# largest; lengths d / (d + DISTANCE_SCALE); counts as shares. Same positions as the legacy set.
+# current pose's trace; ages u / (1 + u), u = steps / AGE_SCALE; degree over the graph's largest; lengths
+# d / (d + DISTANCE_SCALE); counts as shares. Same positions as the legacy set. FRACTION_AGE_FEATURE_SET:
+# the same, but ages as fractions of the trajectory (steps / (poses so far - 1)).
 NODE_FEATURES = (
     "is_landmark", "is_pose", "is_frontier", "is_current", "sq_s1", "ct_s1_current",
-    "distance_fraction", "cos_angle", "sin_angle", "occupancy", "age_fraction", "observer_min_ct_s1_current",
-    "observer_max_ct_s1_current", "degree_fraction", "is_nearest", "newest_observation_age_fraction",
+    "distance_fraction", "cos_angle", "sin_angle", "occupancy", "age_bounded", "observer_min_ct_s1_current",
+    "observer_max_ct_s1_current", "degree_fraction", "is_nearest", "newest_observation_age_bounded",
 )
+_AGES = (NODE_FEATURES.index("age_bounded"), NODE_FEATURES.index("newest_observation_age_bounded"))
+FRACTION_AGE_NODE_FEATURES = tuple({"age_bounded": "age_fraction",
+                                    "newest_observation_age_bounded": "newest_observation_age_fraction"}.get(n, n)
+                                   for n in NODE_FEATURES)
 CONTEXT_FEATURES = (
     "sq_s1_current", "sq_s1_max_pose", "sq_s1_mean_pose", "sq_s1_min_pose", "sq_s1_mean_landmark",
     "sq_s1_max_landmark", "observing_pose_fraction", "landmark_share", "frontier_share",
 )
 EDGE_FEATURES = ("odometry", "measurement", "nearest_frontier", "frontier_landmark", "length_fraction", "forward")
 FEATURE_NAMES = {LEGACY_FEATURE_SET: (LEGACY_NODE_FEATURES, LEGACY_CONTEXT_FEATURES, LEGACY_EDGE_FEATURES),
+                 FRACTION_AGE_FEATURE_SET: (FRACTION_AGE_NODE_FEATURES, CONTEXT_FEATURES, EDGE_FEATURES),
                  FEATURE_SET: (NODE_FEATURES, CONTEXT_FEATURES, EDGE_FEATURES)}
 _SIGNED = {"ct_s1_current", "cos_angle", "sin_angle", "observer_min_ct_s1_current", "observer_max_ct_s1_current",
            "forward"}
 INPUT_BOUNDS = {name: (-1.0 if name in _SIGNED else 0.0, 1.0)
-                for name in (*NODE_FEATURES, *CONTEXT_FEATURES, *EDGE_FEATURES)}
-"""The closed range every input of ``FEATURE_SET`` lies in by construction, whatever the map size
-(tests/explore/test_gnn.py checks it on a real 100 m trial); the model card records it beside the
-ranges met in training."""
+                for fs in BOUNDED_FEATURE_SETS for names in FEATURE_NAMES[fs] for name in names}
+"""The closed range every input of ``BOUNDED_FEATURE_SETS`` lies in by construction, whatever the map
+size (tests/explore/test_gnn.py checks it on a real 100 m trial); the model card records it beside the
+ranges met in training (``input_bounds``)."""
 N_NODE, N_CTX, N_EDGE = len(NODE_FEATURES), len(CONTEXT_FEATURES), len(EDGE_FEATURES)
 assert all(tuple(map(len, names)) == (N_NODE, N_CTX, N_EDGE) for names in FEATURE_NAMES.values())
 _EPS = 1e-6
@@ -207,7 +219,7 @@ def graph_inputs(g: ExplorationGraph, feature_set: str = FEATURE_SET) -> GraphIn
     dst = np.empty(2 * n_e, dtype=np.int64)
     deg = np.zeros(n, dtype=np.int64)
     nearest = int(g.frontier_nodes[0]) if g.frontier_nodes.size else -1
-    age_scale = 100.0 if legacy else float(max(n_p - 1, 1))
+    age_scale = float(max(n_p - 1, 1)) if feature_set == FRACTION_AGE_FEATURE_SET else AGE_SCALE
     _fill_inputs(n_l, n_p, edges[:, 0].copy(), edges[:, 1].copy(), logs1, nearest, age_scale, x, e, src, dst, deg)
     x[:, 7] = np.cos(f[:, 2])
     x[:, 8] = np.sin(f[:, 2])
@@ -232,6 +244,9 @@ def graph_inputs(g: ExplorationGraph, feature_set: str = FEATURE_SET) -> GraphIn
         # the landmarks' observer log differences (only landmarks have them): (s - s_c) / (s + s_c)
         x[:n_l, 11:13] = np.tanh(0.5 * x[:n_l, 11:13].astype(np.float64))
         x[:, 6] = f[:, 1] / (f[:, 1] + DISTANCE_SCALE)
+        if feature_set == FEATURE_SET:  # u / (1 + u) of the ages in steps / AGE_SCALE
+            ages = x[:, _AGES].astype(np.float64)
+            x[:, _AGES] = ages / (1.0 + ages)
         x[:, 13] = deg / max(int(deg.max()) if n else 1, 1)
         w = g.weights.astype(np.float64)
         lw = w / (w + DISTANCE_SCALE)
@@ -653,6 +668,14 @@ def input_ranges(inputs: Iterable[GraphInputs], feature_set: str = FEATURE_SET) 
         for name, u, v in zip(names, a, b):
             out[name] = [round(float(u), 4), round(float(v), 4)] if np.isfinite(u) else []
     return out
+
+
+def input_bounds(feature_set: str) -> dict[str, list[float]] | None:
+    """The bounds (``INPUT_BOUNDS``) of every input of ``feature_set`` for the model card, or None for a
+    set without them (the legacy one)."""
+    if feature_set not in BOUNDED_FEATURE_SETS:
+        return None
+    return {name: list(INPUT_BOUNDS[name]) for names in FEATURE_NAMES[feature_set] for name in names}
 
 
 def weights_meta(cfg: Config, tc: GnnTrainConfig, extra: dict) -> dict:

@@ -17,10 +17,17 @@ from typing import Any
 LEGACY_FEATURE_SET = "gnn-features/1"
 """The input set of the weights shipped before issue 22: log traces, log distances, ages in steps / 100
 and counts / 10 or / 100, which at 100 m reach 5-12 times their 40 m range."""
-FEATURE_SET = "gnn-features/2"
+FRACTION_AGE_FEATURE_SET = "gnn-features/2"
+"""The first bounded input set (issue 22, recipes g3-g7 of docs/gcn.md): as ``FEATURE_SET`` but with
+ages as fractions of the trajectory (steps / (poses so far - 1)), which lose the absolute drift since
+an observation; still read, so that weights trained on it run and can be compared."""
+FEATURE_SET = "gnn-features/3"
 """The input set that new weights are trained with (issue 22): every input scale-free or bounded by
-construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m map."""
-ACCEPTED_FEATURE_SETS = (FEATURE_SET, LEGACY_FEATURE_SET)
+construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m map; ages in steps
+as u / (1 + u), u = steps / 100, which keep their absolute meaning (docs/gcn.md, "Absolute ages")."""
+BOUNDED_FEATURE_SETS = (FEATURE_SET, FRACTION_AGE_FEATURE_SET)
+"""The input sets whose every input lies in ``INPUT_BOUNDS`` by construction."""
+ACCEPTED_FEATURE_SETS = (FEATURE_SET, FRACTION_AGE_FEATURE_SET, LEGACY_FEATURE_SET)
 """The input sets ``load_weights`` accepts. The legacy set stays until the shipped weights are
 retrained; then it is dropped here, and a file declaring it is refused with a line that says how
 to get new weights."""
@@ -118,8 +125,10 @@ class GnnTrainConfig:
 
 
 def distance_term_refusal(feature_set: str) -> str | None:
-    """Why the readout's distance term cannot go with ``feature_set`` (it reads the distances of
-    ``FEATURE_SET``), or None; the one rule for ``GnnTrainConfig`` and ``explore.gnn.GNN``."""
-    if feature_set == FEATURE_SET:
+    """Why the readout's distance term cannot go with ``feature_set`` (it reads the bounded distances
+    d / (d + 10 m) of ``BOUNDED_FEATURE_SETS``), or None; the one rule for ``GnnTrainConfig`` and
+    ``explore.gnn.GNN``."""
+    if feature_set in BOUNDED_FEATURE_SETS:
         return None
-    return f"--distance-term reads the distances of the input set {FEATURE_SET!r}, not {feature_set!r}"
+    return (f"--distance-term reads the distances d / (d + 10 m) of the input sets "
+            f"{' or '.join(map(repr, BOUNDED_FEATURE_SETS))}, not {feature_set!r}")

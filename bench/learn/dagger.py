@@ -190,10 +190,9 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
 
     from explore.gcn import shipped_weights as gcn_shipped
     from explore.gnn import (
-        FEATURE_SET,
-        INPUT_BOUNDS,
         LEGACY_FEATURE_SET,
         graph_inputs,
+        input_bounds,
         input_ranges,
         load_weights,
         new_model,
@@ -321,7 +320,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         "reward_scale": scale,
         **({"travel_weight": model.travel_weight} if model.distance_term else {}),
         "inputs": {"feature_set": tc.feature_set,
-                   "bounds": ({k: list(v) for k, v in INPUT_BOUNDS.items()} if tc.feature_set == FEATURE_SET else None),
+                   "bounds": input_bounds(tc.feature_set),
                    "ranges_by_map_size": {f"{size:g}": input_ranges((graph_inputs(s.graph, tc.feature_set) for s in ss),
                                                                     tc.feature_set)
                                           for size, ss in sorted(by_size.items())}},

@@ -23,7 +23,7 @@ from bench.learn.dataset import DatasetSpec, generate, map_path
 from bench.parse import parse_sizes
 from explore.config import make_config
 from explore.gcn import Sample
-from explore.gnn import FEATURE_SET, INPUT_BOUNDS, GnnTrainConfig, load_weights
+from explore.gnn import FEATURE_NAMES, FEATURE_SET, INPUT_BOUNDS, GnnTrainConfig, load_weights
 
 TC = GnnTrainConfig(hidden=8, epochs=2, epochs_warm=1, batch_decisions=16, seed=2)
 DC = DaggerConfig(rounds=2, maps_per_round=1, beta=0.5, heldout_fraction=0.3)
@@ -61,12 +61,13 @@ def test_rounds_write_weights_card_and_rollouts(tiny):
     # the card declares the input set, each input's bounds and the ranges met in training
     inputs = card["inputs"]
     assert inputs["feature_set"] == FEATURE_SET == meta["feature_set"]
-    assert inputs["bounds"] == {k: list(v) for k, v in INPUT_BOUNDS.items()}
+    assert inputs["bounds"] == {n: list(INPUT_BOUNDS[n]) for part in FEATURE_NAMES[FEATURE_SET] for n in part}
+    assert "age_bounded" in inputs["bounds"] and "age_fraction" not in inputs["bounds"]
     assert list(inputs["ranges_by_map_size"]) == ["20"]
     for name, (lo, hi) in inputs["ranges_by_map_size"]["20"].items():
         assert INPUT_BOUNDS[name][0] <= lo <= hi <= INPUT_BOUNDS[name][1], name
     assert card["selection"]["validation_seed"] == VALIDATION_SEED == 1000
-    assert "| age_fraction | [0, 1] |" in md and "root seed 1000" in md
+    assert "| age_bounded | [0, 1] |" in md and "root seed 1000" in md
 
 
 def test_training_resumes_and_is_reproducible(tiny, tmp_path):

@@ -12,10 +12,14 @@ from explore.gcn import save_weights as save_gcn
 from explore.gnn import (
     _EPS,
     ACCEPTED_FEATURE_SETS,
+    AGE_SCALE,
+    BOUNDED_FEATURE_SETS,
     CONTEXT_FEATURES,
     DISTANCE_SCALE,
     EDGE_FEATURES,
+    FEATURE_NAMES,
     FEATURE_SET,
+    FRACTION_AGE_FEATURE_SET,
     GNN,
     INPUT_BOUNDS,
     LEGACY_FEATURE_SET,
@@ -91,8 +95,13 @@ def test_inputs_of_the_hand_built_graph():
     np.testing.assert_allclose(x2[0, F2["observer_min_ct_s1_current"]], (lo - s[2]) / (lo + s[2]), atol=1e-6)
     d = g.features[:, 1].astype(float)
     np.testing.assert_allclose(x2[:, F2["distance_fraction"]], d / (d + DISTANCE_SCALE), rtol=1e-6)
-    # two poses: ages as fractions of the one step of trajectory
-    assert x2[1, F2["age_fraction"]] == 1 and x2[2, F2["age_fraction"]] == 0 and x2[0, F2["age_fraction"]] == 1
+    # two poses: the first is one step old, u = 1 / 100, and so is the landmark it observed
+    age = x2[:, F2["age_bounded"]]
+    assert age[2] == 0 and age[1] == age[0] == pytest.approx(0.01 / 1.01, rel=1e-6)
+    # as fractions of the one step of trajectory (the set before)
+    x3 = graph_inputs(g, FRACTION_AGE_FEATURE_SET).x
+    frac = {name: i for i, name in enumerate(FEATURE_NAMES[FRACTION_AGE_FEATURE_SET][0])}["age_fraction"]
+    assert x3[1, frac] == 1 and x3[2, frac] == 0 and x3[0, frac] == 1
     np.testing.assert_allclose(x2[:, F2["degree_fraction"]], np.array([3, 2, 3, 1, 1]) / 3, rtol=1e-6)
     c = dict(zip(CONTEXT_FEATURES, g2.ctx))
     assert c["observing_pose_fraction"] == 1 and c["landmark_share"] == pytest.approx(1 / 3)
@@ -184,17 +193,24 @@ def numpy_graph_inputs(g: ExplorationGraph, feature_set: str = LEGACY_FEATURE_SE
                     np.log(np.mean(np.exp(ll))) if n_l else 0.0, ll.max() if n_l else 0.0,
                     n_p / 100.0, n_l / 10.0, g.frontier_nodes.size / 10.0])
     length = np.log1p(g.weights)
-    if feature_set == FEATURE_SET:  # the formulas of the scale-free set, written out
+    if feature_set in BOUNDED_FEATURE_SETS:  # the formulas of the scale-free sets, written out
         s = np.maximum(f[:, 0], _EPS)
         sc = s[cur]
         x[:, 4] = s / (1 + s)
         x[:, 5] = (s - sc) / (s + sc)
         x[:, 6] = f[:, 1] / (f[:, 1] + DISTANCE_SCALE)
-        x[:, 10] = age * 100.0 / max(n_p - 1, 1)
+        newest = np.zeros(n)
+        newest[seen] = (n_p - 1 - last[seen]).astype(float)
+        if feature_set == FRACTION_AGE_FEATURE_SET:  # steps over the trajectory so far
+            x[:, 10] = age * 100.0 / max(n_p - 1, 1)
+            x[:, 15] = newest / max(n_p - 1, 1)
+        else:  # u / (1 + u), u = steps / 100
+            u, un = age * 100.0 / AGE_SCALE, newest / AGE_SCALE
+            x[:, 10] = u / (1 + u)
+            x[:, 15] = un / (1 + un)
         x[seen, 11] = (np.exp(obs_min[seen]) - sc) / (np.exp(obs_min[seen]) + sc)
         x[seen, 12] = (np.exp(obs_max[seen]) - sc) / (np.exp(obs_max[seen]) + sc)
         x[:, 13] = deg / deg.max()
-        x[seen, 15] = (n_p - 1 - last[seen]) / max(n_p - 1, 1)
         sp, sl = s[n_l:n_l + n_p], s[:n_l]
         k = g.frontier_nodes.size
         observing = np.unique(ps).size
@@ -231,12 +247,20 @@ def test_compiled_inputs_equal_the_numpy_reference(mid_trial_state):
             a, b = getattr(got, name), getattr(want, name)
             assert a.dtype == b.dtype and a.shape == b.shape, name
             np.testing.assert_array_equal(a, b, err_msg=name)
-        # the scale-free set: the same bookkeeping, transforms within float32 rounding of the formulas
-        got, want = graph_inputs(g), numpy_graph_inputs(g, FEATURE_SET)
-        for name in ("x", "ctx", "src", "dst", "e", "frontier_nodes"):
-            a, b = getattr(got, name), getattr(want, name)
-            assert a.dtype == b.dtype and a.shape == b.shape, name
-            np.testing.assert_allclose(a, b, rtol=2e-6, atol=2e-7, err_msg=name)
+        # the scale-free sets: the same bookkeeping, transforms within float32 rounding of the formulas
+        assert graph_inputs(g).x.tobytes() == graph_inputs(g, FEATURE_SET).x.tobytes()  # the default
+        for fs in BOUNDED_FEATURE_SETS:
+            got, want = graph_inputs(g, fs), numpy_graph_inputs(g, fs)
+            for name in ("x", "ctx", "src", "dst", "e", "frontier_nodes"):
+                a, b = getattr(got, name), getattr(want, name)
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                np.testing.assert_allclose(a, b, rtol=2e-6, atol=2e-7, err_msg=f"{fs} {name}")
+        # the two bounded sets differ in the ages alone
+        a, b = graph_inputs(g, FEATURE_SET), graph_inputs(g, FRACTION_AGE_FEATURE_SET)
+        ages = [NODE_FEATURES.index("age_bounded"), NODE_FEATURES.index("newest_observation_age_bounded")]
+        others = np.setdiff1d(np.arange(N_NODE), ages)
+        np.testing.assert_array_equal(a.x[:, others], b.x[:, others])
+        assert (a.ctx == b.ctx).all() and (a.e == b.e).all()
 
 
 def test_receptive_field_and_batching_give_the_whole_graph_logits():
@@ -501,21 +525,22 @@ def test_inputs_stay_in_their_declared_bounds_on_a_100m_trial():
 
     cfg = make_config("paper", 100)
     state, _, _ = start_trial(cfg, TrialSeeds(7, 100, 3))
-    names = (*NODE_FEATURES, *CONTEXT_FEATURES, *EDGE_FEATURES)
-    lo = np.array([INPUT_BOUNDS[n][0] for n in names])
-    hi = np.array([INPUT_BOUNDS[n][1] for n in names])
-    checked, legacy_age, legacy_poses = 0, 0.0, 0.0
+    checked, legacy_age, legacy_poses, top_age = 0, 0.0, 0.0, 0.0
     for k in range(250):
         cands = state.candidates()
         if len(cands) == 0 or state.done_reason():
             break
         if k % 10 == 0 or k > 200:
             g = build_graph(cfg, state.grid, state.slam, state.marginals, state.vmap, cands)
-            gi = graph_inputs(g)
-            mins = np.concatenate([gi.x.min(0), gi.ctx, gi.e.min(0)])
-            maxs = np.concatenate([gi.x.max(0), gi.ctx, gi.e.max(0)])
-            bad = [n for n, a, b, lo_, hi_ in zip(names, mins, maxs, lo, hi) if a < lo_ or b > hi_]
-            assert not bad, (k, bad)
+            for fs in BOUNDED_FEATURE_SETS:
+                gi = graph_inputs(g, fs)
+                names = [n for part in FEATURE_NAMES[fs] for n in part]
+                mins = np.concatenate([gi.x.min(0), gi.ctx, gi.e.min(0)])
+                maxs = np.concatenate([gi.x.max(0), gi.ctx, gi.e.max(0)])
+                bad = [n for n, a, b in zip(names, mins, maxs) if a < INPUT_BOUNDS[n][0] or b > INPUT_BOUNDS[n][1]]
+                assert not bad, (k, fs, bad)
+                if fs == FEATURE_SET:
+                    top_age = max(top_age, float(gi.x[:, F2["age_bounded"]].max()))
             old = graph_inputs(g, LEGACY_FEATURE_SET)
             legacy_age = max(legacy_age, float(old.x[:, F["age"]].max()))
             legacy_poses = max(legacy_poses, float(old.ctx[6]))
@@ -524,6 +549,8 @@ def test_inputs_stay_in_their_declared_bounds_on_a_100m_trial():
             state.step(u, "policy", 0)
     assert checked >= 40 and state.slam.n_poses > 800
     assert legacy_age > 5 and legacy_poses > 5  # steps / 100 at 100 m: far outside a 40 m trial's ~2
+    # the bounded ages keep resolving there: u / (1 + u) of u > 5 is above 5/6, still below 1
+    assert 5 / 6 < top_age < 1 and np.isclose(top_age, legacy_age / (1 + legacy_age), rtol=1e-5)
 
 
 def test_weight_files_declare_their_input_set_and_old_sets_are_refused_with_the_way_out(tmp_path, mid_trial_state):
