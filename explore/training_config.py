@@ -27,10 +27,11 @@ construction (``INPUT_BOUNDS``), so that it means the same on a 40 m and a 100 m
 as u / (1 + u), u = steps / 100, which keep their absolute meaning (docs/gcn.md, "Absolute ages")."""
 BOUNDED_FEATURE_SETS = (FEATURE_SET, FRACTION_AGE_FEATURE_SET)
 """The input sets whose every input lies in ``INPUT_BOUNDS`` by construction."""
-ACCEPTED_FEATURE_SETS = (FEATURE_SET, FRACTION_AGE_FEATURE_SET, LEGACY_FEATURE_SET)
-"""The input sets ``load_weights`` accepts. The legacy set stays until the shipped weights are
-retrained; then it is dropped here, and a file declaring it is refused with a line that says how
-to get new weights."""
+ACCEPTED_FEATURE_SETS = (FEATURE_SET, FRACTION_AGE_FEATURE_SET)
+"""The input sets ``load_weights`` accepts and ``GnnTrainConfig`` trains on. The legacy set was dropped
+when the shipped weights were retrained on ``FEATURE_SET`` (issue 22): a file declaring it is refused
+with a line that says how to get new weights; its inputs are still computed (``graph_inputs``), for
+models of one's own that read them (examples/rl-policy)."""
 
 AT_LEAST_1 = (lambda v: v >= 1, ">= 1")
 AT_LEAST_0 = (lambda v: v >= 0, ">= 0")
@@ -103,7 +104,8 @@ class GnnTrainConfig:
     default 10 is the shipped recipe (docs/gcn.md, "Stake-weighted loss")."""
     feature_set: str = bounded(FEATURE_SET, "feature_set",
                                (lambda v: v in ACCEPTED_FEATURE_SETS, " or ".join(ACCEPTED_FEATURE_SETS)))
-    """The input set (``FEATURE_NAMES``); ``LEGACY_FEATURE_SET`` is that of the weights shipped before issue 22."""
+    """The input set (``ACCEPTED_FEATURE_SETS``; ``LEGACY_FEATURE_SET``, that of the weights shipped before
+    issue 22, is no longer trained on)."""
     distance_term: bool = bounded(False, "--distance-term", (lambda v: isinstance(v, bool), "true or false"))
     """The readout less a learned w >= 0 per 10 m of the frontier's distance (``explore.gnn.GNN``): a
     detour costs in proportion to its length at every map size, where the bounded distance input

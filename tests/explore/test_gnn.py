@@ -1,6 +1,7 @@
 """The gnn policy's inputs, network, loss, training, weight files and DAgger rollout policy."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,6 +51,8 @@ from explore.weights import WeightsError
 from tests.explore.test_graph_gcn import tiny_state
 
 F = {name: i for i, name in enumerate(LEGACY_NODE_FEATURES)}
+OLD_SHIPPED = Path(__file__).resolve().parents[1] / "data" / "gnn_paper_before_issue22.pt"
+"""The paper gnn weights shipped before issue 22 (input set gnn-features/1)."""
 F2 = {name: i for i, name in enumerate(NODE_FEATURES)}
 
 
@@ -311,7 +314,9 @@ def test_the_distance_term_charges_its_learned_weight_per_10_m_in_torch_numpy_an
     save_weights(plain, weights_meta(paper, GnnTrainConfig(hidden=16), {}), tmp_path / "plain.pt")
     assert "distance_term" not in load_weights(tmp_path / "plain.pt", paper)[1]  # files without it unchanged
     with pytest.raises(ValueError, match="--distance-term reads the distances"):
-        GnnTrainConfig(distance_term=True, feature_set=LEGACY_FEATURE_SET)
+        GNN(hidden=8, feature_set=LEGACY_FEATURE_SET, distance_term=True)
+    with pytest.raises(ValueError, match="feature_set must be"):  # no longer trained on at all
+        GnnTrainConfig(feature_set=LEGACY_FEATURE_SET)
 
 
 def test_the_comparing_readout_reads_each_frontier_against_its_own_decisions_nearest(tmp_path):
@@ -564,19 +569,24 @@ def test_weight_files_declare_their_input_set_and_old_sets_are_refused_with_the_
     loaded, meta = load_weights(path, paper)
     assert meta["feature_set"] == FEATURE_SET == loaded.feature_set
     np.testing.assert_allclose(NumpyScorer(loaded)(g), scores(loaded, g), rtol=1e-4, atol=1e-5)
-    # the shipped weights declare the legacy set and keep being read with it, unchanged
-    assert LEGACY_FEATURE_SET in ACCEPTED_FEATURE_SETS
-    old, old_meta = load_weights(shipped_weights("paper"), paper)
+    # the shipped weights declare the current set
+    for profile in ("paper", "lab"):
+        shipped_model, shipped_meta = load_weights(shipped_weights(profile), make_config(profile))
+        assert shipped_meta["feature_set"] == FEATURE_SET == shipped_model.feature_set
+    # the weights shipped before issue 22 declare the legacy set, no longer read: refused with a line that
+    # says how to get new weights, whatever their profile
+    assert LEGACY_FEATURE_SET not in ACCEPTED_FEATURE_SETS
+    with pytest.raises(WeightsError, match=r"'gnn-features/1', which this code no longer reads.*"
+                                           r"explore-bench train DATASET --model gnn") as e:
+        load_weights(OLD_SHIPPED, paper)
+    assert "\n" not in str(e.value)
+    # with the legacy set accepted (as before), the same file is read with its own inputs, numpy = torch
+    old, old_meta = load_weights(OLD_SHIPPED, paper, accepted=(*ACCEPTED_FEATURE_SETS, LEGACY_FEATURE_SET))
     assert old_meta["feature_set"] == LEGACY_FEATURE_SET == old.feature_set
     with torch.inference_mode():
         want = old(collate([graph_inputs(g, LEGACY_FEATURE_SET)])).numpy()
     np.testing.assert_allclose(NumpyScorer(old)(g), want, rtol=1e-4, atol=1e-5)
     assert not np.allclose(want, scores(GNN(hidden=old.hidden, layers=old.layers), g))  # not a fresh model
-    # once the default flips (the legacy set dropped from the accepted ones), that file is refused with a
-    # line that says how to get new weights
-    with pytest.raises(WeightsError, match=r"no longer reads.*explore-bench train DATASET --model gnn") as e:
-        load_weights(shipped_weights("paper"), paper, accepted=(FEATURE_SET,))
-    assert "\n" not in str(e.value)
     # an input set nobody knows: refused whatever is accepted
     blob = torch.load(path, weights_only=True)
     blob["meta"]["feature_set"] = "gnn-features/99"
