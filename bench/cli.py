@@ -192,6 +192,8 @@ def train(
                                  "learned weight per 10 m of the frontier's distance."),
     compare_readout: bool = Option(GnnTrainConfig.compare_readout, "--compare-readout", help="gnn: the readout "
                                    "also reads each frontier's state against the nearest frontier's."),
+    size_balance: bool = Option(GnnTrainConfig.size_balance, "--size-balance", help="gnn: with --dagger-sizes, "
+                                "every map size's decisions weigh the same in all in each fit."),
     workers: shell.RolloutWorkersOpt = None,
     executor: shell.ExecutorOpt = None,
     address: shell.AddressOpt = None,
@@ -220,7 +222,7 @@ def train(
         gcn=dict(rounds=rounds, loss_nodes=loss_nodes),
         gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight,
                  target_scale=target_scale, distance_term=distance_term,
-                 compare_readout=compare_readout),
+                 compare_readout=compare_readout, size_balance=size_balance),
         dagger=dict(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, sizes=sizes,
                     executor=shell.executor(executor, workers, address)), heldout=heldout, chosen_on=chosen_on)
     with bar("{task.fields[stage]}", "{task.fields[info]}", None, stage=model, info="") as update:

@@ -421,20 +421,34 @@ def reward_scale(samples: Sequence[Sample]) -> float:
     return m if m > 0 else 1.0
 
 
-def decision_weights(samples: Sequence[Sample], tc: GnnTrainConfig, scale: float) -> list[float] | None:
+def decision_weights(samples: Sequence[Sample], tc: GnnTrainConfig, scale: float,
+                     sizes: Sequence[float] | None = None) -> list[float] | None:
     """One loss weight per decision: ``critical_weight`` for a critical decision (EM rejects the
     nearest frontier, candidate 0), times 1 + ``stake_weight`` * (r_max - r_nearest) / ``scale``.
     The listwise loss sees normalised rewards only, so without the stake a decision in which the
     nearest frontier loses 1 % of the span weighs as much as one in which it loses all of it; on the
     learner's own states the few decisions with a large stake carry most of the regret (docs/gcn.md).
-    None when every weight is 1."""
-    if tc.critical_weight == 1.0 and tc.stake_weight == 0.0:
+    With ``tc.size_balance`` and ``sizes`` (the map size of each decision), each weight is then scaled
+    by W / (k * W_L), W the sum of all weights, W_L that of the decisions of its size L and k the
+    number of sizes: every size weighs W / k in all, and the sum stays W (one size: unchanged). None
+    when every weight is 1 (no critical or stake weight, no balance asked)."""
+    balance = tc.size_balance and sizes is not None
+    if tc.critical_weight == 1.0 and tc.stake_weight == 0.0 and not balance:
         return None
     out = []
     for s in samples:
         r = np.asarray(s.rewards, dtype=float)
         w = tc.critical_weight if s.labels[0] == 0 else 1.0
         out.append(w * (1.0 + tc.stake_weight * float(r.max() - r[0]) / scale))
+    if balance and sizes is not None:
+        if len(sizes) != len(out):
+            raise ValueError(f"{len(sizes)} map sizes for {len(out)} decisions")
+        per_size: dict[float, float] = {}
+        for w, size in zip(out, sizes):
+            per_size[float(size)] = per_size.get(float(size), 0.0) + w
+        total, k = sum(out), len(per_size)
+        if k > 1:
+            out = [w * total / (k * per_size[float(size)]) for w, size in zip(out, sizes)]
     return out
 
 

@@ -113,6 +113,12 @@ class GnnTrainConfig:
     compare_readout: bool = bounded(False, "--compare-readout", (lambda v: isinstance(v, bool), "true or false"))
     """The readout also reads h_f - h_0, each frontier's state against the nearest frontier's
     (``explore.gnn.GNN``'s ``compare``); False (the default) is the readout of every file shipped so far."""
+    size_balance: bool = bounded(False, "--size-balance", (lambda v: isinstance(v, bool), "true or false"))
+    """Mixed-size DAgger: every map size's decisions weigh the same in all in each fit (each decision's
+    weight scaled by the mean weight over the size's share; the mean weight is unchanged), so that the
+    dataset's size, with its teacher data and the most maps per round, no longer carries most of the
+    fit; False (the default, and every file shipped so far) weighs each decision alike whatever its
+    map size. See ``explore.gnn.decision_weights``."""
     lr_decay: float = bounded(1.0, "lr_decay", (lambda v: math.isfinite(v) and 0 < v <= 1, "in (0, 1]"))
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the

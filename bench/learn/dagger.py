@@ -153,15 +153,16 @@ def _gcn_chooser(cfg, weights: Path):
 
 
 def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | None, stage: str,
-               scale: float) -> list[float]:
+               scale: float, sizes: Sequence[float]) -> list[float]:
     """One fit on ``samples``, each decision weighted by ``explore.gnn.decision_weights`` (``scale``:
-    the reward scale S of the teacher decisions, the same in every round)."""
+    the reward scale S of the teacher decisions, the same in every round; ``sizes``: the map size of
+    each decision)."""
     from explore.gnn import decision_weights, fit, graph_inputs, target_distribution
 
     inputs = [graph_inputs(s.graph, tc.feature_set) for s in samples]
     unit = scale if tc.target_scale in ("fixed", "capped") else None
     targets = [target_distribution(s.rewards, tc.tau, unit, tc.target_scale == "capped") for s in samples]
-    weights = decision_weights(samples, tc, scale)
+    weights = decision_weights(samples, tc, scale, sizes)
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
     return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
 
@@ -213,12 +214,12 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
-    # no distance term, the plain readout and a single map size are left out, so that work folders made
+    # no distance term, the plain readout, no size balance and a single map size are left out, so that work folders made
     # before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
                   and not (k == "target_scale" and v == "decision")
-                  and not (k in ("distance_term", "compare_readout") and not v)}
+                  and not (k in ("distance_term", "compare_readout", "size_balance") and not v)}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -235,6 +236,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     losses: dict[str, list[float]] = {}
     rounds_info = []
     samples = list(data_samples)
+    sample_sizes = [float(meta["map_size"])] * len(samples)
     by_size: dict[float, list] = {float(meta["map_size"]): list(data_samples)}
     model_path = work / "model_0.pt"
     if model_path.exists():
@@ -243,7 +245,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     else:
         t0 = time.perf_counter()
         model = new_model(tc, [graph_inputs(s.graph, tc.feature_set) for s in samples])
-        losses["0"] = _fit_round(model, samples, tc, tc.epochs, tc.seed, progress, "fit 0", scale)
+        losses["0"] = _fit_round(model, samples, tc, tc.epochs, tc.seed, progress, "fit 0", scale, sample_sizes)
         times["fit_0_s"] = time.perf_counter() - t0
         _atomic_save(model, {**base_meta, "losses": losses["0"]}, model_path)
     for k in range(1, dc.rounds + 1):
@@ -257,6 +259,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
                    for s in m]
             by_size.setdefault(size, []).extend(got)
             new_s += got
+            sample_sizes += [float(size)] * len(got)
             per_size.append({"map_size": size, "maps": n_maps, "decisions": len(got)})
         times[f"rollout_{k}_s"] = time.perf_counter() - t0
         samples += new_s
@@ -270,7 +273,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
         else:
             t0 = time.perf_counter()
             losses[str(k)] = _fit_round(model, samples, tc, tc.epochs_warm, tc.seed + k, progress, f"fit {k}",
-                                         scale)
+                                         scale, sample_sizes)
             times[f"fit_{k}_s"] = time.perf_counter() - t0
             _atomic_save(model, {**base_meta, "losses": losses[str(k)]}, model_path)
     train_time = time.perf_counter() - t_start
@@ -360,6 +363,11 @@ def _stake(card: dict) -> str:
             f"span of the teacher decisions)")
 
 
+def _balance(card: dict) -> str:
+    return ("; each map size's decisions weigh the same in all in every fit (size balance)"
+            if card["schedule"].get("size_balance") else "")
+
+
 def _round_maps(g: dict) -> str:
     sizes = g.get("sizes") or ()
     if not sizes:
@@ -428,7 +436,7 @@ def card_markdown(card: dict, name: str) -> str:
         f"- Schedule: Adam lr {s['lr']}{_decay(s)}, weight decay {s['weight_decay']}, {s['batch_decisions']} "
         f"decisions per batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all "
         f"data after each round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}"
-        f"{_stake(card)}; seed {s['seed']}.",
+        f"{_stake(card)}{_balance(card)}; seed {s['seed']}.",
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]

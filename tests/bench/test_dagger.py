@@ -175,6 +175,21 @@ def test_decision_weights_by_hand():
     assert decision_weights(s, GnnTrainConfig(critical_weight=3.0, stake_weight=0.0), 5.0) == [3.0, 1.0, 1.0]
     assert decision_weights(s, GnnTrainConfig(stake_weight=0.5), 5.0) == [2.0, 1.0, 1.0]
     assert decision_weights(s, GnnTrainConfig(stake_weight=0.5, critical_weight=3.0), 5.0) == [6.0, 1.0, 1.0]
+    # size balance: weights 2, 1, 1 with the first decision of 40 m and the others of 80 m; W = 4, k = 2,
+    # so each size sums to 2: 2 * 4 / (2 * 2) = 2, and 1 * 4 / (2 * 2) = 1 for each 80 m decision
+    bal = GnnTrainConfig(stake_weight=0.5, size_balance=True)
+    assert decision_weights(s, bal, 5.0, [40.0, 80.0, 80.0]) == [2.0, 1.0, 1.0]
+    # 40, 40, 80: the 40 m pair sums to 3 and is scaled by 4 / 6, the 80 m decision by 4 / 2
+    assert decision_weights(s, bal, 5.0, [40.0, 40.0, 80.0]) == pytest.approx([4 / 3, 2 / 3, 2.0])
+    assert sum(decision_weights(s, bal, 5.0, [40.0, 40.0, 80.0])) == pytest.approx(4.0)  # the sum is kept
+    # one size, or no sizes given: the weights are those without the balance, bit for bit
+    assert decision_weights(s, bal, 5.0, [40.0] * 3) == decision_weights(s, replace(bal, size_balance=False), 5.0)
+    assert decision_weights(s, bal, 5.0) == [2.0, 1.0, 1.0]
+    # balance alone (no critical or stake weight) still weighs the sizes alike
+    only = GnnTrainConfig(stake_weight=0.0, size_balance=True)
+    assert decision_weights(s, only, 5.0, [40.0, 40.0, 80.0]) == pytest.approx([0.75, 0.75, 1.5])
+    with pytest.raises(ValueError, match="2 map sizes for 3 decisions"):
+        decision_weights(s, bal, 5.0, [40.0, 80.0])
 
 
 def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
@@ -266,6 +281,20 @@ def test_mixed_size_dagger_rolls_out_every_size_resumes_and_reproduces(tiny, tmp
         train_gnn(data, out, TC, replace(DC, sizes=((20.0, 1), (40.0, 1))))
     # a single size (the default) is left out of spec.json, so work folders made before resume
     assert "sizes" not in json.loads((tiny[1].parent / "gnn.dagger" / "spec.json").read_text())["dagger"]
+    # --size-balance: the teacher fit (one size) is the same bit for bit, the rounds' fits weigh the
+    # sizes alike and so give other weights; the card and the work folder say so
+    assert "size_balance" not in json.loads((work / "spec.json").read_text())["train"]
+    bal = tmp_path / "balanced" / "gnn.pt"
+    bcard = train_gnn(data, bal, replace(TC, size_balance=True), dc, chosen_on="a test")
+    assert json.loads((bal.parent / "gnn.dagger" / "spec.json").read_text())["train"]["size_balance"] is True
+    assert bcard["schedule"]["size_balance"] is True
+    assert "each map size's decisions weigh the same in all in every fit" in bal.with_suffix(".card.md").read_text()
+    m0, _ = load_weights(work / "model_0.pt")
+    b0, _ = load_weights(bal.parent / "gnn.dagger" / "model_0.pt")
+    assert all(np.array_equal(a.numpy(), b.numpy()) for a, b in zip(m0.state_dict().values(), b0.state_dict().values()))
+    balanced, _ = load_weights(bal)
+    assert not all(np.array_equal(a.numpy(), b.numpy())
+                   for a, b in zip(first.state_dict().values(), balanced.state_dict().values()))
 
 
 @pytest.mark.parametrize("text, needle", [("40,x", "SIZE[:MAPS]"), ("40,60:0", "maps >= 1"), ("0", "> 0 metres"),

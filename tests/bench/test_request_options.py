@@ -58,6 +58,7 @@ HOMES = {
               "tau": (GnnTrainConfig, "tau"), "target_scale": (GnnTrainConfig, "target_scale"),
               "distance_term": (GnnTrainConfig, "distance_term"),
               "compare_readout": (GnnTrainConfig, "compare_readout"),
+              "size_balance": (GnnTrainConfig, "size_balance"),
               "heldout": (TrainRequest, "heldout_fraction"),
               "chosen_on": (TrainRequest, "chosen_on"), **EXECUTOR,
               **{name: (None, name) for name in SHARED_TRAIN_OPTIONS}},
