@@ -18,7 +18,7 @@ LEGACY_FEATURE_SET = "gnn-features/1"
 """The input set of the weights shipped before issue 22: log traces, log distances, ages in steps / 100
 and counts / 10 or / 100, which at 100 m reach 5-12 times their 40 m range."""
 FRACTION_AGE_FEATURE_SET = "gnn-features/2"
-"""The first bounded input set (issue 22, recipes g3-g7 of docs/gcn.md): as ``FEATURE_SET`` but with
+"""The first bounded input set (issue 22, recipes g2-g7 of docs/gcn.md): as ``FEATURE_SET`` but with
 ages as fractions of the trajectory (steps / (poses so far - 1)), which lose the absolute drift since
 an observation; still read, so that weights trained on it run and can be compared."""
 FEATURE_SET = "gnn-features/3"

@@ -5,7 +5,7 @@ out: the trainer of its model (the paper's GCN: ``bench.learn.training``; the gn
 ``bench.learn.dagger``; a plugin's: its registry entry names its ``Trainer``), SIGINT, SIGTERM and
 SIGHUP turned into one line and exit 128 + the signal (``bench.worker.stop_signals``, as in
 ``run``), a full disk into ``DiskFull`` (exit 1), any other write error into one line. The model
-card records the request (``request``).
+card records the request (``request``, by ``card_request``: no path of the training machine).
 """
 
 from __future__ import annotations
@@ -116,6 +116,30 @@ def train(request: TrainRequest, progress: Progress | None = None) -> TrainResul
     return TrainResult(request, out, card, work)
 
 
+def portable_path(path: Path | str) -> str:
+    """A path as a shipped file records it: as given where it was relative (to the folder the command
+    ran in, the project's root in every documented command), relative to the current folder where an
+    absolute path lies under it, else its last part alone (as ``dataset.folder`` names the dataset),
+    since a path of the training machine means nothing on another."""
+    p = Path(path)
+    if not p.is_absolute():
+        return p.as_posix()
+    try:
+        return p.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return p.name
+
+
+def card_request(request: TrainRequest) -> dict:
+    """The request as a model card records it: ``as_json``, with the dataset folder and the weight file
+    by ``portable_path``."""
+    out = as_json(request)
+    for key in ("data", "weights"):
+        if out.get(key) is not None:
+            out[key] = portable_path(out[key])
+    return out
+
+
 def _train_gcn(request: TrainRequest, progress: Progress | None) -> dict:
     from bench.learn.training import train_from_dataset
 
@@ -128,14 +152,14 @@ def _train_gcn(request: TrainRequest, progress: Progress | None) -> dict:
     if progress is not None:
         progress("training", 0, tc.rounds * tc.epochs_per_round, "")
     return train_from_dataset(request.data, request.out, tc, request.heldout_fraction, steps,
-                              request=as_json(request))
+                              request=card_request(request))
 
 
 def _train_gnn(request: TrainRequest, progress: Progress | None) -> dict:
     from bench.learn.dagger import train_gnn
 
     return train_gnn(request.data, request.out, request.gnn, request.dagger, progress, chosen_on=request.chosen_on,
-                     request=as_json(request))
+                     request=card_request(request))
 
 
 #: The trainers of the built-in learned models (their registry entries name them).

@@ -208,7 +208,9 @@ def test_cli_train_gnn_and_bad_weights(tiny, tmp_path):
     assert card["schedule"] == asdict(replace(GnnTrainConfig(), hidden=8, epochs=2, batch_decisions=16, epochs_warm=1,
                                               seed=2))
     request = card["request"]  # the whole request is recorded, the executor of the rollouts with it
-    assert request["model"] == "gnn" and request["gnn"] == card["schedule"] and request["weights"] == str(out)
+    # ... with the dataset and the weight file by name: their paths here are of this machine alone
+    assert request["model"] == "gnn" and request["gnn"] == card["schedule"] and request["weights"] == out.name
+    assert request["data"] == data.name
     assert request["dagger"]["executor"] == {"executor": None, "workers": 1, "address": None}
     assert {k: card["dagger"][k] for k in ("rounds", "maps_per_round", "beta", "heldout_fraction", "sizes")} == {
         "rounds": 2, "maps_per_round": 1, "beta": DaggerConfig().beta, "heldout_fraction": 0.3, "sizes": []}

@@ -223,6 +223,18 @@ def test_train_takes_its_defaults_from_train_config(tiny_dataset, tmp_path):
     assert card["dataset"]["heldout_maps"] == 1  # train_from_dataset's held-out fraction, 0.1 of 3 maps
     assert card["request"]["model"] == "gcn" and card["request"]["gcn"] == card["schedule"]
     assert card["request"]["heldout_fraction"] == TrainRequest.heldout_fraction
+    # the card names no path of this machine: both were absolute, outside the current folder
+    assert (card["request"]["data"], card["request"]["weights"]) == (tiny_dataset.name, "w.pt")
+    assert str(tmp_path) not in out.with_suffix(".card.json").read_text()
+
+
+def test_a_card_records_paths_that_mean_something_on_another_machine(tmp_path, monkeypatch):
+    from bench.learn.train import portable_path
+
+    monkeypatch.chdir(tmp_path)
+    assert portable_path("recordings/datasets/paper40") == "recordings/datasets/paper40"  # as given
+    assert portable_path(tmp_path / "recordings" / "gnn" / "gnn.pt") == "recordings/gnn/gnn.pt"  # under cwd
+    assert portable_path(tmp_path.parent / "elsewhere" / "paper40") == "paper40"  # the name alone
 
 
 def _start_train(args: list[str]) -> subprocess.Popen:
