@@ -328,3 +328,20 @@ def test_train_onto_a_full_disk_is_one_line_and_leaves_no_weights_without_their_
     assert res.exit_code == 0, res.output
     assert {p.name for p in small_disk.iterdir()} == {"w.pt", "w.card.json", "w.card.md", "w.loss.png"}
     load_weights(out, make_config("paper", 40))
+
+
+@pytest.mark.parametrize("stem", ["gcn_paper", "gcn_lab", "gnn_paper", "gnn_lab"])
+def test_a_shipped_card_names_no_path_of_the_machine_it_was_trained_on(stem):
+    """The rule of ``bench.learn.train.portable_path`` holds for the shipped files: the card beside the
+    weights and the card inside them are the same, and the request they record has no absolute path."""
+    import torch
+
+    from explore.weights import unpack
+
+    models = REPO / "explore" / "models"
+    card = json.loads((models / f"{stem}.card.json").read_text())
+    fmt = torch.load(models / f"{stem}.pt", map_location="cpu", weights_only=True)["format"]
+    meta, _, _ = unpack(models / f"{stem}.pt", fmt, stem.split("_")[0].upper())
+    assert meta["card"] == card
+    for key in ("data", "weights"):
+        assert not Path(card["request"][key]).is_absolute(), (key, card["request"][key])
