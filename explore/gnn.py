@@ -432,23 +432,23 @@ def decision_weights(samples: Sequence[Sample], tc: GnnTrainConfig, scale: float
     by W / (k * W_L), W the sum of all weights, W_L that of the decisions of its size L and k the
     number of sizes: every size weighs W / k in all, and the sum stays W (one size: unchanged). None
     when every weight is 1 (no critical or stake weight, no balance asked)."""
-    balance = tc.size_balance and sizes is not None
-    if tc.critical_weight == 1.0 and tc.stake_weight == 0.0 and not balance:
+    balance = sizes if tc.size_balance else None
+    if tc.critical_weight == 1.0 and tc.stake_weight == 0.0 and balance is None:
         return None
     out = []
     for s in samples:
         r = np.asarray(s.rewards, dtype=float)
         w = tc.critical_weight if s.labels[0] == 0 else 1.0
         out.append(w * (1.0 + tc.stake_weight * float(r.max() - r[0]) / scale))
-    if balance and sizes is not None:
-        if len(sizes) != len(out):
-            raise ValueError(f"{len(sizes)} map sizes for {len(out)} decisions")
+    if balance is not None:
+        if len(balance) != len(out):
+            raise ValueError(f"{len(balance)} map sizes for {len(out)} decisions")
         per_size: dict[float, float] = {}
-        for w, size in zip(out, sizes):
+        for w, size in zip(out, balance):
             per_size[float(size)] = per_size.get(float(size), 0.0) + w
         total, k = sum(out), len(per_size)
         if k > 1:
-            out = [w * total / (k * per_size[float(size)]) for w, size in zip(out, sizes)]
+            out = [w * total / (k * per_size[float(size)]) for w, size in zip(out, balance)]
     return out
 
 

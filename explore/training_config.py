@@ -115,7 +115,8 @@ class GnnTrainConfig:
     (``explore.gnn.GNN``'s ``compare``); False (the default) is the readout of every file shipped so far."""
     size_balance: bool = bounded(False, "--size-balance", (lambda v: isinstance(v, bool), "true or false"))
     """Mixed-size DAgger: every map size's decisions weigh the same in all in each fit (each decision's
-    weight scaled by the mean weight over the size's share; the mean weight is unchanged), so that the
+    weight scaled by W / (k * W_L), W the sum of all weights, W_L its size's and k the number of sizes;
+    the sum is unchanged), so that the
     dataset's size, with its teacher data and the most maps per round, no longer carries most of the
     fit; False (the default, and every file shipped so far) weighs each decision alike whatever its
     map size. See ``explore.gnn.decision_weights``."""
