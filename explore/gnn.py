@@ -24,12 +24,12 @@ graph (``explore.graph.build_graph``) and reads more off it:
 * ``layers`` message-passing layers, each m_uv = ReLU(W h_u + V e_uv), aggregated by mean *and*
   max over the incoming edges, h_v <- h_v + ReLU(U [h_v, mean, max, ctx]) (a residual update);
 * a readout at the frontier nodes only, MLP([h_f, x_f, ctx]) -> one logit, with ``distance_term``
-  less w · d_f / 10 m (d_f the frontier's distance in metres, w = softplus(a) >= 0 learned with the
-  rest), so that a metre of travel costs the same at every map size; with ``compare`` the readout
-  also reads h_f - h_0, the frontier's state against the nearest frontier's (candidate 0), so that
-  it scores a candidate against the default choice; the policy takes the arg-max,
-  training uses a softmax over the frontiers of one decision (listwise cross-entropy against q ∝
-  exp(normalised EM reward / tau)).
+  less w · d_f / 10 m (d_f the frontier's distance in metres, w = w_0 + softplus(a) >= w_0 learned with
+  the rest, w_0 the ``distance_floor``, 0 unless asked), so that a metre of travel costs the same at
+  every map size; with ``compare`` the readout also reads h_f - h_0, the frontier's state against the
+  nearest frontier's (candidate 0), so that it scores a candidate against the default choice; the
+  policy takes the arg-max, training uses a softmax over the frontiers of one decision (listwise
+  cross-entropy against q ∝ exp(normalised EM reward / tau)).
 
 Pure torch on CPU; no global random state (parameters come from a ``torch.Generator``). Weight
 files are ``torch.save`` dictionaries with a format tag, the feature set, the profile and the
@@ -317,6 +317,7 @@ class GNN(nn.Module):
     context vector and a frontier readout. ``forward`` returns one logit per frontier node.
     ``distance_term``: the readout less ``travel_weight`` per ``DISTANCE_SCALE`` metres of the
     frontier's distance (``travel_cost``), the weight learned (``GnnTrainConfig.distance_term``);
+    ``distance_floor``: w = distance_floor + softplus(a) (``GnnTrainConfig.distance_floor``);
     ``compare``: the readout also reads h_f - h_0 (``GnnTrainConfig.compare_readout``)."""
 
     # the feature standardisation, registered as buffers (saved with the weights)
@@ -326,13 +327,16 @@ class GNN(nn.Module):
     c_std: torch.Tensor
 
     def __init__(self, hidden: int = 32, layers: int = 3, generator: torch.Generator | None = None,
-                 feature_set: str = FEATURE_SET, distance_term: bool = False, compare: bool = False) -> None:
+                 feature_set: str = FEATURE_SET, distance_term: bool = False, compare: bool = False,
+                 distance_floor: float = 0.0) -> None:
         super().__init__()
         if feature_set not in FEATURE_NAMES:
             raise ValueError(f"unknown gnn input set {feature_set!r}")
         why = distance_term_refusal(feature_set) if distance_term else None
         if why:
             raise ValueError(why)
+        if distance_floor and not distance_term:
+            raise ValueError("a distance floor needs the distance term")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.hidden, self.layers, self.feature_set, self.compare = hidden, layers, feature_set, compare
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):
@@ -344,14 +348,17 @@ class GNN(nn.Module):
         self.upd = nn.ModuleList(_init_linear(nn.Linear(3 * h + N_CTX, h), gen) for _ in range(layers))
         self.out1 = _init_linear(nn.Linear(h + N_NODE + N_CTX + (h if compare else 0), h), gen)
         self.out2 = _init_linear(nn.Linear(h, 1), gen)
-        self.distance_term = distance_term
+        self.distance_term, self.distance_floor = distance_term, float(distance_floor)
         if distance_term:  # a constant start: the other parameters are those of a model without the term
             self.travel_raw = nn.Parameter(torch.tensor(TRAVEL_RAW_INIT))
 
     @property
     def travel_weight(self) -> float:
         """w of the distance term (logit units per ``DISTANCE_SCALE`` metres); 0 without it."""
-        return float(nn.functional.softplus(self.travel_raw.detach())) if self.distance_term else 0.0
+        return float(self._travel(self.travel_raw.detach())) if self.distance_term else 0.0
+
+    def _travel(self, raw: torch.Tensor) -> torch.Tensor:
+        return self.distance_floor + nn.functional.softplus(raw)
 
     def set_standardisation(self, x_mean, x_std, c_mean, c_std) -> None:
         with torch.no_grad():
@@ -378,7 +385,7 @@ class GNN(nn.Module):
         z = torch.relu(self.out1(torch.cat(parts, 1)))
         out = self.out2(z).squeeze(-1)
         if self.distance_term:
-            out = out - nn.functional.softplus(self.travel_raw) * travel_cost(b.x[f, _DISTANCE])
+            out = out - self._travel(self.travel_raw) * travel_cost(b.x[f, _DISTANCE])
         return out
 
 
@@ -461,7 +468,7 @@ def standardisation(inputs: Sequence[GraphInputs]) -> tuple[np.ndarray, ...]:
 
 def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
     gen = torch.Generator().manual_seed(tc.seed)
-    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set, tc.distance_term, tc.compare_readout)
+    model = GNN(tc.hidden, tc.layers, gen, tc.feature_set, tc.distance_term, tc.compare_readout, tc.distance_floor)
     model.set_standardisation(*standardisation(inputs))
     return model
 
@@ -635,7 +642,8 @@ def scores(model: GNN, g: ExplorationGraph) -> np.ndarray:
 
 def save_weights(model: GNN, meta: dict, path: Path | None = None) -> bytes:
     # files without these options stay as they were
-    extra = {**({"distance_term": True} if model.distance_term else {}), **({"compare": True} if model.compare else {})}
+    extra = {**({"distance_term": True} if model.distance_term else {}), **({"compare": True} if model.compare else {}),
+             **({"distance_floor": model.distance_floor} if model.distance_floor else {})}
     return pack(FORMAT, {**meta, "feature_set": model.feature_set, "hidden": model.hidden, "layers": model.layers,
                          **extra}, model.state_dict(), path)
 
@@ -658,7 +666,8 @@ def load_weights(path: Path, cfg: Config | None = None,
                           ("odometry_edge_epsilon", cfg.graph.odometry_edge_epsilon)), "GNN", p, cfg.profile)
     try:
         model = GNN(int(meta.get("hidden", 32)), int(meta.get("layers", 3)), feature_set=str(fs),
-                    distance_term=bool(meta.get("distance_term", False)), compare=bool(meta.get("compare", False)))
+                    distance_term=bool(meta.get("distance_term", False)), compare=bool(meta.get("compare", False)),
+                    distance_floor=float(meta.get("distance_floor", 0.0)))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"GNN weights {p} do not match the model: {str(exc).splitlines()[0]}") from None
     load_state(model, state, "GNN", p)

@@ -110,6 +110,11 @@ class GnnTrainConfig:
     """The readout less a learned w >= 0 per 10 m of the frontier's distance (``explore.gnn.GNN``): a
     detour costs in proportion to its length at every map size, where the bounded distance input
     d / (d + 10 m) saturates; False (the default) is the readout of every file shipped so far."""
+    distance_floor: float = bounded(0.0, "--distance-floor", (lambda v: math.isfinite(v) and v >= 0, "finite and >= 0"))
+    """With ``distance_term``: the learned weight is w = distance_floor + softplus(a), so that a metre of
+    travel costs at least this many logit units per 10 m at every map size, however low the fit would
+    set it; the rest of the network then learns the residual price against this floor. 0 (the
+    default, and every file shipped so far) leaves w = softplus(a)."""
     compare_readout: bool = bounded(False, "--compare-readout", (lambda v: isinstance(v, bool), "true or false"))
     """The readout also reads h_f - h_0, each frontier's state against the nearest frontier's
     (``explore.gnn.GNN``'s ``compare``); False (the default) is the readout of every file shipped so far."""
@@ -131,6 +136,8 @@ class GnnTrainConfig:
         why = distance_term_refusal(self.feature_set) if self.distance_term else None
         if why:
             raise ValueError(why)
+        if self.distance_floor and not self.distance_term:
+            raise ValueError("--distance-floor is a floor of the distance term's weight; it needs --distance-term")
 
 
 def distance_term_refusal(feature_set: str) -> str | None:

@@ -214,12 +214,12 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
-    # no distance term, the plain readout, no size balance and a single map size are left out, so that work folders made
-    # before these options resume with them
+    # no distance term (or floor), the plain readout, no size balance and a single map size are left out, so
+    # that work folders made before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
                   and not (k == "target_scale" and v == "decision")
-                  and not (k in ("distance_term", "compare_readout", "size_balance") and not v)}
+                  and not (k in ("distance_term", "compare_readout", "size_balance", "distance_floor") and not v)}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -412,7 +412,9 @@ def _target_text(s: dict, card: dict) -> str:
 def _readout_text(card: dict) -> str:
     w = card.get("travel_weight")
     compare = " (reading each frontier against the nearest)" if card["schedule"].get("compare_readout") else ""
-    return compare + ("" if not w else f" less a learned {w:.3g} per 10 m of the frontier's distance")
+    floor = card["schedule"].get("distance_floor", 0.0)
+    at_least = f" (at least {floor:g})" if floor else ""
+    return compare + ("" if not w else f" less a learned {w:.3g}{at_least} per 10 m of the frontier's distance")
 
 
 def card_markdown(card: dict, name: str) -> str:

@@ -116,6 +116,14 @@ def test_a_distance_term_is_learned_recorded_and_kept_apart_in_the_work_folder(t
     shutil.copytree(out.parent / "gnn.dagger", tmp_path / "other.dagger")
     with pytest.raises(ValueError, match="other settings"):
         train_gnn(data, tmp_path / "other.pt", tc, DC)
+    # a floor: the weight stays above it, the card says so, and the work folder records it
+    fl = replace(tc, distance_floor=2.0)
+    fcard = train_gnn(data, tmp_path / "floor.pt", fl, DC)
+    assert fcard["travel_weight"] > 2.0 and fcard["schedule"]["distance_floor"] == 2.0
+    assert load_weights(tmp_path / "floor.pt", make_config("paper", 20))[0].travel_weight == fcard["travel_weight"]
+    assert "(at least 2) per 10 m" in (tmp_path / "floor.card.md").read_text()
+    assert json.loads((tmp_path / "floor.dagger" / "spec.json").read_text())["train"]["distance_floor"] == 2.0
+    assert "distance_floor" not in json.loads((tmp_path / "term.dagger" / "spec.json").read_text())["train"]
 
 
 def test_rollout_folder_refuses_another_learner(tiny, tmp_path):

@@ -57,6 +57,7 @@ HOMES = {
               "critical_weight": (GnnTrainConfig, "critical_weight"), "stake_weight": (GnnTrainConfig, "stake_weight"),
               "tau": (GnnTrainConfig, "tau"), "target_scale": (GnnTrainConfig, "target_scale"),
               "distance_term": (GnnTrainConfig, "distance_term"),
+              "distance_floor": (GnnTrainConfig, "distance_floor"),
               "compare_readout": (GnnTrainConfig, "compare_readout"),
               "size_balance": (GnnTrainConfig, "size_balance"),
               "heldout": (TrainRequest, "heldout_fraction"),

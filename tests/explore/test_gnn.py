@@ -319,6 +319,39 @@ def test_the_distance_term_charges_its_learned_weight_per_10_m_in_torch_numpy_an
         GnnTrainConfig(feature_set=LEGACY_FEATURE_SET)
 
 
+def test_a_distance_floor_adds_to_the_learned_weight_in_torch_numpy_and_weight_files(tmp_path):
+    """GnnTrainConfig.distance_floor w_0: w = w_0 + softplus(a), so the logits are those of the network
+    with the term less w_0 * d / 10 m more (by hand, from the graph's metres); the numpy scorer and a
+    weight file keep it; a floor without the term is refused, a negative one too."""
+    rng = np.random.default_rng(6)
+    g = random_graph(rng, n_l=5, n_p=40, n_f=6)
+    free = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(4), distance_term=True).eval()
+    floored = GNN(hidden=16, layers=3, generator=torch.Generator().manual_seed(4), distance_term=True,
+                  distance_floor=0.5).eval()
+    with torch.no_grad():
+        for m in (free, floored):
+            m.travel_raw.fill_(-2.0)
+    assert floored.travel_weight == pytest.approx(0.5 + math.log1p(math.exp(-2.0)))
+    d = g.features[g.frontier_nodes, 1].astype(float)
+    want = scores(free, g) - 0.5 * d / 10.0
+    np.testing.assert_allclose(scores(floored, g), want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(NumpyScorer(floored)(g), want, rtol=1e-4, atol=1e-4)
+    paper = make_config("paper")
+    tc = GnnTrainConfig(hidden=16, distance_term=True, distance_floor=0.5)
+    save_weights(floored, weights_meta(paper, tc, {}), tmp_path / "floor.pt")
+    loaded, meta = load_weights(tmp_path / "floor.pt", paper)
+    assert meta["distance_floor"] == 0.5 and loaded.travel_weight == floored.travel_weight
+    np.testing.assert_allclose(NumpyScorer(loaded)(g), want, rtol=1e-4, atol=1e-4)
+    save_weights(free, weights_meta(paper, GnnTrainConfig(hidden=16, distance_term=True), {}), tmp_path / "free.pt")
+    assert "distance_floor" not in load_weights(tmp_path / "free.pt", paper)[1]  # files without it unchanged
+    with pytest.raises(ValueError, match="needs --distance-term"):
+        GnnTrainConfig(distance_floor=0.5)
+    with pytest.raises(ValueError, match="--distance-floor must be finite and >= 0"):
+        GnnTrainConfig(distance_term=True, distance_floor=-0.1)
+    with pytest.raises(ValueError, match="needs the distance term"):
+        GNN(hidden=8, distance_floor=0.5)
+
+
 def test_the_comparing_readout_reads_each_frontier_against_its_own_decisions_nearest(tmp_path):
     """GnnTrainConfig.compare_readout: batched decisions give each graph's own logits (the nearest
     frontier is found per decision), numpy = torch, the weight file keeps it, and the h_f - h_0 input
