@@ -192,6 +192,8 @@ def train(
                                  "learned weight per 10 m of the frontier's distance."),
     distance_floor: float = Option(GnnTrainConfig.distance_floor, "--distance-floor", help="gnn: with "
                                    "--distance-term, the least weight per 10 m it may learn."),
+    regret_weight: float = Option(GnnTrainConfig.regret_weight, "--regret-weight", help="gnn: add this times "
+                                  "the expected regret of the softmax (in median reward spans) to the loss."),
     compare_readout: bool = Option(GnnTrainConfig.compare_readout, "--compare-readout", help="gnn: the readout "
                                    "also reads each frontier's state against the nearest frontier's."),
     size_balance: bool = Option(GnnTrainConfig.size_balance, "--size-balance", help="gnn: with --dagger-sizes, "
@@ -224,6 +226,7 @@ def train(
         gcn=dict(rounds=rounds, loss_nodes=loss_nodes),
         gnn=dict(epochs_warm=epochs_warm, tau=tau, critical_weight=critical_weight, stake_weight=stake_weight,
                  target_scale=target_scale, distance_term=distance_term, distance_floor=distance_floor,
+                 regret_weight=regret_weight,
                  compare_readout=compare_readout, size_balance=size_balance),
         dagger=dict(rounds=dagger_rounds, maps_per_round=dagger_maps, beta=beta, sizes=sizes,
                     executor=shell.executor(executor, workers, address)), heldout=heldout, chosen_on=chosen_on)

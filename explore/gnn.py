@@ -390,14 +390,19 @@ class GNN(nn.Module):
 
 
 def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
-                  weights: torch.Tensor | None = None) -> torch.Tensor:
+                  weights: torch.Tensor | None = None, regrets: torch.Tensor | None = None,
+                  regret_weight: float = 0.0) -> torch.Tensor:
     """Mean over decisions (weighted by ``weights`` (n_decisions,) when given) of the cross-entropy
-    between the target distribution and the softmax of the logits over that decision's frontiers."""
+    between the target distribution and the softmax of the logits over that decision's frontiers;
+    with ``regrets`` (Fb,) (each frontier's (r_max - r_f) / S) and ``regret_weight`` λ > 0, each
+    decision's term is the cross-entropy plus λ Σ_f p_f regret_f (``GnnTrainConfig.regret_weight``)."""
     g = b.frontier_graph
     mx = torch.full((n_decisions,), -torch.inf).scatter_reduce(0, g, logits.detach(), "amax", include_self=True)
     z = logits - mx[g]
     lse = torch.log(torch.zeros(n_decisions).index_add_(0, g, torch.exp(z)))
     ce = b.target * (z - lse[g])
+    if regrets is not None and regret_weight > 0:  # the negative of each frontier's term, as ce is
+        ce = ce - regret_weight * torch.exp(z - lse[g]) * regrets
     if weights is None:
         return -ce.sum() / n_decisions
     return -(weights[g] * ce).sum() / weights.sum()
@@ -475,8 +480,9 @@ def new_model(tc: GnnTrainConfig, inputs: Sequence[GraphInputs]) -> GNN:
 
 def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray], tc: GnnTrainConfig, epochs: int,
         seed: int, progress: Callable[[int, int, float], None] | None = None,
-        weights: Sequence[float] | None = None) -> list[float]:
-    """Adam on shuffled mini-batches of decisions (``weights``: one loss weight per decision), the
+        weights: Sequence[float] | None = None, regrets: Sequence[np.ndarray] | None = None) -> list[float]:
+    """Adam on shuffled mini-batches of decisions (``weights``: one loss weight per decision;
+    ``regrets``: each decision's (r_max - r_f) / S per frontier, for ``tc.regret_weight``), the
     learning rate annealed from ``tc.lr`` to ``tc.lr * tc.lr_decay`` over the fit (cosine; constant
     when ``lr_decay`` is 1); returns the mean loss of every epoch. The order comes from
     ``numpy.random.default_rng(seed)``: the same call gives the same weights."""
@@ -499,7 +505,10 @@ def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray]
                 for group in opt.param_groups:
                     group["lr"] = low + 0.5 * (tc.lr - low) * (1.0 + math.cos(math.pi * t))
             opt.zero_grad()
-            loss = listwise_loss(model(b), b, len(pick), None if w_all is None else w_all[torch.as_tensor(pick)])
+            reg = (torch.as_tensor(np.concatenate([regrets[j] for j in pick]), dtype=torch.float32)
+                   if regrets is not None and tc.regret_weight > 0 else None)
+            loss = listwise_loss(model(b), b, len(pick), None if w_all is None else w_all[torch.as_tensor(pick)],
+                                 reg, tc.regret_weight)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(pick)

@@ -115,6 +115,14 @@ class GnnTrainConfig:
     travel costs at least this many logit units per 10 m at every map size, however low the fit would
     set it; the rest of the network then learns the residual price against this floor. 0 (the
     default, and every file shipped so far) leaves w = softplus(a)."""
+    regret_weight: float = bounded(0.0, "--regret-weight", NON_NEGATIVE)
+    """λ of a second loss term: λ times the expected regret of the model's softmax over each decision's
+    frontiers, Σ_f p_f (r_max - r_f) / S (raw EM rewards, S the median reward span of the teacher
+    decisions), added to the decision's cross-entropy (and weighed with it). The cross-entropy alone
+    rewards mass on the teacher's choice and charges mass elsewhere only through the normalisation, so a
+    network that cannot tell the frontiers of a large map apart spreads its mass over far ones; this
+    term charges each candidate by what it would cost. 0 (the default, and every file shipped so far)
+    is the cross-entropy alone, bit for bit. See ``explore.gnn.listwise_loss``."""
     compare_readout: bool = bounded(False, "--compare-readout", (lambda v: isinstance(v, bool), "true or false"))
     """The readout also reads h_f - h_0, each frontier's state against the nearest frontier's
     (``explore.gnn.GNN``'s ``compare``); False (the default) is the readout of every file shipped so far."""

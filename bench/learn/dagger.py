@@ -163,8 +163,10 @@ def _fit_round(model, samples, tc, epochs: int, seed: int, progress: Progress | 
     unit = scale if tc.target_scale in ("fixed", "capped") else None
     targets = [target_distribution(s.rewards, tc.tau, unit, tc.target_scale == "capped") for s in samples]
     weights = decision_weights(samples, tc, scale, sizes)
+    regrets = [(np.max(s.rewards) - np.asarray(s.rewards, dtype=float)) / scale for s in samples] \
+        if tc.regret_weight > 0 else None
     cb = (lambda e, n, loss: progress(stage, e, n, f"loss {loss:.4f}")) if progress else None
-    return fit(model, inputs, targets, tc, epochs, seed, cb, weights)
+    return fit(model, inputs, targets, tc, epochs, seed, cb, weights, regrets)
 
 
 def _atomic_save(model, meta: dict, path: Path) -> None:
@@ -214,12 +216,14 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work = out.parent / f"{out.stem}.dagger"
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
-    # no distance term (or floor), the plain readout, no size balance and a single map size are left out, so
+    # no distance term (or floor), the plain readout, no size balance or regret term and a single map size are
+    # left out, so
     # that work folders made before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
                   and not (k == "target_scale" and v == "decision")
-                  and not (k in ("distance_term", "compare_readout", "size_balance", "distance_floor") and not v)}
+                  and not (k in ("distance_term", "compare_readout", "size_balance", "distance_floor",
+                                 "regret_weight") and not v)}
     scale = reward_scale(data_samples)
     spec = _json_spec({"dataset": {k: meta[k] for k in ("profile", "map_size", "seed")}, "dataset_maps": len(per_map),
                        "train": train_spec,
@@ -363,6 +367,12 @@ def _stake(card: dict) -> str:
             f"span of the teacher decisions)")
 
 
+def _regret(card: dict) -> str:
+    lam = card["schedule"].get("regret_weight", 0.0)
+    return (f"; plus {lam:g} × the expected regret of the softmax, Σ p_f (r_max − r_f) / {card['reward_scale']:.3g}"
+            if lam else "")
+
+
 def _balance(card: dict) -> str:
     return ("; each map size's decisions weigh the same in all in every fit (size balance)"
             if card["schedule"].get("size_balance") else "")
@@ -438,7 +448,7 @@ def card_markdown(card: dict, name: str) -> str:
         f"- Schedule: Adam lr {s['lr']}{_decay(s)}, weight decay {s['weight_decay']}, {s['batch_decisions']} "
         f"decisions per batch, {s['epochs']} epochs on the teacher data, then {s['epochs_warm']} epochs on all "
         f"data after each round (warm start); critical decisions weighted {s.get('critical_weight', 1.0):g}"
-        f"{_stake(card)}{_balance(card)}; seed {s['seed']}.",
+        f"{_stake(card)}{_balance(card)}{_regret(card)}; seed {s['seed']}.",
         f"- Training time (rollouts, EM labels and fits; the teacher dataset not included): "
         f"{card['training_time_s']} s ({', '.join(f'{k} {v}' for k, v in card['times_s'].items())}).",
     ]

@@ -126,6 +126,21 @@ def test_a_distance_term_is_learned_recorded_and_kept_apart_in_the_work_folder(t
     assert "distance_floor" not in json.loads((tmp_path / "term.dagger" / "spec.json").read_text())["train"]
 
 
+def test_a_regret_term_changes_the_fit_and_is_recorded(tiny, tmp_path):
+    """--regret-weight: the weights differ from the run without it, the card and its text say so, the
+    work folder records it, and a folder made without it is left out of the spec as before."""
+    data, out, _ = tiny
+    card = train_gnn(data, tmp_path / "regret.pt", replace(TC, regret_weight=1.0), DC)
+    assert card["schedule"]["regret_weight"] == 1.0
+    assert "plus 1 × the expected regret of the softmax" in (tmp_path / "regret.card.md").read_text()
+    assert json.loads((tmp_path / "regret.dagger" / "spec.json").read_text())["train"]["regret_weight"] == 1.0
+    assert "regret_weight" not in json.loads((out.parent / "gnn.dagger" / "spec.json").read_text())["train"]
+    cfg = make_config("paper", 20)
+    a, b = load_weights(tmp_path / "regret.pt", cfg)[0], load_weights(out, cfg)[0]
+    assert any(not np.array_equal(x.numpy(), y.numpy())
+               for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
 def test_rollout_folder_refuses_another_learner(tiny, tmp_path):
     data, out, _ = tiny
     meta = json.loads((data / "dataset.json").read_text())

@@ -58,6 +58,7 @@ HOMES = {
               "tau": (GnnTrainConfig, "tau"), "target_scale": (GnnTrainConfig, "target_scale"),
               "distance_term": (GnnTrainConfig, "distance_term"),
               "distance_floor": (GnnTrainConfig, "distance_floor"),
+              "regret_weight": (GnnTrainConfig, "regret_weight"),
               "compare_readout": (GnnTrainConfig, "compare_readout"),
               "size_balance": (GnnTrainConfig, "size_balance"),
               "heldout": (TrainRequest, "heldout_fraction"),

@@ -1,6 +1,7 @@
 """The gnn policy's inputs, network, loss, training, weight files and DAgger rollout policy."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -423,6 +424,42 @@ def test_listwise_loss_is_the_per_decision_softmax_cross_entropy():
     ce1 = -(torch.tensor(q[0]) * torch.log_softmax(logits[:3], 0)).sum()
     ce2 = -(torch.tensor(q[1]) * torch.log_softmax(logits[3:], 0)).sum()
     torch.testing.assert_close(listwise_loss(logits, b, 2, torch.tensor([3.0, 1.0])), (3 * ce1 + ce2) / 4)
+    # the regret term (GnnTrainConfig.regret_weight): λ Σ_f p_f regret_f added to each decision's term
+    reg = [(r.max() - r) / 0.7 for r in rewards]
+    er1 = (torch.softmax(logits[:3], 0) * torch.tensor(reg[0], dtype=torch.float32)).sum()
+    er2 = (torch.softmax(logits[3:], 0) * torch.tensor(reg[1], dtype=torch.float32)).sum()
+    rt = torch.tensor(np.concatenate(reg), dtype=torch.float32)
+    torch.testing.assert_close(listwise_loss(logits, b, 2, None, rt, 0.5), (ce1 + 0.5 * er1 + ce2 + 0.5 * er2) / 2)
+    torch.testing.assert_close(listwise_loss(logits, b, 2, torch.tensor([3.0, 1.0]), rt, 2.0),
+                               (3 * (ce1 + 2 * er1) + (ce2 + 2 * er2)) / 4)
+    # λ = 0 is the cross-entropy alone, bit for bit
+    assert torch.equal(listwise_loss(logits, b, 2, None, rt, 0.0), listwise_loss(logits, b, 2))
+
+
+def test_the_regret_term_moves_the_softmax_off_costly_frontiers():
+    """fit with regret_weight > 0 on the same decisions and targets puts less mass on the frontiers that
+    would cost the most than the cross-entropy alone; with 0 the regrets change nothing, bit for bit."""
+    samples = synthetic_samples(48, 5)
+    inputs = [graph_inputs(s.graph) for s in samples]
+    base = GnnTrainConfig(hidden=16, lr=1e-2, batch_decisions=16, seed=4, tau=1.0)  # soft targets
+    targets = [target_distribution(s.rewards, base.tau) for s in samples]
+    regrets = [(s.rewards.max() - s.rewards) / 0.1 for s in samples]
+
+    def expected_regret(tc, regs):
+        m = new_model(tc, inputs)
+        fit(m, inputs, targets, tc, 10, seed=7, regrets=regs)
+        out = []
+        for s, r in zip(samples, regrets):
+            lg = scores(m, s.graph)
+            p = np.exp(lg - lg.max())
+            out.append(float((p / p.sum()) @ r))
+        return np.mean(out), m
+
+    plain, m0 = expected_regret(base, None)
+    same, m1 = expected_regret(base, regrets)  # λ = 0: the regrets are not read
+    assert same == plain and all(torch.equal(a, b) for a, b in zip(m0.state_dict().values(), m1.state_dict().values()))
+    charged, _ = expected_regret(replace(base, regret_weight=1.0), regrets)
+    assert charged < 0.8 * plain
 
 
 def synthetic_samples(n, seed):
