@@ -61,6 +61,7 @@ from explore.training_config import (
     FRACTION_AGE_FEATURE_SET,
     LEGACY_FEATURE_SET,
     GnnTrainConfig,
+    distance_floor_refusal,
     distance_term_refusal,
 )
 from explore.weights import WeightsError, check_meta, load_state, pack, unpack
@@ -335,8 +336,9 @@ class GNN(nn.Module):
         why = distance_term_refusal(feature_set) if distance_term else None
         if why:
             raise ValueError(why)
-        if distance_floor and not distance_term:
-            raise ValueError("a distance floor needs the distance term")
+        why = distance_floor_refusal(distance_term, distance_floor)
+        if why:
+            raise ValueError(why)
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         self.hidden, self.layers, self.feature_set, self.compare = hidden, layers, feature_set, compare
         for name, size in (("x_mean", N_NODE), ("x_std", N_NODE), ("c_mean", N_CTX), ("c_std", N_CTX)):

@@ -144,8 +144,17 @@ class GnnTrainConfig:
         why = distance_term_refusal(self.feature_set) if self.distance_term else None
         if why:
             raise ValueError(why)
-        if self.distance_floor and not self.distance_term:
-            raise ValueError("--distance-floor is a floor of the distance term's weight; it needs --distance-term")
+        why = distance_floor_refusal(self.distance_term, self.distance_floor)
+        if why:
+            raise ValueError(why)
+
+
+def distance_floor_refusal(distance_term: bool, floor: float) -> str | None:
+    """Why a floor cannot go without the distance term it bounds, or None; the one rule for
+    ``GnnTrainConfig`` and ``explore.gnn.GNN``."""
+    if floor and not distance_term:
+        return "--distance-floor is a floor of the distance term's weight; it needs --distance-term"
+    return None
 
 
 def distance_term_refusal(feature_set: str) -> str | None:

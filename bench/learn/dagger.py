@@ -217,8 +217,7 @@ def train_gnn(data: Path, out: Path, tc, dc: DaggerConfig, progress: Progress | 
     work.mkdir(parents=True, exist_ok=True)
     # critical_weight 1 (unweighted), lr_decay 1 (constant), the legacy input set, per-decision targets,
     # no distance term (or floor), the plain readout, no size balance or regret term and a single map size are
-    # left out, so
-    # that work folders made before these options resume with them
+    # left out, so that work folders made before these options resume with them
     train_spec = {k: v for k, v in asdict(tc).items() if not (k in ("critical_weight", "lr_decay") and v == 1.0)
                   and not (k == "feature_set" and v == LEGACY_FEATURE_SET)
                   and not (k == "target_scale" and v == "decision")

@@ -349,7 +349,7 @@ def test_a_distance_floor_adds_to_the_learned_weight_in_torch_numpy_and_weight_f
         GnnTrainConfig(distance_floor=0.5)
     with pytest.raises(ValueError, match="--distance-floor must be finite and >= 0"):
         GnnTrainConfig(distance_term=True, distance_floor=-0.1)
-    with pytest.raises(ValueError, match="needs the distance term"):
+    with pytest.raises(ValueError, match="needs --distance-term"):
         GNN(hidden=8, distance_floor=0.5)
 
 
