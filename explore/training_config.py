@@ -110,7 +110,7 @@ class GnnTrainConfig:
     """The readout less a learned w >= 0 per 10 m of the frontier's distance (``explore.gnn.GNN``): a
     detour costs in proportion to its length at every map size, where the bounded distance input
     d / (d + 10 m) saturates; False (the default) is the readout of every file shipped so far."""
-    distance_floor: float = bounded(0.0, "--distance-floor", (lambda v: math.isfinite(v) and v >= 0, "finite and >= 0"))
+    distance_floor: float = bounded(0.0, "--distance-floor", NON_NEGATIVE)
     """With ``distance_term``: the learned weight is w = distance_floor + softplus(a), so that a metre of
     travel costs at least this many logit units per 10 m at every map size, however low the fit would
     set it; the rest of the network then learns the residual price against this floor. 0 (the

@@ -347,7 +347,7 @@ def test_a_distance_floor_adds_to_the_learned_weight_in_torch_numpy_and_weight_f
     assert "distance_floor" not in load_weights(tmp_path / "free.pt", paper)[1]  # files without it unchanged
     with pytest.raises(ValueError, match="needs --distance-term"):
         GnnTrainConfig(distance_floor=0.5)
-    with pytest.raises(ValueError, match="--distance-floor must be finite and >= 0"):
+    with pytest.raises(ValueError, match="--distance-floor must be >= 0"):
         GnnTrainConfig(distance_term=True, distance_floor=-0.1)
     with pytest.raises(ValueError, match="needs --distance-term"):
         GNN(hidden=8, distance_floor=0.5)
