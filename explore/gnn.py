@@ -402,9 +402,10 @@ def listwise_loss(logits: torch.Tensor, b: GnnBatch, n_decisions: int,
     mx = torch.full((n_decisions,), -torch.inf).scatter_reduce(0, g, logits.detach(), "amax", include_self=True)
     z = logits - mx[g]
     lse = torch.log(torch.zeros(n_decisions).index_add_(0, g, torch.exp(z)))
-    ce = b.target * (z - lse[g])
+    logp = z - lse[g]
+    ce = b.target * logp
     if regrets is not None and regret_weight > 0:  # the negative of each frontier's term, as ce is
-        ce = ce - regret_weight * torch.exp(z - lse[g]) * regrets
+        ce = ce - regret_weight * torch.exp(logp) * regrets
     if weights is None:
         return -ce.sum() / n_decisions
     return -(weights[g] * ce).sum() / weights.sum()
@@ -488,6 +489,8 @@ def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray]
     learning rate annealed from ``tc.lr`` to ``tc.lr * tc.lr_decay`` over the fit (cosine; constant
     when ``lr_decay`` is 1); returns the mean loss of every epoch. The order comes from
     ``numpy.random.default_rng(seed)``: the same call gives the same weights."""
+    if tc.regret_weight > 0 and regrets is None:
+        raise ValueError("regret_weight > 0 needs each decision's regrets")
     w_all = None if weights is None else torch.as_tensor(np.asarray(weights, dtype=np.float32))
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -508,7 +511,7 @@ def fit(model: GNN, inputs: Sequence[GraphInputs], targets: Sequence[np.ndarray]
                     group["lr"] = low + 0.5 * (tc.lr - low) * (1.0 + math.cos(math.pi * t))
             opt.zero_grad()
             reg = (torch.as_tensor(np.concatenate([regrets[j] for j in pick]), dtype=torch.float32)
-                   if regrets is not None and tc.regret_weight > 0 else None)
+                   if regrets is not None and tc.regret_weight > 0 else None)  # read only when λ > 0
             loss = listwise_loss(model(b), b, len(pick), None if w_all is None else w_all[torch.as_tensor(pick)],
                                  reg, tc.regret_weight)
             loss.backward()

@@ -129,10 +129,9 @@ class GnnTrainConfig:
     size_balance: bool = bounded(False, "--size-balance", (lambda v: isinstance(v, bool), "true or false"))
     """Mixed-size DAgger: every map size's decisions weigh the same in all in each fit (each decision's
     weight scaled by W / (k * W_L), W the sum of all weights, W_L its size's and k the number of sizes;
-    the sum is unchanged), so that the
-    dataset's size, with its teacher data and the most maps per round, no longer carries most of the
-    fit; False (the default, and every file shipped so far) weighs each decision alike whatever its
-    map size. See ``explore.gnn.decision_weights``."""
+    the sum is unchanged), so that the dataset's size, with its teacher data and the most maps per
+    round, no longer carries most of the fit; False (the default, and every file shipped so far) weighs
+    each decision alike whatever its map size. See ``explore.gnn.decision_weights``."""
     lr_decay: float = bounded(1.0, "lr_decay", (lambda v: math.isfinite(v) and 0 < v <= 1, "in (0, 1]"))
     """Cosine annealing within every fit: the learning rate falls from ``lr`` to ``lr * lr_decay`` at
     the fit's last step (each DAgger round restarts at ``lr``); 1 (the default, and the schedule of the

@@ -460,6 +460,8 @@ def test_the_regret_term_moves_the_softmax_off_costly_frontiers():
     assert same == plain and all(torch.equal(a, b) for a, b in zip(m0.state_dict().values(), m1.state_dict().values()))
     charged, _ = expected_regret(replace(base, regret_weight=1.0), regrets)
     assert charged < 0.8 * plain
+    with pytest.raises(ValueError, match="needs each decision's regrets"):  # λ > 0 with nothing to read
+        expected_regret(replace(base, regret_weight=1.0), None)
 
 
 def synthetic_samples(n, seed):
