@@ -315,7 +315,9 @@ def stop_signals(message: Callable[[str], str]) -> Iterator[None]:
     it. SIGINT too when the shell started the command with it ignored (Python then never raises
     KeyboardInterrupt), and a KeyboardInterrupt raised otherwise becomes the same stop. A job running
     in this process (serial executor, one worker) re-raises the stop whatever C code (numba, GTSAM)
-    made of it (``note_stop``). Off the main thread it changes nothing. The one handler of ``run``,
+    made of it (``note_stop``), and so does the block itself: an error raised while the stop is pending
+    (the stop landed inside a library's import, which turned it into a TypeError, say) becomes the
+    stop. Off the main thread it changes nothing. The one handler of ``run``,
     ``train`` and every other command that stops cleanly."""
     from bench.errors import Interrupted
 
@@ -335,6 +337,10 @@ def stop_signals(message: Callable[[str], str]) -> Iterator[None]:
         yield
     except KeyboardInterrupt:
         raise Interrupted(signal.SIGINT, message("SIGINT")) from None
+    except Exception as exc:  # the stop, raised where a library turned it into its own error
+        if _STOP is not None and exc is not _STOP:
+            raise _STOP from None
+        raise
     finally:
         note_stop(None)
         for s, h in old.items():

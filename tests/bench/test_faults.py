@@ -140,6 +140,36 @@ def test_a_signal_stops_a_serial_run_too(tmp_path):
     assert not any(e.get("error") for e in m["trials"])
 
 
+_MANGLED_STOP = """
+import os, signal, sys, time
+from bench.errors import Interrupted
+from bench.worker import stop_signals
+try:
+    with stop_signals(lambda name: f"explore-bench: interrupted ({name})"):
+        try:  # as a library import does when the stop lands inside it (torch._dynamo under inspect)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except Interrupted as exc:
+            raise TypeError("unsupported callable") from exc
+except Interrupted as stop:
+    print(type(stop).__name__, stop.signum, stop)
+    sys.exit(0)
+except TypeError:
+    print("TypeError")
+    sys.exit(1)
+"""
+
+
+def test_a_stop_that_a_library_turns_into_its_own_error_is_still_the_stop():
+    """A real SIGINT inside stop_signals whose Interrupted is caught and re-raised as another error
+    (a CI run saw torch's lazy import do that) still leaves the block as the stop, not as that error."""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    done = subprocess.run([sys.executable, "-c", _MANGLED_STOP], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.split()[:2] == ["Interrupted", str(int(signal.SIGINT))], done.stdout
+    assert "interrupted (SIGINT)" in done.stdout
+
+
 def test_a_second_sigint_during_the_clean_up_changes_nothing(tmp_path):
     proc = _start(SLOW_ARGS, tmp_path, "r")
     _wait_until_running(proc, tmp_path / "r")
